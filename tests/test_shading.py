@@ -1,0 +1,596 @@
+"""Tests of tp.shade / tp.shade_terms / tp.PhongShading against closed forms and the float64 reference."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from conftest import random_gbuffer, random_lights, random_material, tol
+from reference import reference_shade
+
+import torchphong as tp
+
+FAST_FORMS = [("phong-fast", f, n) for f in tp.LAMBDA_FORMS for n in (0, 3, 5)]
+MODEL_CASES = [("phong", "dot", 3), ("blinn-phong", "dot", 3), *FAST_FORMS]
+MODEL_IDS = [f"{m}-{f}-{n}" for m, f, n in MODEL_CASES]
+
+
+def flat_scene(device, dtype, light_dir=(0.0, 1.0, 1.0), view=(0.0, 0.0, 1.0)):
+    """One pixel at the origin with normal +z; a directional light and an infinite viewer."""
+    n = torch.tensor([0.0, 0.0, 1.0], device=device, dtype=dtype).view(1, 3, 1, 1)
+    p = torch.zeros(1, 3, 1, 1, device=device, dtype=dtype)
+    lights = tp.Lights.directional(
+        torch.tensor([[light_dir]], device=device, dtype=dtype),
+        torch.ones(1, 1, 3, device=device, dtype=dtype),
+        torch.ones(1, 1, 3, device=device, dtype=dtype),
+    )
+    vd = torch.tensor([view], device=device, dtype=dtype)
+    return n, p, lights, vd
+
+
+class TestShade:
+    def test_smoke(self, device, dtype):
+        n, p = random_gbuffer(2, 4, 5, device=device, dtype=dtype)
+        lights = random_lights(2, 3, device=device, dtype=dtype)
+        mat = random_material(2, 4, 5, device=device, dtype=dtype)
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 4.0], device=device, dtype=dtype), lights, mat)
+        assert out.shape == (2, 3, 4, 5)
+        assert out.dtype == dtype and out.device.type == device.type
+        assert torch.isfinite(out).all()
+
+    @pytest.mark.parametrize("b_n,b_l,b_m", [(1, 1, 1), (3, 1, 1), (1, 3, 1), (1, 1, 3), (3, 3, 3)])
+    @pytest.mark.parametrize("m", [0, 1, 5])
+    def test_cardinality(self, b_n, b_l, b_m, m, device):
+        n, p = random_gbuffer(b_n, 3, 7, device=device)
+        lights = random_lights(b_l, m, device=device) if m else tp.Lights(
+            torch.zeros(b_l, 0, 4, device=device, dtype=torch.float64),
+            torch.zeros(b_l, 0, 3, device=device, dtype=torch.float64),
+            torch.zeros(b_l, 0, 3, device=device, dtype=torch.float64))
+        mat = random_material(b_m, 3, 7, device=device)
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64), lights, mat,
+                       ambient_light=torch.tensor([0.1, 0.2, 0.3], device=device, dtype=torch.float64))
+        assert out.shape == (max(b_n, b_l, b_m), 3, 3, 7)
+
+    # --------------------------------------------------------------------------------- closed forms
+    def test_unit_diffuse_45_degrees(self, device, dtype):
+        n, p, lights, vd = flat_scene(device, dtype)
+        out = tp.shade(n, p, None, lights, tp.Material(0.0, 1.0, 0.0, 1.0), view_direction=vd)
+        torch.testing.assert_close(out.flatten(), torch.full((3,), 1 / math.sqrt(2), device=device, dtype=dtype))
+
+    def test_unit_grazing_gives_zero(self, device, dtype):
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(1.0, 0.0, 0.0), view=(-1.0, 0.0, 1e-3))
+        for model in tp.MODELS:
+            out = tp.shade(n, p, None, lights, tp.Material(0.0, 1.0, 1.0, 0.0), view_direction=vd, model=model)
+            assert (out == 0).all(), model  # L.N = 0: neither diffuse nor (even at alpha = 0) specular
+
+    @pytest.mark.parametrize("model,form,sq", MODEL_CASES, ids=MODEL_IDS)
+    def test_unit_mirror_direction_full_highlight(self, model, form, sq, device, dtype):
+        # V = R = reflection of L about N: R.V = 1, N.H = 1, lambda = 0 in every form.
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 1.0, 1.0), view=(0.0, -1.0, 1.0))
+        out = tp.shade(n, p, None, lights, tp.Material(0.0, 0.0, 1.0, 50.0), view_direction=vd, model=model,
+                       lambda_form=form, squarings=sq)
+        torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype), **tol(dtype))
+
+    def test_unit_phong_closed_form(self, device, dtype):
+        # L at 45 degrees, V straight up: R.V = cos(45 deg), S = cos(45)^alpha.
+        n, p, lights, vd = flat_scene(device, dtype)
+        alpha = 7.0
+        out = tp.shade(n, p, None, lights, tp.Material(0.0, 0.0, 1.0, alpha), view_direction=vd)
+        expected = (1 / math.sqrt(2)) ** alpha
+        torch.testing.assert_close(out.flatten(), torch.full((3,), expected, device=device, dtype=dtype),
+                                   **tol(dtype))
+        # Blinn: H is at 22.5 degrees from N.
+        out = tp.shade(n, p, None, lights, tp.Material(0.0, 0.0, 1.0, alpha), view_direction=vd,
+                       model="blinn-phong")
+        expected = math.cos(math.radians(22.5)) ** alpha
+        torch.testing.assert_close(out.flatten(), torch.full((3,), expected, device=device, dtype=dtype),
+                                   **tol(dtype))
+
+    def test_unit_fast_closed_form(self, device, dtype):
+        # R.V = cos 45 = c; lambda_dot = 1 - c, lambda_cross = (1 - c^2) / 2; S = (1 - beta lambda)^gamma.
+        n, p, lights, vd = flat_scene(device, dtype)
+        c = 1 / math.sqrt(2)
+        alpha, sq = 10.0, 3
+        gamma = 2**sq
+        for form, lam in (("dot", 1 - c), ("difference", 1 - c), ("cross", (1 - c * c) / 2)):
+            out = tp.shade(n, p, None, lights, tp.Material(0.0, 0.0, 1.0, alpha), view_direction=vd,
+                           model="phong-fast", lambda_form=form, squarings=sq)
+            expected = max(0.0, 1 - alpha / gamma * lam) ** gamma
+            torch.testing.assert_close(out.flatten(), torch.full((3,), expected, device=device, dtype=dtype),
+                                       **tol(dtype))
+
+    def test_unit_specular_gate_at_alpha_zero(self, device, dtype):
+        # The light is below the surface: 0^0 must not light it, in any model.
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 1.0, -1.0), view=(0.0, -1.0, -1.0))
+        for model in tp.MODELS:
+            out = tp.shade(n, p, None, lights, tp.Material(0.0, 1.0, 1.0, 0.0), view_direction=vd, model=model)
+            assert (out == 0).all(), model
+        # Light above but viewer below the reflection's hemisphere: R.V < 0 gates the specular term.
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 1.0, 1.0), view=(0.0, 1.0, 0.01))
+        for model in ("phong", "phong-fast"):
+            out = tp.shade(n, p, None, lights, tp.Material(0.0, 0.0, 1.0, 0.0), view_direction=vd, model=model)
+            assert (out == 0).all(), model
+
+    def test_unit_attenuation_and_ambient(self, device, dtype):
+        # A point light at distance 2 straight above: f = 1 / (1 + 0.5 * 2 + 0.25 * 4) = 1/3.
+        n = torch.tensor([0.0, 0.0, 1.0], device=device, dtype=dtype).view(1, 3, 1, 1)
+        p = torch.zeros(1, 3, 1, 1, device=device, dtype=dtype)
+        one = torch.ones(1, 1, 3, device=device, dtype=dtype)
+        att = torch.tensor([[[1.0, 0.5, 0.25]]], device=device, dtype=dtype)
+        lights = tp.Lights.point(torch.tensor([[[0.0, 0.0, 2.0]]], device=device, dtype=dtype), one, 0 * one,
+                                 ambient=0.3 * one, attenuation=att)
+        ia = torch.tensor([0.1, 0.2, 0.3], device=device, dtype=dtype)
+        mat = tp.Material(0.5, 0.6, 0.0, 1.0, emission=0.01)
+        out = tp.shade(n, p, torch.tensor([3.0, 0.0, 3.0], device=device, dtype=dtype), lights, mat,
+                       ambient_light=ia)
+        expected = 0.01 + 0.5 * (ia + 0.3 / 3) + 0.6 * 1 / 3
+        torch.testing.assert_close(out.flatten(), expected, **tol(dtype))
+
+    def test_unit_spot_cone(self, device, dtype):
+        # A spot at z=2 aimed straight down with a 30 degree cone: the pixel below it is inside
+        # (cos = 1), a pixel 2 units away is at 45 degrees, outside.
+        n = torch.tensor([0.0, 0.0, 1.0], device=device, dtype=dtype).view(1, 3, 1, 1).expand(1, 3, 1, 2)
+        p = torch.tensor([[0.0, 2.0], [0.0, 0.0], [0.0, 0.0]], device=device, dtype=dtype).view(1, 3, 1, 2)
+        one = torch.ones(1, 1, 3, device=device, dtype=dtype)
+        lights = tp.Lights.spot(torch.tensor([[[0.0, 0.0, 2.0]]], device=device, dtype=dtype),
+                                torch.tensor([[[0.0, 0.0, -1.0]]], device=device, dtype=dtype), 30.0, 2.0,
+                                one, 0 * one)
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 5.0], device=device, dtype=dtype), lights,
+                       tp.Material(0.0, 1.0, 0.0, 1.0))
+        torch.testing.assert_close(out[0, :, 0, 0], torch.ones(3, device=device, dtype=dtype), **tol(dtype))
+        assert (out[0, :, 0, 1] == 0).all()
+        # With a 60 degree cone the far pixel is lit by cos(45)^2 * cos(45) (spot * diffuse).
+        lights = tp.Lights.spot(lights.position[..., :3], lights.spot_direction, 60.0, 2.0, one, 0 * one)
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 5.0], device=device, dtype=dtype), lights,
+                       tp.Material(0.0, 1.0, 0.0, 1.0))
+        torch.testing.assert_close(out[0, :, 0, 1], torch.full((3,), 0.5 ** 1.5, device=device, dtype=dtype),
+                                   **tol(dtype))
+
+    def test_unit_two_sided(self, device, dtype):
+        # The normal points away from the viewer; two_sided flips it and the light (on the viewer's side) lights it.
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 0.0, -1.0), view=(0.0, 0.0, -1.0))
+        mat = tp.Material(0.0, 1.0, 0.0, 1.0)
+        assert (tp.shade(n, p, None, lights, mat, view_direction=vd) == 0).all()
+        out = tp.shade(n, p, None, lights, mat, view_direction=vd, two_sided=True)
+        torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype))
+
+    def test_unit_zero_intensity_light_is_padding(self, device):
+        n, p = random_gbuffer(2, 3, 4, device=device)
+        lights = random_lights(2, 3, device=device)
+        mat = random_material(2, 3, 4, device=device)
+        cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
+        pad = tp.Lights.point(torch.randn(2, 2, 3, device=device, dtype=torch.float64),
+                              torch.zeros(2, 2, 3, device=device, dtype=torch.float64),
+                              torch.zeros(2, 2, 3, device=device, dtype=torch.float64))
+        torch.testing.assert_close(tp.shade(n, p, cam, tp.Lights.cat([lights, pad]), mat),
+                                   tp.shade(n, p, cam, lights, mat))
+
+    # --------------------------------------------------------------------------------- the reference
+    @pytest.mark.parametrize("model,form,sq", MODEL_CASES, ids=MODEL_IDS)
+    @pytest.mark.parametrize("per_pixel", [True, False], ids=["per-pixel", "per-batch"])
+    def test_reference(self, model, form, sq, per_pixel, device, dtype):
+        n, p = random_gbuffer(2, 3, 4, device=device, dtype=dtype, seed=3)
+        lights = random_lights(2, 4, device=device, dtype=dtype, seed=4)
+        mat = random_material(2, 3, 4, per_pixel=per_pixel, device=device, dtype=dtype, seed=5)
+        cam = torch.tensor([[0.3, -0.2, 3.0], [-1.0, 0.5, 2.5]], device=device, dtype=dtype)
+        ia = torch.tensor([0.05, 0.1, 0.02], device=device, dtype=dtype)
+        kw = dict(ambient_light=ia, model=model, lambda_form=form, squarings=sq)
+        out = tp.shade(n, p, cam, lights, mat, **kw)
+        ref = reference_shade(n, p, cam, lights, mat, **kw)
+        torch.testing.assert_close(out.double().cpu(), torch.from_numpy(ref), **tol(dtype))
+
+    @pytest.mark.parametrize("kinds", [("point",), ("directional",), ("spot",)])
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_reference_light_kinds(self, kinds, model, device):
+        n, p = random_gbuffer(1, 4, 4, device=device, seed=6)
+        lights = random_lights(1, 3, kinds=kinds, device=device, seed=7)
+        mat = random_material(1, 4, 4, device=device, seed=8)
+        cam = torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64)
+        out = tp.shade(n, p, cam, lights, mat, model=model)
+        torch.testing.assert_close(out.cpu(), torch.from_numpy(reference_shade(n, p, cam, lights, mat, model=model)))
+
+    def test_reference_broadcast_forms(self, device):
+        # Material as float / (3,) tensor / (1,3,1,1) / (B,3,H,W); view_direction per pixel; mask and background.
+        n, p = random_gbuffer(3, 3, 5, device=device, seed=9)
+        lights = random_lights(1, 2, device=device, seed=10)
+        f64 = dict(device=device, dtype=torch.float64)
+        mat = tp.Material(0.2, torch.tensor([0.9, 0.5, 0.1], **f64), torch.rand(1, 3, 1, 1, **f64),
+                          torch.rand(3, 1, 3, 5, **f64) * 30, emission=torch.rand(3, 3, 3, 5, **f64) * 0.1)
+        vd = torch.randn(3, 3, 3, 5, **f64)
+        vd[:, 2] = vd[:, 2].abs() + 0.5
+        mask = torch.rand(3, 1, 3, 5, device=device) > 0.3
+        bg = torch.tensor([[0.1, 0.2, 0.3]], **f64).expand(3, 3)
+        for model in tp.MODELS:
+            kw = dict(view_direction=vd, model=model, mask=mask, background=bg, two_sided=True)
+            out = tp.shade(n, p, None, lights, mat, **kw)
+            ref = reference_shade(n, p, None, lights, mat, batch=3, **kw)
+            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref))
+
+    def test_terms_sum_to_image(self, device, dtype):
+        n, p = random_gbuffer(2, 3, 4, device=device, dtype=dtype)
+        lights = random_lights(2, 3, device=device, dtype=dtype)
+        mat = random_material(2, 3, 4, device=device, dtype=dtype)
+        cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=dtype)
+        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        terms = tp.shade_terms(n, p, cam, lights, mat, mask=mask)
+        image = tp.shade(n, p, cam, lights, mat, mask=mask)
+        torch.testing.assert_close(sum(terms), image, **tol(dtype))
+        diffuse_only = tp.shade(n, p, cam, lights, tp.Material(0.0, mat.diffuse, 0.0, mat.shininess), mask=mask)
+        torch.testing.assert_close(terms.diffuse, diffuse_only, **tol(dtype))
+
+    def test_chunked_lights_equal_single_chunk(self, device, monkeypatch):
+        import torchphong.shading as shading
+
+        n, p = random_gbuffer(2, 8, 8, device=device)
+        lights = random_lights(2, 7, device=device)
+        mat = random_material(2, 8, 8, device=device)
+        cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
+        whole = tp.shade(n, p, cam, lights, mat)
+        monkeypatch.setattr(shading, "_CHUNK_ELEMENTS", 2 * 64 * 2)  # two lights per chunk
+        torch.testing.assert_close(tp.shade(n, p, cam, lights, mat), whole)
+
+    # --------------------------------------------------------------------------------- dtypes
+    @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+    def test_half_precision_computed_in_float32(self, half, device):
+        n, p = random_gbuffer(1, 4, 4, device=device, dtype=torch.float32)
+        lights = random_lights(1, 2, device=device, dtype=torch.float32)
+        mat = random_material(1, 4, 4, device=device, dtype=torch.float32)
+        cam = torch.tensor([0.0, 0.0, 3.0], device=device)
+        out = tp.shade(n.to(half), p.to(half), cam.to(half), lights.to(half), mat.to(half))
+        assert out.dtype == half
+        f32 = torch.float32
+        ref = tp.shade(n.to(half).float(), p.to(half).float(), cam.to(half).float(), lights.to(half).to(f32),
+                       mat.to(half).to(f32))
+        torch.testing.assert_close(out.float(), ref.to(half).float(), **tol(half))
+
+
+class TestModule:
+    @pytest.mark.parametrize("model,form,sq", MODEL_CASES[:4], ids=MODEL_IDS[:4])
+    def test_module_equals_function(self, model, form, sq, device):
+        n, p = random_gbuffer(2, 3, 4, device=device)
+        lights = random_lights(2, 3, device=device)
+        mat = random_material(2, 3, 4, device=device)
+        cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
+        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        bg = torch.tensor([0.2, 0.3, 0.4], device=device, dtype=torch.float64)
+        layer = tp.PhongShading(model=model, squarings=sq, lambda_form=form, two_sided=True)
+        out = layer(n, p, cam, lights, mat, mask=mask, background=bg)
+        ref = tp.shade(n, p, cam, lights, mat, model=model, squarings=sq, lambda_form=form, two_sided=True,
+                       mask=mask, background=bg)
+        assert torch.equal(out, ref)
+        assert "model=" in repr(layer)
+
+    def test_module_rejects_bad_options(self):
+        with pytest.raises(ValueError, match="model"):
+            tp.PhongShading(model="gouraud")
+        with pytest.raises(ValueError, match="squarings"):
+            tp.PhongShading(model="phong-fast", squarings=17)
+
+
+class TestGradients:
+    @pytest.mark.parametrize("model,form,sq", MODEL_CASES[:2] + [c for c in FAST_FORMS if c[2] == 3],
+                             ids=MODEL_IDS[:2] + [f"phong-fast-{f}-3" for f in tp.LAMBDA_FORMS])
+    @pytest.mark.parametrize("kinds", [("point",), ("directional",), ("spot",)])
+    def test_gradcheck(self, model, form, sq, kinds, device):
+        f64 = dict(device=device, dtype=torch.float64)
+        n, p = random_gbuffer(1, 2, 2, seed=11, **f64)
+        lights = random_lights(1, 2, kinds=kinds, seed=12, **f64)
+        mat = random_material(1, 2, 2, seed=13, max_shininess=8.0, **f64)
+        cam = torch.tensor([[0.2, 0.1, 3.0]], **f64)
+        ia = torch.tensor([[0.1, 0.2, 0.3]], **f64)
+        spot = "spot" in kinds
+        # w selects the light kind (a discrete choice), so only xyz of the position is perturbed.
+        w = lights.position[..., 3:]
+        names = ["xyz", "diffuse", "specular", "ambient", "attenuation"] + (
+            ["spot_direction", "spot_exponent"] if spot else [])
+        fields = dict(vars(lights), xyz=lights.position[..., :3])
+        light_tensors = [fields[k].clone().requires_grad_() for k in names]
+        mat_tensors = [t.clone().requires_grad_() for t in (mat.ambient, mat.diffuse, mat.specular,
+                                                             mat.shininess, mat.emission)]
+        inputs = [n.requires_grad_(), p.requires_grad_(), cam.requires_grad_(), ia.requires_grad_(),
+                  *light_tensors, *mat_tensors]
+
+        def fn(n, p, cam, ia, *rest):
+            lt = dict(zip(names, rest[: len(names)]))
+            lt["position"] = torch.cat([lt.pop("xyz"), w], -1)
+            if spot:
+                lt["spot_cos_cutoff"] = lights.spot_cos_cutoff
+            ka, kd, ks, sh, ke = rest[len(names):]
+            return tp.shade(n, p, cam, tp.Lights(**lt), tp.Material(ka, kd, ks, sh, ke), ambient_light=ia,
+                            model=model, lambda_form=form, squarings=sq)
+
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+    def test_gradcheck_view_direction_and_mask(self, device):
+        f64 = dict(device=device, dtype=torch.float64)
+        n, p = random_gbuffer(1, 2, 3, seed=14, **f64)
+        lights = random_lights(1, 2, seed=15, **f64)
+        mat = random_material(1, 2, 3, seed=16, **f64)
+        vd = torch.tensor([[0.1, -0.2, 1.0]], **f64, requires_grad=True)
+        mask = torch.tensor([[[[1, 0, 1], [1, 1, 0]]]], device=device)
+        bg = torch.tensor([0.1, 0.2, 0.3], **f64, requires_grad=True)
+
+        def fn(n, vd, bg):
+            return tp.shade(n, p, None, lights, mat, view_direction=vd, mask=mask, background=bg, two_sided=True)
+
+        assert torch.autograd.gradcheck(fn, (n.requires_grad_(), vd, bg), eps=1e-6, atol=1e-5)
+
+    def test_gradients_reach_user_tensors(self, device):
+        n, p = random_gbuffer(1, 3, 3, device=device)
+        lights = random_lights(1, 2, device=device)
+        diffuse = lights.diffuse.clone().requires_grad_()
+        kd = torch.rand(3, device=device, dtype=torch.float64, requires_grad=True)
+        shin = torch.full((1, 1, 1, 1), 10.0, device=device, dtype=torch.float64, requires_grad=True)
+        lights = tp.Lights(lights.position, diffuse, lights.specular)
+        mat = tp.Material(0.1, kd, 0.5, shin)
+        assert mat.diffuse is kd and lights.diffuse is diffuse  # kept as given
+        tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64), lights, mat).sum().backward()
+        for t in (diffuse, kd, shin):
+            assert t.grad is not None and t.grad.abs().sum() > 0
+
+    def test_masked_pixels_get_exactly_zero_gradient(self, device):
+        n, p = random_gbuffer(2, 4, 4, device=device)
+        n.requires_grad_()
+        p.requires_grad_()
+        lights = random_lights(2, 3, device=device)
+        mat = random_material(2, 4, 4, device=device)
+        mask = torch.rand(2, 1, 4, 4, device=device) > 0.5
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64), lights, mat,
+                       mask=mask)
+        out.sum().backward()
+        bgm = (~mask).expand(2, 3, 4, 4)
+        assert (n.grad[bgm] == 0).all() and (p.grad[bgm] == 0).all()
+        assert (n.grad[~bgm] != 0).any()
+
+
+class TestDegenerate:
+    """No NaN or Inf in the output or any gradient on finite inputs."""
+
+    @staticmethod
+    def _check_finite(model, form, normal, position, cam, lights, mat, **kw):
+        leaves = [normal, position, cam, lights.position, lights.diffuse, lights.specular]
+        mat_leaves = [t for t in (mat.ambient, mat.diffuse, mat.specular, mat.shininess) if torch.is_tensor(t)]
+        for t in leaves + mat_leaves:
+            t.requires_grad_()
+        out = tp.shade(normal, position, cam, lights, mat, model=model, lambda_form=form, **kw)
+        assert torch.isfinite(out).all()
+        out.sum().backward()
+        for t in leaves + mat_leaves:
+            assert t.grad is not None and torch.isfinite(t.grad).all()
+        return out
+
+    CASES = [("phong", "dot"), ("blinn-phong", "dot")] + [("phong-fast", f) for f in tp.LAMBDA_FORMS]
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0, 1e4])
+    def test_zero_normals_grazing_and_backfacing(self, model, form, alpha, device, dtype):
+        kw = dict(device=device, dtype=dtype)
+        # Columns: zero normal; grazing light (L.N = 0); light below the surface; R.V < 0; lit.
+        normal = torch.tensor([[0, 0, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1]], **kw).T.reshape(1, 3, 1, 5)
+        position = torch.zeros(1, 3, 1, 5, **kw)
+        directions = torch.tensor([[[0, 1, 1], [1, 0, 0], [0, 1, -1], [0, 1, 0.1], [0, 1, 1]]], **kw)
+        ones = torch.ones(1, 5, 3, **kw)
+        lights = tp.Lights.directional(directions, ones, ones)
+        shininess = torch.full((1, 1, 1, 1), alpha, **kw)
+        # The camera is far along +y+z: columns 3 see R.V < 0.
+        self._check_finite(model, form, normal.clone(), position, torch.tensor([0.0, 5.0, 5.0], **kw), lights,
+                           tp.Material(0.1, 0.5, 0.5, shininess))
+
+    @pytest.mark.parametrize("model,form", CASES)
+    def test_light_and_camera_on_the_surface(self, model, form, device, dtype):
+        kw = dict(device=device, dtype=dtype)
+        normal = torch.tensor([0.0, 0.0, 1.0], **kw).view(1, 3, 1, 1).expand(1, 3, 1, 2).clone()
+        position = torch.tensor([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]], **kw).view(1, 3, 1, 2)
+        ones = torch.ones(1, 1, 3, **kw)
+        # The light sits exactly on pixel 0, the camera exactly on pixel 1.
+        lights = tp.Lights.spot(torch.zeros(1, 1, 3, **kw), torch.tensor([[[0.0, 0.0, -1.0]]], **kw), 80.0, 0.0,
+                                ones, ones, attenuation=torch.tensor([[[1.0, 1.0, 1.0]]], **kw))
+        out = self._check_finite(model, form, normal, position, torch.tensor([1.0, 0.0, 0.0], **kw), lights,
+                                 tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.5, **kw)))
+        # Camera at a surface point: no view direction, so no highlight, but the ambient term remains.
+        assert torch.isfinite(out).all()
+
+    def test_masked_background_with_garbage_free_zeros(self, device, dtype):
+        # G-buffers usually hold zeros on the background; masking them must not produce NaN gradients.
+        kw = dict(device=device, dtype=dtype)
+        normal = torch.zeros(1, 3, 2, 2, **kw)
+        normal[0, 2, 0, 0] = 1
+        position = torch.zeros(1, 3, 2, 2, **kw)
+        mask = torch.zeros(1, 1, 2, 2, dtype=torch.bool, device=device)
+        mask[0, 0, 0, 0] = True
+        lights = tp.Lights.point(torch.tensor([[[0.0, 0.0, 0.0]]], **kw), torch.ones(1, 1, 3, **kw),
+                                 torch.ones(1, 1, 3, **kw))
+        for model, form in self.CASES:
+            self._check_finite(model, form, normal.clone(), position.clone(), torch.tensor([0.0, 0.0, 0.0], **kw),
+                               lights, tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.2, **kw)), mask=mask)
+
+
+class TestException:
+    def _args(self):
+        n, p = random_gbuffer(2, 3, 4)
+        return n, p, torch.zeros(3, dtype=torch.float64), random_lights(2, 2), random_material(2, 3, 4)
+
+    @pytest.mark.parametrize(
+        "mutate,exc,match",
+        [
+            (lambda a: a.update(normal=a["normal"][0]), ValueError,
+             r"normal: expected shape \(B, 3, H, W\), got \(3, 3, 4\)"),
+            (lambda a: a.update(normal=a["normal"][:, :2]), ValueError, r"normal: .*got \(2, 2, 3, 4\)"),
+            (lambda a: a.update(position=a["position"][..., :3]), ValueError,
+             r"position: expected shape \(B, 3, 3, 4\)"),
+            (lambda a: a.update(camera_position=torch.zeros(2, 4, dtype=torch.float64)), ValueError, "camera_position"),
+            (lambda a: a.update(camera_position=torch.zeros(5, 3, dtype=torch.float64)), ValueError, "batch size 5"),
+            (lambda a: a.update(position=a["position"].float()), TypeError, r"position: expected dtype torch.float64"),
+            (lambda a: a.update(normal=a["normal"].long()), TypeError, "normal: expected a floating point"),
+            (lambda a: a.update(normal=a["normal"].tolist()), TypeError, "normal: expected a torch.Tensor"),
+            (lambda a: a.update(lights="sun"), TypeError, "lights: expected torchphong.Lights"),
+            (lambda a: a.update(material=0.5), TypeError, "material: expected torchphong.Material"),
+            (lambda a: a.update(model="gouraud"), ValueError, "model: expected one of"),
+            (lambda a: a.update(lambda_form="taylor"), ValueError, "lambda_form"),
+            (lambda a: a.update(squarings=17), ValueError, r"squarings: expected an int in 0..16, got 17"),
+            (lambda a: a.update(squarings=-1), ValueError, "squarings"),
+            (lambda a: a.update(camera_position=None), ValueError, "exactly one of them, got neither"),
+            (lambda a: a.update(view_direction=torch.zeros(2, 3, dtype=torch.float64)), ValueError, "got both"),
+            (lambda a: a.update(mask=torch.ones(2, 1, 4, 3)), ValueError, "mask: expected shape"),
+            (lambda a: a.update(ambient_light=torch.zeros(2, 4, dtype=torch.float64)), ValueError, "ambient_light"),
+            (lambda a: a.update(background=torch.zeros(4, dtype=torch.float64)), ValueError, "background"),
+            (lambda a: a.update(material=tp.Material(0.1, torch.zeros(2, 3, 5, 4, dtype=torch.float64), 0.1, 1.0)),
+             ValueError, r"material.diffuse: expected a 4-D tensor broadcastable to \(B, 3, H, W\) = \(2, 3, 3, 4\)"),
+            (lambda a: a.update(material=tp.Material(0.1, 0.1, 0.1, torch.ones(1, 1, 3, 4))), TypeError,
+             "material.shininess: expected dtype torch.float64"),
+        ],
+    )
+    def test_exception(self, mutate, exc, match):
+        n, p, cam, lights, mat = self._args()
+        args = dict(normal=n, position=p, camera_position=cam, lights=lights, material=mat)
+        mutate(args)
+        with pytest.raises(exc, match=match):
+            tp.shade(args.pop("normal"), args.pop("position"), args.pop("camera_position"), args.pop("lights"),
+                     args.pop("material"), **args)
+
+    def test_lights_exceptions(self):
+        one = torch.ones(1, 2, 3)
+        with pytest.raises(ValueError, match=r"lights.position: expected shape \(B, M, 4\), got \(1, 2, 3\)"):
+            tp.Lights(one, one, one)
+        with pytest.raises(ValueError, match=r"lights.diffuse: expected shape \(B, M, 3\) with M=2"):
+            tp.Lights(torch.ones(1, 2, 4), torch.ones(1, 3, 3), one)
+        with pytest.raises(ValueError, match=r"lights.specular: .*B=2 \(or 1\)"):
+            tp.Lights(torch.ones(2, 2, 4), one, torch.ones(3, 2, 3))
+        with pytest.raises(TypeError, match="lights.ambient: expected dtype torch.float32"):
+            tp.Lights(torch.ones(1, 2, 4), one, one, ambient=one.double())
+        with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected shape \(B, M\)"):
+            tp.Lights(torch.ones(1, 2, 4), one, one, spot_cos_cutoff=torch.ones(1, 3))
+        with pytest.raises(ValueError, match="exponent: expected >= 0"):
+            tp.Lights.spot(one, one, 30.0, -1.0, one, one)
+        with pytest.raises(ValueError, match="at least one"):
+            tp.Lights.cat([])
+
+    def test_material_exceptions(self):
+        with pytest.raises(ValueError, match="material.shininess: expected >= 0, got -1.0"):
+            tp.Material(0.1, 0.5, 0.5, -1.0)
+        with pytest.raises(ValueError, match=r"material.diffuse: .*got shape \(2, 3\)"):
+            tp.Material(0.1, torch.ones(2, 3), 0.5, 1.0)
+        with pytest.raises(ValueError, match=r"material.shininess: .*\(B, 1, H, W\)"):
+            tp.Material(0.1, 0.5, 0.5, torch.ones(1, 3, 1, 1))
+        with pytest.raises(TypeError, match="material.ambient: expected a float or a tensor, got str"):
+            tp.Material("red", 0.5, 0.5, 1.0)
+
+    def test_nothing_computed_before_errors(self, monkeypatch):
+        import torchphong.shading as shading
+
+        called = []
+        monkeypatch.setattr(shading, "_shade_flat", lambda *a, **k: called.append(1))
+        n, p, cam, lights, mat = self._args()
+        with pytest.raises(ValueError):
+            tp.shade(n, p, cam, lights, mat, mask=torch.ones(1, 1, 9, 9))
+        assert not called
+
+
+class TestLights:
+    def test_constructors_agree(self):
+        pos = torch.randn(2, 3, 3)
+        one = torch.ones(2, 3, 3)
+        point = tp.Lights.point(pos, one, one)
+        assert torch.equal(point.position[..., 3], torch.ones(2, 3))
+        directional = tp.Lights.directional(pos, one, one)
+        assert torch.equal(directional.position[..., 3], torch.zeros(2, 3))
+        spot = tp.Lights.spot(pos, -pos, torch.full((2, 3), 60.0), torch.full((2, 3), 2.0), one, one)
+        torch.testing.assert_close(spot.spot_cos_cutoff, torch.full((2, 3), 0.5))
+        mixed = tp.Lights.cat([point, directional, spot])
+        assert mixed.num_lights == 9 and mixed.batch_size == 2
+        assert torch.equal(mixed.spot_cos_cutoff[:, :3], torch.full((2, 3), -1.0))
+        assert torch.equal(mixed.attenuation[:, 4], torch.tensor([1.0, 0.0, 0.0]).expand(2, 3))
+
+    def test_cat_shades_as_sum(self):
+        n, p = random_gbuffer(2, 3, 4)
+        a = random_lights(2, 2, seed=20)
+        b = random_lights(1, 3, seed=21)
+        mat = random_material(2, 3, 4)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        emissionless = tp.Material(mat.ambient, mat.diffuse, mat.specular, mat.shininess)
+        torch.testing.assert_close(
+            tp.shade(n, p, cam, tp.Lights.cat([a, b]), emissionless),
+            tp.shade(n, p, cam, a, emissionless) + tp.shade(n, p, cam, b, emissionless))
+
+    def test_to_and_gradients(self):
+        pos = torch.randn(1, 2, 3, requires_grad=True)
+        lights = tp.Lights.point(pos, torch.ones(1, 2, 3), torch.ones(1, 2, 3)).to(torch.float64)
+        assert lights.dtype == torch.float64
+        lights.position.sum().backward()
+        assert pos.grad is not None
+
+
+class TestCompile:
+    def _inputs(self):
+        n, p = random_gbuffer(2, 4, 5, dtype=torch.float32)
+        lights = random_lights(2, 3, dtype=torch.float32)
+        mat = random_material(2, 4, 5, dtype=torch.float32)
+        return n, p, torch.tensor([0.0, 0.0, 3.0]), lights, mat
+
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_dynamo_fullgraph(self, model):
+        n, p, cam, lights, mat = self._inputs()
+        mask = torch.rand(2, 1, 4, 5) > 0.2
+        eager = tp.shade(n, p, cam, lights, mat, model=model, mask=mask)
+        compiled = torch.compile(tp.shade, fullgraph=True, backend="eager")
+        torch.testing.assert_close(compiled(n, p, cam, lights, mat, model=model, mask=mask), eager)
+
+    def test_dynamo_fullgraph_backward(self):
+        n, p, cam, lights, mat = self._inputs()
+        n.requires_grad_()
+        compiled = torch.compile(tp.shade, fullgraph=True, backend="eager")
+        compiled(n, p, cam, lights, mat).sum().backward()
+        g = n.grad.clone()
+        n.grad = None
+        tp.shade(n, p, cam, lights, mat).sum().backward()
+        torch.testing.assert_close(g, n.grad)
+
+    def test_inductor(self):
+        n, p, cam, lights, mat = self._inputs()
+        layer = tp.PhongShading(model="phong-fast", lambda_form="cross")
+        compiled = torch.compile(layer, fullgraph=True)
+        torch.testing.assert_close(compiled(n, p, cam, lights, mat), layer(n, p, cam, lights, mat),
+                                   rtol=1e-5, atol=1e-5)
+
+    def test_torch_export(self):
+        n, p, cam, lights, mat = self._inputs()
+
+        class Scene(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.layer = tp.PhongShading(model="blinn-phong")
+
+            def forward(self, n, p, cam, lights: tp.Lights, kd):
+                return self.layer(n, p, cam, lights, tp.Material(0.1, kd, 0.5, 20.0))
+
+        kd = torch.rand(2, 3, 4, 5)
+        exported = torch.export.export(Scene(), (n, p, cam, lights, kd))
+        torch.testing.assert_close(exported.module()(n, p, cam, lights, kd), Scene()(n, p, cam, lights, kd))
+
+
+class TestMemory:
+    def test_backward_memory_does_not_grow_with_lights(self):
+        # Count the bytes autograd keeps for backward: with per-chunk recomputation they must not scale with M.
+        def saved_bytes(m):
+            n, p = random_gbuffer(1, 64, 64, dtype=torch.float32)
+            n.requires_grad_()
+            lights = random_lights(1, m, dtype=torch.float32)
+            mat = random_material(1, 64, 64, dtype=torch.float32)
+            total = 0
+            seen = set()
+
+            def pack(t):
+                nonlocal total
+                key = (t.untyped_storage().data_ptr(), t.dtype)
+                if key not in seen:
+                    seen.add(key)
+                    total += t.untyped_storage().nbytes()
+                return t
+
+            with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+                tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0]), lights, mat)
+            return total
+
+        one, sixteen = saved_bytes(1), saved_bytes(16)
+        assert sixteen <= 1.5 * one, (one, sixteen)

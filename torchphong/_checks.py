@@ -1,0 +1,104 @@
+"""Shape, dtype and device checks shared by every public entry point.
+
+Every check here looks only at tensor metadata (shape, dtype, device), never at values, so it costs no host
+sync and does not break a ``torch.compile`` graph. Messages always name the argument, the expected layout and
+what was given, in the style of kornia's ``KORNIA_CHECK_SHAPE``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "check_tensor",
+    "check_shape",
+    "check_broadcast_dim",
+    "common_batch",
+    "check_same_dtype_device",
+    "compute_dtype",
+]
+
+
+def _fmt(spec: Sequence[int | str]) -> str:
+    return "(" + ", ".join(str(s) for s in spec) + ")"
+
+
+def check_tensor(x: object, name: str) -> Tensor:
+    """Raise ``TypeError`` unless ``x`` is a floating point tensor."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating point tensor, got dtype {x.dtype}")
+    return x
+
+
+def check_shape(x: Tensor, name: str, spec: Sequence[int | str], sizes: dict[str, int] | None = None) -> None:
+    """Check ``x.shape`` against ``spec``.
+
+    Integers in ``spec`` must match exactly. Strings are named sizes: the first tensor that uses a name binds
+    it in ``sizes`` and later ones must agree. A name starting with ``B`` may also be ``1`` (it broadcasts).
+    """
+    if x.dim() != len(spec) or any(isinstance(s, int) and s != d for s, d in zip(spec, x.shape)):
+        raise ValueError(f"{name}: expected shape {_fmt(spec)}, got {tuple(x.shape)}")
+    if sizes is None:
+        return
+    for s, d in zip(spec, x.shape):
+        if isinstance(s, str):
+            check_broadcast_dim(name, s, int(d), sizes, spec, tuple(x.shape), allow_one=s.startswith("B"))
+
+
+def check_broadcast_dim(
+    name: str,
+    symbol: str,
+    size: int,
+    sizes: dict[str, int],
+    spec: Sequence[int | str],
+    shape: tuple[int, ...],
+    allow_one: bool,
+) -> None:
+    """Bind ``symbol`` to ``size`` in ``sizes``, or check it agrees (``1`` broadcasts when ``allow_one``)."""
+    bound = sizes.get(symbol)
+    if bound is None:
+        sizes[symbol] = size
+        return
+    if size == bound or (allow_one and size == 1):
+        return
+    if allow_one and bound == 1:
+        sizes[symbol] = size
+        return
+    raise ValueError(
+        f"{name}: expected shape {_fmt(spec)} with {symbol}={bound}"
+        f"{' (or 1)' if allow_one else ''}, got {shape}"
+    )
+
+
+def common_batch(batches: dict[str, int]) -> int:
+    """The broadcast batch size of named batch sizes, each of which must be 1 or the common size.
+
+    The first name with a batch size other than 1 sets the size; a later one that disagrees is named.
+    """
+    size, first = 1, ""
+    for name, b in batches.items():
+        if b == 1 or b == size:
+            continue
+        if size != 1:
+            raise ValueError(f"{name}: batch size {b} does not broadcast with {first} (batch size {size})")
+        size, first = b, name
+    return size
+
+
+def check_same_dtype_device(tensors: Iterable[tuple[str, Tensor]], dtype: torch.dtype, device: torch.device) -> None:
+    """All tensors must share ``dtype`` and ``device`` (those of the reference tensor, usually ``normal``)."""
+    for name, t in tensors:
+        if t.dtype != dtype:
+            raise TypeError(f"{name}: expected dtype {dtype} (the dtype of normal), got {t.dtype}")
+        if t.device != device:
+            raise ValueError(f"{name}: expected device {device} (the device of normal), got {t.device}")
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Half precision inputs are computed in float32: the specular power underflows in float16."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype

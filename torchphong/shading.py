@@ -1,0 +1,494 @@
+r"""Phong, Blinn-Phong and the fast Phong approximation on batched G-buffers.
+
+The model (``shared/phong-reflection-model.txt``), per pixel and per RGB channel, with hats meaning unit
+vectors, :math:`\hat V` toward the viewer, :math:`\hat L_m` toward light ``m``,
+:math:`\hat R_m = 2(\hat L_m\cdot\hat N)\hat N - \hat L_m` and :math:`f_m` the light's attenuation times its
+spot factor:
+
+.. math::
+
+    I = k_e + k_a \big(i_a + \sum_m f_m i_{m,a}\big)
+        + \sum_m f_m \big(k_d \max(0, \hat L_m\cdot\hat N)\, i_{m,d} + k_s S_m i_{m,s}\big)
+
+- ``"phong"``: :math:`S = \max(0, \hat R\cdot\hat V)^\alpha`.
+- ``"blinn-phong"``: :math:`S = \max(0, \hat N\cdot\hat H)^\alpha`, :math:`\hat H = \mathrm{normalize}(\hat L+\hat V)`.
+- ``"phong-fast"``: :math:`S = \max(0, 1 - \beta\lambda)^\gamma`, :math:`\gamma = 2^n` by squaring ``n`` times,
+  :math:`\beta = \alpha/\gamma`, and :math:`\lambda = 1 - \hat R\cdot\hat V` (``"dot"``),
+  :math:`(\hat R-\hat V)\cdot(\hat R-\hat V)/2` (``"difference"``) or
+  :math:`(\hat R\times\hat V)\cdot(\hat R\times\hat V)/2` (``"cross"``).
+
+In every model :math:`S = 0` unless :math:`\hat L\cdot\hat N > 0` and its own dot product (``R.V`` or
+``N.H``) is positive, for :math:`\alpha = 0` too.
+
+Layout: images are NCHW, ``(B, C, H, W)``. Internally pixels are flattened to ``(B, C, P)`` with
+``P = H * W`` and per-light quantities are ``(B, M, P)``; lights are processed in chunks so that memory does
+not grow with ``M``, and under autograd each chunk is recomputed in the backward pass
+(:func:`torch.utils.checkpoint.checkpoint`) instead of keeping its per-light intermediates alive.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+from ._checks import check_same_dtype_device, check_shape, check_tensor, common_batch, compute_dtype
+from ._safe_math import safe_length, safe_normalize, safe_pow
+from .lights import Lights
+from .material import Material, material_to_pixels
+
+__all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
+
+MODELS = ("phong", "blinn-phong", "phong-fast")
+LAMBDA_FORMS = ("dot", "difference", "cross")
+MAX_SQUARINGS = 16
+
+# Per-light intermediates of one chunk hold at most this many elements per (B, M_chunk, P) plane: about
+# 8 MiB in float32, so a chunk's dozen planes stay small next to the G-buffer itself.
+_CHUNK_ELEMENTS = 1 << 21
+
+
+class ShadingTerms(NamedTuple):
+    """The four terms of the model, each ``(B, 3, H, W)``; their sum is the shaded image.
+
+    ``ambient`` is :math:`k_a (i_a + \\sum_m f_m i_{m,a})`, ``diffuse`` and ``specular`` are the sums over
+    lights, ``emission`` is :math:`k_e`. Background pixels (``mask == 0``) are 0 in every term.
+    """
+
+    ambient: Tensor
+    diffuse: Tensor
+    specular: Tensor
+    emission: Tensor
+
+
+def check_options(model: str, squarings: int, lambda_form: str) -> None:
+    """Validate the model options; raises ``ValueError`` naming the option."""
+    if model not in MODELS:
+        raise ValueError(f"model: expected one of {', '.join(repr(m) for m in MODELS)}, got {model!r}")
+    if lambda_form not in LAMBDA_FORMS:
+        raise ValueError(
+            f"lambda_form: expected one of {', '.join(repr(m) for m in LAMBDA_FORMS)}, got {lambda_form!r}"
+        )
+    if isinstance(squarings, bool) or not isinstance(squarings, int):
+        raise TypeError(f"squarings: expected an int, got {type(squarings).__name__}")
+    if not 0 <= squarings <= MAX_SQUARINGS:
+        raise ValueError(f"squarings: expected an int in 0..{MAX_SQUARINGS}, got {squarings}")
+
+
+# ---------------------------------------------------------------------------------------------- the maths
+def _light_sums(
+    n: Tensor,
+    p: Tensor,
+    v: Tensor,
+    ndv: Tensor,
+    vsq: Tensor,
+    alpha: Tensor,
+    l_pos: Tensor,
+    l_dif: Tensor,
+    l_spec: Tensor,
+    l_amb: Tensor,
+    l_att: Tensor,
+    l_sdir: Tensor,
+    l_scut: Tensor,
+    l_sexp: Tensor,
+    model: str,
+    squarings: int,
+    lambda_form: str,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Sum the contributions of one chunk of lights.
+
+    Args:
+        n: ``(B, 3, P)`` unit normals (zero where the normal was zero).
+        p: ``(B, 3, P)`` positions.
+        v: ``(B, 3, P)`` or ``(B, 3, 1)`` unit view directions.
+        ndv: ``(B, 1, P)`` N.V. vsq: ``(B, 1, P)`` |V|^2 (1, or 0 for a degenerate view).
+        alpha: ``(B, 1, P)`` or ``(B, 1, 1)`` shininess, >= 0.
+        l_*: the chunk's light tensors, ``(B, Mc, 4)``, ``(B, Mc, 3)`` or ``(B, Mc)``.
+
+    Returns:
+        ``(ambient, diffuse, specular)`` sums over the chunk, each ``(B, 3, P)``, without material constants.
+    """
+    w = l_pos[..., 3:4]  # (B, Mc, 1)
+    is_point = w != 0
+    # L = xyz - w * P is the vector to a point light (w=1) or the constant direction (w=0), branch-free.
+    to_light = l_pos[..., :3, None] - w[..., None] * p[:, None]  # (B, Mc, 3, P)
+    dist, dist_sq = safe_length(to_light, dim=2)  # (B, Mc, 1, P)
+    l_hat = to_light / dist
+    dist, dist_sq = dist.squeeze(2), dist_sq.squeeze(2)
+    ndl = (l_hat * n[:, None]).sum(2)  # (B, Mc, P)
+    ldv = (l_hat * v[:, None]).sum(2)
+    lsq = dist_sq / (dist * dist)  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
+
+    # f_m: attenuation and spot cone, for w=1 lights only.
+    c, lin, quad = l_att[..., 0:1], l_att[..., 1:2], l_att[..., 2:3]
+    denom = (c + lin * dist + quad * dist_sq).clamp_min(torch.finfo(dist.dtype).eps)
+    atten = torch.where(is_point, 1.0 / denom, torch.ones_like(denom))
+    s_hat = safe_normalize(l_sdir, dim=-1)
+    cos_spot = -(l_hat * s_hat[..., None]).sum(2)
+    exponent = l_sexp[..., None]
+    inside = cos_spot >= l_scut[..., None]
+    in_cone = safe_pow(cos_spot, exponent, cos_spot > 0) + (cos_spot <= 0) * (exponent == 0)
+    spot = torch.where(is_point, torch.where(inside, in_cone, torch.zeros_like(in_cone)), torch.ones_like(in_cone))
+    f = atten * spot
+
+    if model == "blinn-phong":
+        h_sq = lsq + vsq + 2.0 * ldv  # |L + V|^2
+        h_len = torch.sqrt(h_sq.clamp_min(torch.finfo(h_sq.dtype).eps ** 2))
+        dot = (ndl + ndv) / h_len  # N.H without materialising H
+    else:
+        dot = 2.0 * ndl * ndv - ldv  # R.V = 2 (L.N)(N.V) - L.V, without materialising R
+    gate = (ndl > 0) & (dot > 0)
+
+    if model == "phong-fast":
+        if lambda_form == "dot":
+            lam = 1.0 - dot
+        elif lambda_form == "difference":
+            lam = 0.5 * (lsq + vsq) - dot  # (R - V).(R - V) / 2 with |R| = |L|
+        else:
+            lam = 0.5 * (lsq * vsq - dot * dot)  # |R x V|^2 / 2 by Lagrange's identity
+        base = (1.0 - alpha * (2.0 ** -squarings) * lam).clamp_min(0.0)
+        for _ in range(squarings):
+            base = base * base
+        spec_factor = torch.where(gate, base, torch.zeros_like(base))
+    else:
+        spec_factor = safe_pow(dot, alpha, gate)
+
+    diffuse_factor = ndl.clamp_min(0.0)
+    # Channel mixing over the chunk as batched matmuls: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
+    amb = torch.einsum("bmc,bmp->bcp", l_amb, f.expand_as(ndl))
+    dif = torch.einsum("bmc,bmp->bcp", l_dif, f * diffuse_factor)
+    spec = torch.einsum("bmc,bmp->bcp", l_spec, f * spec_factor)
+    return amb, dif, spec
+
+
+def _chunk_size(batch: int, pixels: int, num_lights: int) -> int:
+    if torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
+        # Exported graphs keep M dynamic: no loop over lights may be unrolled into them.
+        return max(num_lights, 1)
+    return max(1, min(num_lights, _CHUNK_ELEMENTS // max(batch * pixels, 1)))
+
+
+class _Flat(NamedTuple):
+    """Validated inputs in the flat pixel layout, in the compute dtype."""
+
+    n: Tensor
+    p: Tensor
+    view: Tensor
+    view_is_direction: bool
+    lights: tuple[Tensor, ...]
+    ka: Tensor
+    kd: Tensor
+    ks: Tensor
+    ke: Tensor
+    alpha: Tensor
+    ambient_light: Tensor
+    mask: Tensor | None
+    background: Tensor
+    batch: int
+    height: int
+    width: int
+    out_dtype: torch.dtype
+
+
+def _prepare(
+    normal: Tensor,
+    position: Tensor,
+    camera_position: Tensor | None,
+    lights: Lights,
+    material: Material,
+    view_direction: Tensor | None,
+    ambient_light: Tensor | None,
+    mask: Tensor | None,
+    background: Tensor | None,
+) -> _Flat:
+    """Check every input (metadata only, before any arithmetic) and flatten to ``(B, C, P)``."""
+    check_tensor(normal, "normal")
+    check_shape(normal, "normal", ["B", 3, "H", "W"])
+    _, _, height, width = normal.shape
+    check_tensor(position, "position")
+    check_shape(position, "position", ["B", 3, height, width])
+    if not isinstance(lights, Lights):
+        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
+    if not isinstance(material, Material):
+        raise TypeError(f"material: expected torchphong.Material, got {type(material).__name__}")
+    if (camera_position is None) == (view_direction is None):
+        raise ValueError(
+            "camera_position, view_direction: expected exactly one of them, got "
+            + ("both" if camera_position is not None else "neither")
+        )
+    batches = {"normal": normal.shape[0], "position": position.shape[0], "lights": lights.batch_size}
+    others: list[tuple[str, Tensor]] = [("position", position), *lights_named(lights), *material.tensors()]
+    if camera_position is not None:
+        check_tensor(camera_position, "camera_position")
+        if camera_position.dim() == 1:
+            check_shape(camera_position, "camera_position", [3])
+        else:
+            check_shape(camera_position, "camera_position", ["B", 3])
+            batches["camera_position"] = camera_position.shape[0]
+        others.append(("camera_position", camera_position))
+    else:
+        assert view_direction is not None
+        check_tensor(view_direction, "view_direction")
+        if view_direction.dim() == 2:
+            check_shape(view_direction, "view_direction", ["B", 3])
+        else:
+            check_shape(view_direction, "view_direction", ["B", 3, height, width])
+        batches["view_direction"] = view_direction.shape[0]
+        others.append(("view_direction", view_direction))
+    if ambient_light is not None:
+        check_tensor(ambient_light, "ambient_light")
+        if ambient_light.dim() == 1:
+            check_shape(ambient_light, "ambient_light", [3])
+        else:
+            check_shape(ambient_light, "ambient_light", ["B", 3])
+            batches["ambient_light"] = ambient_light.shape[0]
+        others.append(("ambient_light", ambient_light))
+    if background is not None:
+        check_tensor(background, "background")
+        if background.dim() == 1:
+            check_shape(background, "background", [3])
+        else:
+            check_shape(background, "background", ["B", 3])
+            batches["background"] = background.shape[0]
+        others.append(("background", background))
+    if mask is not None:
+        if not isinstance(mask, Tensor):
+            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
+        check_shape(mask, "mask", ["B", 1, height, width])
+        if mask.device != normal.device:
+            raise ValueError(f"mask: expected device {normal.device} (the device of normal), got {mask.device}")
+        batches["mask"] = mask.shape[0]
+    for name, t in material.tensors():
+        if t.dim() == 4:
+            batches[name] = t.shape[0]
+    check_same_dtype_device(others, normal.dtype, normal.device)
+    batch = common_batch(batches)
+
+    cdt = compute_dtype(normal.dtype)
+    pixels = height * width
+
+    def flat(t: Tensor) -> Tensor:
+        return t.to(cdt).reshape(t.shape[0], t.shape[1], pixels)
+
+    n = flat(normal)
+    p = flat(position)
+    if camera_position is not None:
+        cam = camera_position.to(cdt).reshape(-1, 3, 1)
+        view, view_is_direction = cam, False
+    else:
+        vd = view_direction.to(cdt)
+        view = vd.reshape(vd.shape[0], 3, 1) if vd.dim() == 2 else flat(vd)
+        view_is_direction = True
+    res = lights.resolved().to(cdt)
+    light_tensors = (res.position, res.diffuse, res.specular, res.ambient, res.attenuation,
+                     res.spot_direction, res.spot_cos_cutoff, res.spot_exponent)
+    like = n
+    kmat = [material_to_pixels(getattr(material, name), f"material.{name}", ch, batch, height, width, like)
+            for name, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("emission", 3), ("shininess", 1))]
+    ka, kd, ks, ke, alpha = (k.to(cdt) for k in kmat)
+    ia = like.new_zeros(1, 3, 1) if ambient_light is None else ambient_light.to(cdt).reshape(-1, 3, 1)
+    bg = like.new_zeros(1, 3, 1) if background is None else background.to(cdt).reshape(-1, 3, 1)
+    m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
+    return _Flat(n, p, view, view_is_direction, light_tensors, ka, kd, ks, ke, alpha.clamp_min(0.0), ia, m, bg,
+                 batch, height, width, normal.dtype)
+
+
+def lights_named(lights: Lights) -> list[tuple[str, Tensor]]:
+    return [(f"lights.{k}", v) for k, v in vars(lights).items() if isinstance(v, Tensor)]
+
+
+def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_sided: bool) -> ShadingTerms:
+    n = safe_normalize(x.n, dim=1)
+    p = x.p
+    v = safe_normalize(x.view if x.view_is_direction else x.view - p, dim=1)
+    ndv = (n * v).sum(1, keepdim=True)
+    if two_sided:
+        # Flip normals facing away from the viewer; sign() would give 0 at N.V = 0 and kill the pixel.
+        flip = torch.where(ndv < 0, -torch.ones_like(ndv), torch.ones_like(ndv))
+        n, ndv = n * flip, ndv * flip
+    vsq = (v * v).sum(1, keepdim=True)
+
+    num_lights = int(x.lights[0].shape[1])
+    batch, pixels = x.batch, x.height * x.width
+    grads = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (x.n, x.p, x.view, x.alpha, *x.lights)
+    )
+    chunk = _chunk_size(batch, pixels, num_lights)
+    amb = dif = spec = None
+    for start in range(0, num_lights, chunk):
+        part = x.lights if chunk >= num_lights else tuple(t[:, start:start + chunk] for t in x.lights)
+        args = (n, p, v, ndv, vsq, x.alpha, *part, model, squarings, lambda_form)
+        if grads and not torch.compiler.is_exporting():
+            # Recompute the chunk in backward: autograd then keeps only the chunk's inputs, not its
+            # per-light intermediates, so memory does not grow with the number of lights.
+            sums = checkpoint(_light_sums, *args, use_reentrant=False)
+        else:
+            sums = _light_sums(*args)
+        if amb is None:
+            amb, dif, spec = sums
+        else:
+            amb, dif, spec = amb + sums[0], dif + sums[1], spec + sums[2]
+    if amb is None:  # M = 0: ambient light and emission only
+        amb = dif = spec = n.new_zeros(1, 3, 1)
+
+    shape = (batch, 3, pixels)
+    ambient = (x.ka * (x.ambient_light + amb)).expand(shape)
+    diffuse = (x.kd * dif).expand(shape)
+    specular = (x.ks * spec).expand(shape)
+    emission = x.ke.expand(shape)
+    return ShadingTerms(ambient, diffuse, specular, emission)
+
+
+def _to_image(t: Tensor, x: _Flat) -> Tensor:
+    return t.reshape(x.batch, 3, x.height, x.width).to(x.out_dtype)
+
+
+def _apply_mask(t: Tensor, x: _Flat, fill: Tensor) -> Tensor:
+    if x.mask is None:
+        return t
+    return torch.where(x.mask, t, fill)
+
+
+def shade_terms(
+    normal: Tensor,
+    position: Tensor,
+    camera_position: Tensor | None,
+    lights: Lights,
+    material: Material,
+    *,
+    view_direction: Tensor | None = None,
+    ambient_light: Tensor | None = None,
+    model: str = "phong",
+    squarings: int = 3,
+    lambda_form: str = "dot",
+    two_sided: bool = False,
+    mask: Tensor | None = None,
+) -> ShadingTerms:
+    """The ambient, diffuse, specular and emission terms separately; see :func:`shade` for the arguments.
+
+    Returns:
+        :class:`ShadingTerms`, each field ``(B, 3, H, W)`` in the dtype of ``normal``, 0 on background pixels.
+        ``sum(terms)`` equals :func:`shade` on foreground pixels.
+
+    Example:
+        >>> n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+        >>> lights = Lights.directional(torch.tensor([[[0.0, 1.0, 1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        >>> terms = shade_terms(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 5.0]), lights,
+        ...                     Material(0.0, 1.0, 0.0, 1.0))
+        >>> round(float(terms.diffuse[0, 0, 0, 0]), 4)  # cos(45 deg)
+        0.7071
+    """
+    check_options(model, squarings, lambda_form)
+    x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None)
+    terms = _shade_flat(x, model, squarings, lambda_form, two_sided)
+    zero = terms.ambient.new_zeros(())
+    return ShadingTerms(*(_to_image(_apply_mask(t, x, zero), x) for t in terms))
+
+
+def shade(
+    normal: Tensor,
+    position: Tensor,
+    camera_position: Tensor | None,
+    lights: Lights,
+    material: Material,
+    *,
+    view_direction: Tensor | None = None,
+    ambient_light: Tensor | None = None,
+    model: str = "phong",
+    squarings: int = 3,
+    lambda_form: str = "dot",
+    two_sided: bool = False,
+    mask: Tensor | None = None,
+    background: Tensor | None = None,
+) -> Tensor:
+    r"""Shade a batched G-buffer with the Phong reflection model.
+
+    All positions and directions are in one world frame (lights, camera and G-buffer alike). See the README's
+    "Layouts and broadcasting" for the rules every argument follows; in short, any batch size may be 1.
+
+    Args:
+        normal: ``(B, 3, H, W)`` surface normals, any length (normalised inside; zero-length normals get only
+            ambient and emission).
+        position: ``(B, 3, H, W)`` surface points.
+        camera_position: ``(B, 3)`` or ``(3,)`` the eye; ``None`` when ``view_direction`` is given.
+        lights: :class:`~torchphong.Lights` with ``M >= 0`` lights.
+        material: :class:`~torchphong.Material`; fields broadcast to ``(B, 3, H, W)`` (shininess ``(B, 1, H, W)``).
+        view_direction: ``(B, 3)`` or ``(B, 3, H, W)`` toward the viewer (orthographic / infinite viewer).
+        ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity :math:`i_a`; default 0.
+        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
+        squarings: ``n`` in 0..16 for ``"phong-fast"``: :math:`\gamma = 2^n`.
+        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"``.
+        two_sided: flip normals that face away from the viewer.
+        mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
+            gradient.
+        background: ``(3,)`` or ``(B, 3)`` colour of background pixels; default 0.
+
+    Returns:
+        ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
+        computed in float32).
+
+    Example:
+        >>> normal = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(1, 3, 2, 2)
+        >>> position = torch.zeros(1, 3, 2, 2)
+        >>> lights = Lights.point(torch.tensor([[[0.0, 0.0, 2.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        >>> image = shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights, Material(0.1, 0.5, 0.5, 8.0))
+        >>> image.shape, round(float(image[0, 0, 0, 0]), 4)
+        (torch.Size([1, 3, 2, 2]), 1.0)
+    """
+    check_options(model, squarings, lambda_form)
+    x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
+                 background)
+    terms = _shade_flat(x, model, squarings, lambda_form, two_sided)
+    total = terms.emission + terms.ambient + terms.diffuse + terms.specular
+    return _to_image(_apply_mask(total, x, x.background), x)
+
+
+class PhongShading(nn.Module):
+    r"""``nn.Module`` form of :func:`shade`; it stores the model options only.
+
+    Args:
+        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
+        squarings: ``n`` for ``"phong-fast"`` (:math:`\gamma = 2^n`), 0..16.
+        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"``.
+        two_sided: flip normals that face away from the viewer.
+
+    Example:
+        >>> layer = PhongShading(model="blinn-phong")
+        >>> n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+        >>> lights = Lights.directional(torch.tensor([[[0.0, 0.0, 1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        >>> layer(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 1.0]), lights,
+        ...       Material(0.0, 0.5, 0.5, 10.0)).flatten()
+        tensor([1., 1., 1.])
+    """
+
+    def __init__(self, model: str = "phong", squarings: int = 3, lambda_form: str = "dot",
+                 two_sided: bool = False) -> None:
+        super().__init__()
+        check_options(model, squarings, lambda_form)
+        self.model = model
+        self.squarings = squarings
+        self.lambda_form = lambda_form
+        self.two_sided = two_sided
+
+    def forward(
+        self,
+        normal: Tensor,
+        position: Tensor,
+        camera_position: Tensor | None,
+        lights: Lights,
+        material: Material,
+        *,
+        view_direction: Tensor | None = None,
+        ambient_light: Tensor | None = None,
+        mask: Tensor | None = None,
+        background: Tensor | None = None,
+    ) -> Tensor:
+        return shade(normal, position, camera_position, lights, material, view_direction=view_direction,
+                     ambient_light=ambient_light, model=self.model, squarings=self.squarings,
+                     lambda_form=self.lambda_form, two_sided=self.two_sided, mask=mask, background=background)
+
+    def extra_repr(self) -> str:
+        extra = f", squarings={self.squarings}, lambda_form={self.lambda_form!r}" if self.model == "phong-fast" else ""
+        return f"model={self.model!r}{extra}, two_sided={self.two_sided}"
