@@ -1,0 +1,62 @@
+"""``torchphong demo``: shade a built-in analytic G-buffer (three spheres) and write a PNG."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from ..color import save_png
+from ..lights import Lights
+from ..material import Material
+from ..shading import MODELS, shade
+from ..synthetic import sphere_gbuffer
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="shade a built-in synthetic G-buffer and write a PNG",
+                       description=__doc__)
+    p.add_argument("--out", default="torchphong-demo.png", help="PNG file to write (default: %(default)s)")
+    p.add_argument("--size", type=int, nargs=2, default=(256, 384), metavar=("H", "W"), help="image size")
+    p.add_argument("--model", choices=MODELS, default="phong")
+    p.add_argument("--exposure", type=float, default=1.0)
+    p.set_defaults(run=run)
+
+
+def demo_inputs(height: int, width: int):
+    """The demo's G-buffer, lights and per-pixel materials (also used by the tests)."""
+    g = sphere_gbuffer(height, width, centers=((-1.25, 0.0, -4.0), (1.25, 0.0, -4.0), (0.0, -101.0, -4.0)),
+                       radii=(1.0, 1.0, 100.0))
+    lights = Lights.cat([
+        Lights.point(torch.tensor([[[2.0, 3.0, -1.0]]]), torch.tensor([[[1.0, 0.9, 0.8]]]),
+                     torch.tensor([[[1.0, 1.0, 1.0]]])),
+        Lights.directional(torch.tensor([[[-1.0, 1.0, 1.0]]]), torch.tensor([[[0.2, 0.25, 0.4]]]),
+                           torch.tensor([[[0.3, 0.3, 0.4]]])),
+        Lights.spot(torch.tensor([[[0.0, 4.0, -4.0]]]), torch.tensor([[[0.0, -1.0, 0.0]]]), 25.0, 4.0,
+                    torch.tensor([[[0.6, 0.5, 0.2]]]), torch.tensor([[[0.5, 0.5, 0.5]]])),
+    ])
+    # Per-pixel material maps from the sphere index: shiny red, matte blue, grey ground.
+    table = torch.tensor([[0.8, 0.1, 0.1], [0.1, 0.3, 0.8], [0.5, 0.5, 0.5]])
+    spec = torch.tensor([0.9, 0.05, 0.1])
+    shin = torch.tensor([80.0, 4.0, 10.0])
+    ident = g.material_id.clamp_min(0)[:, 0]
+    material = Material(ambient=0.15, diffuse=table[ident].permute(0, 3, 1, 2),
+                        specular=spec[ident][:, None], shininess=shin[ident][:, None])
+    return g, lights, material
+
+
+def run(args: argparse.Namespace) -> int:
+    h, w = args.size
+    if h <= 0 or w <= 0:
+        raise ValueError(f"--size: expected positive H W, got {h} {w}")
+    t0 = time.perf_counter()
+    g, lights, material = demo_inputs(h, w)
+    t1 = time.perf_counter()
+    image = shade(g.normal, g.position, torch.zeros(3), lights, material, mask=g.mask, model=args.model,
+                  ambient_light=torch.tensor([0.1, 0.1, 0.12]), background=torch.tensor([0.02, 0.02, 0.03]))
+    t2 = time.perf_counter()
+    path = save_png(image, args.out, exposure=args.exposure)
+    print(f"wrote {path} ({w}x{h}, {args.model}): G-buffer {1e3 * (t1 - t0):.1f} ms, "
+          f"shading {1e3 * (t2 - t1):.1f} ms")
+    return 0
