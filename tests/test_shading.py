@@ -219,16 +219,39 @@ class TestShade:
         diffuse_only = tp.shade(n, p, cam, lights, tp.Material(0.0, mat.diffuse, 0.0, mat.shininess), mask=mask)
         torch.testing.assert_close(terms.diffuse, diffuse_only, **tol(dtype))
 
-    def test_chunked_lights_equal_single_chunk(self, device, monkeypatch):
+    @pytest.mark.parametrize("split", [False, True], ids=["image", "terms"])
+    def test_tiles_and_light_chunks_equal_one_pass(self, device, monkeypatch, split):
         import torchphong.shading as shading
 
-        n, p = random_gbuffer(2, 8, 8, device=device)
+        n, p = random_gbuffer(2, 8, 9, device=device)
         lights = random_lights(2, 7, device=device)
-        mat = random_material(2, 8, 8, device=device)
+        mat = random_material(2, 8, 9, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        whole = tp.shade(n, p, cam, lights, mat)
-        monkeypatch.setattr(shading, "_CHUNK_ELEMENTS", 2 * 64 * 2)  # two lights per chunk
-        torch.testing.assert_close(tp.shade(n, p, cam, lights, mat), whole)
+        mask = torch.rand(2, 1, 8, 9, device=device) > 0.3
+        fn = tp.shade_terms if split else tp.shade
+
+        def run():
+            leaves = [t.clone().requires_grad_() for t in (n, p, mat.diffuse)]
+            m = tp.Material(mat.ambient, leaves[2], mat.specular, mat.shininess, mat.emission)
+            out = fn(leaves[0], leaves[1], cam, lights, m, mask=mask)
+            out = torch.stack(list(out)) if split else out
+            out.square().sum().backward()
+            with torch.no_grad():
+                plain = fn(n, p, cam, lights, mat, mask=mask)
+            return out.detach(), torch.stack(list(plain)) if split else plain, [t.grad for t in leaves]
+
+        whole = run()
+        # 7 lights in chunks of 2 over tiles of 5 pixels: every boundary is crossed.
+        monkeypatch.setattr(shading, "_LIGHT_CHUNK", 2)
+        monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", 5)
+        monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
+        assert shading._tiling(2, 72, 7) == (5, 2)
+        tiled = run()
+        torch.testing.assert_close(tiled[0], whole[0])
+        torch.testing.assert_close(tiled[1], whole[1])
+        torch.testing.assert_close(tiled[0], tiled[1])
+        for a, b in zip(tiled[2], whole[2]):
+            torch.testing.assert_close(a, b)
 
     # --------------------------------------------------------------------------------- dtypes
     @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])

@@ -45,9 +45,12 @@ MODELS = ("phong", "blinn-phong", "phong-fast")
 LAMBDA_FORMS = ("dot", "difference", "cross")
 MAX_SQUARINGS = 16
 
-# Per-light intermediates of one chunk hold at most this many elements per (B, M_chunk, P) plane: about
-# 8 MiB in float32, so a chunk's dozen planes stay small next to the G-buffer itself.
-_CHUNK_ELEMENTS = 1 << 21
+# Work is split into pixel tiles and light chunks so that each per-light intermediate holds at most this many
+# elements (512 KiB in float32). Small intermediates stay in cache and are recycled by the allocator, where
+# image-sized ones cost a fresh page-faulting allocation per op; memory then no longer grows with B*H*W*M.
+_TILE_ELEMENTS = 1 << 17
+_LIGHT_CHUNK = 8
+_MIN_TILE_PIXELS = 512
 
 
 class ShadingTerms(NamedTuple):
@@ -88,16 +91,16 @@ def _light_sums(
     l_pos: Tensor,
     l_dif: Tensor,
     l_spec: Tensor,
-    l_amb: Tensor,
-    l_att: Tensor,
-    l_sdir: Tensor,
-    l_scut: Tensor,
-    l_sexp: Tensor,
+    l_amb: Tensor | None,
+    l_att: Tensor | None,
+    l_sdir: Tensor | None,
+    l_scut: Tensor | None,
+    l_sexp: Tensor | None,
     model: str,
     squarings: int,
     lambda_form: str,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Sum the contributions of one chunk of lights.
+) -> tuple[Tensor | None, Tensor, Tensor]:
+    """Sum the contributions of one chunk of lights over one tile of pixels.
 
     Args:
         n: ``(B, 3, P)`` unit normals (zero where the normal was zero).
@@ -105,13 +108,14 @@ def _light_sums(
         v: ``(B, 3, P)`` or ``(B, 3, 1)`` unit view directions.
         ndv: ``(B, 1, P)`` N.V. vsq: ``(B, 1, P)`` |V|^2 (1, or 0 for a degenerate view).
         alpha: ``(B, 1, P)`` or ``(B, 1, 1)`` shininess, >= 0.
-        l_*: the chunk's light tensors, ``(B, Mc, 4)``, ``(B, Mc, 3)`` or ``(B, Mc)``.
+        l_*: the chunk's light tensors, ``(B, Mc, 4)``, ``(B, Mc, 3)`` or ``(B, Mc)``; ``None`` for an optional
+            field left at its default, whose arithmetic is then skipped.
 
     Returns:
-        ``(ambient, diffuse, specular)`` sums over the chunk, each ``(B, 3, P)``, without material constants.
+        ``(ambient, diffuse, specular)`` sums over the chunk, each ``(B, 3, P)`` (ambient ``None`` when the
+        lights have no ambient intensity), without material constants.
     """
     w = l_pos[..., 3:4]  # (B, Mc, 1)
-    is_point = w != 0
     # L = xyz - w * P is the vector to a point light (w=1) or the constant direction (w=0), branch-free.
     to_light = l_pos[..., :3, None] - w[..., None] * p[:, None]  # (B, Mc, 3, P)
     dist, dist_sq = safe_length(to_light, dim=2)  # (B, Mc, 1, P)
@@ -119,20 +123,26 @@ def _light_sums(
     dist, dist_sq = dist.squeeze(2), dist_sq.squeeze(2)
     ndl = (l_hat * n[:, None]).sum(2)  # (B, Mc, P)
     ldv = (l_hat * v[:, None]).sum(2)
-    lsq = dist_sq / (dist * dist)  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
 
-    # f_m: attenuation and spot cone, for w=1 lights only.
-    c, lin, quad = l_att[..., 0:1], l_att[..., 1:2], l_att[..., 2:3]
-    denom = (c + lin * dist + quad * dist_sq).clamp_min(torch.finfo(dist.dtype).eps)
-    atten = torch.where(is_point, 1.0 / denom, torch.ones_like(denom))
-    s_hat = safe_normalize(l_sdir, dim=-1)
-    cos_spot = -(l_hat * s_hat[..., None]).sum(2)
-    exponent = l_sexp[..., None]
-    inside = cos_spot >= l_scut[..., None]
-    in_cone = safe_pow(cos_spot, exponent, cos_spot > 0) + (cos_spot <= 0) * (exponent == 0)
-    spot = torch.where(is_point, torch.where(inside, in_cone, torch.zeros_like(in_cone)), torch.ones_like(in_cone))
-    f = atten * spot
+    # f_m: attenuation and spot cone, for w=1 lights only; skipped entirely when left at their defaults.
+    is_point = w != 0
+    f = None
+    if l_att is not None:
+        c, lin, quad = l_att[..., 0:1], l_att[..., 1:2], l_att[..., 2:3]
+        denom = (c + lin * dist + quad * dist_sq).clamp_min(torch.finfo(dist.dtype).eps)
+        f = torch.where(is_point, denom.reciprocal(), torch.ones_like(denom))
+    if l_sdir is not None:
+        s_hat = safe_normalize(l_sdir, dim=-1)
+        cos_spot = -(l_hat * s_hat[..., None]).sum(2)
+        exponent = l_sexp[..., None] if l_sexp is not None else torch.zeros_like(cos_spot[..., :1])
+        cutoff = l_scut[..., None] if l_scut is not None else torch.full_like(cos_spot[..., :1], -1.0)
+        in_cone = safe_pow(cos_spot, exponent, cos_spot > 0) + (cos_spot <= 0) * (exponent == 0)
+        spot = torch.where(is_point & (cos_spot < cutoff), torch.zeros_like(in_cone),
+                           torch.where(is_point, in_cone, torch.ones_like(in_cone)))
+        f = spot if f is None else f * spot
 
+    if model == "blinn-phong" or lambda_form != "dot":
+        lsq = dist_sq / (dist * dist)  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
     if model == "blinn-phong":
         h_sq = lsq + vsq + 2.0 * ldv  # |L + V|^2
         h_len = torch.sqrt(h_sq.clamp_min(torch.finfo(h_sq.dtype).eps ** 2))
@@ -156,36 +166,36 @@ def _light_sums(
         spec_factor = safe_pow(dot, alpha, gate)
 
     diffuse_factor = ndl.clamp_min(0.0)
+    if f is not None:
+        diffuse_factor, spec_factor = f * diffuse_factor, f * spec_factor
     # Channel mixing over the chunk as batched matmuls: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
-    amb = torch.einsum("bmc,bmp->bcp", l_amb, f.expand_as(ndl))
-    dif = torch.einsum("bmc,bmp->bcp", l_dif, f * diffuse_factor)
-    spec = torch.einsum("bmc,bmp->bcp", l_spec, f * spec_factor)
+    amb = None
+    if l_amb is not None:
+        amb = torch.einsum("bmc,bmp->bcp", l_amb, f) if f is not None else l_amb.sum(1)[..., None]
+    dif = torch.einsum("bmc,bmp->bcp", l_dif, diffuse_factor)
+    spec = torch.einsum("bmc,bmp->bcp", l_spec, spec_factor)
     return amb, dif, spec
 
 
-def _chunk_size(batch: int, pixels: int, num_lights: int) -> int:
-    if torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
-        # Exported graphs keep M dynamic: no loop over lights may be unrolled into them.
-        return max(num_lights, 1)
-    return max(1, min(num_lights, _CHUNK_ELEMENTS // max(batch * pixels, 1)))
-
-
 class _Flat(NamedTuple):
-    """Validated inputs in the flat pixel layout, in the compute dtype."""
+    """Validated inputs in the flat pixel layout ``(b, C, P)`` or ``(b, C, 1)``, in the compute dtype.
+
+    Optional inputs left at their defaults are ``None``, so that their arithmetic can be skipped.
+    """
 
     n: Tensor
     p: Tensor
     view: Tensor
     view_is_direction: bool
-    lights: tuple[Tensor, ...]
+    lights: tuple[Tensor | None, ...]
     ka: Tensor
     kd: Tensor
     ks: Tensor
-    ke: Tensor
+    ke: Tensor | None
     alpha: Tensor
-    ambient_light: Tensor
+    ambient_light: Tensor | None
     mask: Tensor | None
-    background: Tensor
+    background: Tensor | None
     batch: int
     height: int
     width: int
@@ -237,22 +247,16 @@ def _prepare(
             check_shape(view_direction, "view_direction", ["B", 3, height, width])
         batches["view_direction"] = view_direction.shape[0]
         others.append(("view_direction", view_direction))
-    if ambient_light is not None:
-        check_tensor(ambient_light, "ambient_light")
-        if ambient_light.dim() == 1:
-            check_shape(ambient_light, "ambient_light", [3])
+    for name, value in (("ambient_light", ambient_light), ("background", background)):
+        if value is None:
+            continue
+        check_tensor(value, name)
+        if value.dim() == 1:
+            check_shape(value, name, [3])
         else:
-            check_shape(ambient_light, "ambient_light", ["B", 3])
-            batches["ambient_light"] = ambient_light.shape[0]
-        others.append(("ambient_light", ambient_light))
-    if background is not None:
-        check_tensor(background, "background")
-        if background.dim() == 1:
-            check_shape(background, "background", [3])
-        else:
-            check_shape(background, "background", ["B", 3])
-            batches["background"] = background.shape[0]
-        others.append(("background", background))
+            check_shape(value, name, ["B", 3])
+            batches[name] = value.shape[0]
+        others.append((name, value))
     if mask is not None:
         if not isinstance(mask, Tensor):
             raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
@@ -272,37 +276,63 @@ def _prepare(
     def flat(t: Tensor) -> Tensor:
         return t.to(cdt).reshape(t.shape[0], t.shape[1], pixels)
 
-    n = flat(normal)
-    p = flat(position)
+    def opt(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.to(cdt)
+
     if camera_position is not None:
-        cam = camera_position.to(cdt).reshape(-1, 3, 1)
-        view, view_is_direction = cam, False
+        view, view_is_direction = camera_position.to(cdt).reshape(-1, 3, 1), False
     else:
         vd = view_direction.to(cdt)
         view = vd.reshape(vd.shape[0], 3, 1) if vd.dim() == 2 else flat(vd)
         view_is_direction = True
-    res = lights.resolved().to(cdt)
-    light_tensors = (res.position, res.diffuse, res.specular, res.ambient, res.attenuation,
-                     res.spot_direction, res.spot_cos_cutoff, res.spot_exponent)
-    like = n
-    kmat = [material_to_pixels(getattr(material, name), f"material.{name}", ch, batch, height, width, like)
-            for name, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("emission", 3), ("shininess", 1))]
-    ka, kd, ks, ke, alpha = (k.to(cdt) for k in kmat)
-    ia = like.new_zeros(1, 3, 1) if ambient_light is None else ambient_light.to(cdt).reshape(-1, 3, 1)
-    bg = like.new_zeros(1, 3, 1) if background is None else background.to(cdt).reshape(-1, 3, 1)
+    light_tensors = tuple(opt(getattr(lights, f)) for f in (
+        "position", "diffuse", "specular", "ambient", "attenuation", "spot_direction", "spot_cos_cutoff",
+        "spot_exponent"))
+    n = flat(normal)
+    ka, kd, ks, alpha = (
+        material_to_pixels(getattr(material, name), f"material.{name}", ch, batch, height, width, n).to(cdt)
+        for name, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("shininess", 1)))
+    ke = None if material.emission is None else material_to_pixels(
+        material.emission, "material.emission", 3, batch, height, width, n).to(cdt)
+    ia = None if ambient_light is None else ambient_light.to(cdt).reshape(-1, 3, 1)
+    bg = None if background is None else background.to(cdt).reshape(-1, 3, 1)
     m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
-    return _Flat(n, p, view, view_is_direction, light_tensors, ka, kd, ks, ke, alpha.clamp_min(0.0), ia, m, bg,
-                 batch, height, width, normal.dtype)
+    return _Flat(n, flat(position), view, view_is_direction, light_tensors, ka, kd, ks, ke, alpha.clamp_min(0.0),
+                 ia, m, bg, batch, height, width, normal.dtype)
 
 
 def lights_named(lights: Lights) -> list[tuple[str, Tensor]]:
     return [(f"lights.{k}", v) for k, v in vars(lights).items() if isinstance(v, Tensor)]
 
 
-def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_sided: bool) -> ShadingTerms:
-    n = safe_normalize(x.n, dim=1)
-    p = x.p
-    v = safe_normalize(x.view if x.view_is_direction else x.view - p, dim=1)
+def _shade_tile(
+    n: Tensor,
+    p: Tensor,
+    view: Tensor,
+    ka: Tensor,
+    kd: Tensor,
+    ks: Tensor,
+    ke: Tensor | None,
+    alpha: Tensor,
+    ia: Tensor | None,
+    mask: Tensor | None,
+    bg: Tensor | None,
+    *lights: Tensor | None,
+    view_is_direction: bool,
+    model: str,
+    squarings: int,
+    lambda_form: str,
+    two_sided: bool,
+    light_chunk: int,
+    split_terms: bool,
+    batch: int,
+) -> tuple[Tensor, ...]:
+    """Shade one tile of pixels, ``(B, C, P_tile)`` in, ``(B, 3, P_tile)`` out.
+
+    Returns the shaded image with the mask applied (one tensor), or with ``split_terms`` the four masked terms.
+    """
+    n = safe_normalize(n, dim=1)
+    v = safe_normalize(view if view_is_direction else view - p, dim=1)
     ndv = (n * v).sum(1, keepdim=True)
     if two_sided:
         # Flip normals facing away from the viewer; sign() would give 0 at N.V = 0 and kill the pixel.
@@ -310,45 +340,92 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
         n, ndv = n * flip, ndv * flip
     vsq = (v * v).sum(1, keepdim=True)
 
-    num_lights = int(x.lights[0].shape[1])
-    batch, pixels = x.batch, x.height * x.width
-    grads = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (x.n, x.p, x.view, x.alpha, *x.lights)
-    )
-    chunk = _chunk_size(batch, pixels, num_lights)
+    num_lights = lights[0].shape[1]
     amb = dif = spec = None
-    for start in range(0, num_lights, chunk):
-        part = x.lights if chunk >= num_lights else tuple(t[:, start:start + chunk] for t in x.lights)
-        args = (n, p, v, ndv, vsq, x.alpha, *part, model, squarings, lambda_form)
-        if grads and not torch.compiler.is_exporting():
-            # Recompute the chunk in backward: autograd then keeps only the chunk's inputs, not its
-            # per-light intermediates, so memory does not grow with the number of lights.
-            sums = checkpoint(_light_sums, *args, use_reentrant=False)
+    for start in range(0, num_lights, light_chunk):
+        part = lights if light_chunk >= num_lights else tuple(
+            None if t is None else t[:, start:start + light_chunk] for t in lights)
+        a, d, s = _light_sums(n, p, v, ndv, vsq, alpha, *part, model, squarings, lambda_form)
+        if dif is None:
+            amb, dif, spec = a, d, s
         else:
-            sums = _light_sums(*args)
-        if amb is None:
-            amb, dif, spec = sums
-        else:
-            amb, dif, spec = amb + sums[0], dif + sums[1], spec + sums[2]
-    if amb is None:  # M = 0: ambient light and emission only
-        amb = dif = spec = n.new_zeros(1, 3, 1)
+            amb = None if a is None else amb + a
+            dif, spec = dif + d, spec + s
+    if dif is None:  # M = 0: ambient light and emission only
+        dif = spec = n.new_zeros(1, 3, 1)
 
-    shape = (batch, 3, pixels)
-    ambient = (x.ka * (x.ambient_light + amb)).expand(shape)
-    diffuse = (x.kd * dif).expand(shape)
-    specular = (x.ks * spec).expand(shape)
-    emission = x.ke.expand(shape)
-    return ShadingTerms(ambient, diffuse, specular, emission)
+    if ia is not None and amb is not None:
+        amb = ia + amb
+    elif ia is not None:
+        amb = ia
+    shape = (batch, 3, n.shape[2])
+    if split_terms:
+        terms = (n.new_zeros(shape) if amb is None else (ka * amb).expand(shape), (kd * dif).expand(shape),
+                 (ks * spec).expand(shape), n.new_zeros(shape) if ke is None else ke.expand(shape))
+        return tuple(t if mask is None else torch.where(mask, t, torch.zeros_like(t)) for t in terms)
+    total = kd * dif + ks * spec
+    if amb is not None:
+        total = total + ka * amb
+    if ke is not None:
+        total = total + ke
+    total = total.expand(shape)
+    if mask is not None:
+        total = torch.where(mask, total, bg if bg is not None else torch.zeros_like(total))
+    elif bg is not None:
+        total = total + 0 * bg  # background only shows through the mask; keep its gradient defined (zero)
+    return (total,)
+
+
+def _tiling(batch: int, pixels: int, num_lights: int) -> tuple[int, int]:
+    """``(pixels per tile, lights per chunk)``."""
+    if torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
+        # One tile and one chunk: a compiled or exported graph then keeps H, W and M dynamic, with no loop
+        # unrolled into it (and the compiler fuses the ops itself).
+        return pixels, max(num_lights, 1)
+    chunk = max(1, min(num_lights, _LIGHT_CHUNK))
+    tile = max(_MIN_TILE_PIXELS, _TILE_ELEMENTS // (batch * chunk))
+    return min(tile, pixels), chunk
+
+
+def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_sided: bool,
+                split_terms: bool) -> tuple[Tensor, ...]:
+    """Shade the flat inputs tile by tile; returns flat ``(B, 3, P)`` outputs (one, or four terms)."""
+    pixels = x.height * x.width
+    per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
+    tile, chunk = _tiling(x.batch, pixels, int(x.lights[0].shape[1]))
+    options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
+                   lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
+                   batch=x.batch)
+    tensors = [t for t in (*per_pixel, *x.lights) if t is not None]
+    grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+    recompute = grads and not torch.compiler.is_exporting()
+
+    def run(args: tuple[Tensor | None, ...]) -> tuple[Tensor, ...]:
+        if recompute:
+            # Recompute the tile in backward: autograd keeps only the tile's inputs (views of the user's
+            # tensors), not its per-light intermediates, so memory does not grow with M or with B*H*W.
+            return checkpoint(_shade_tile, *args, *x.lights, use_reentrant=False, **options)
+        return _shade_tile(*args, *x.lights, **options)
+
+    if tile >= pixels:
+        return run(per_pixel)
+
+    def cut(t: Tensor | None, s: int) -> Tensor | None:
+        return t if t is None or t.shape[-1] == 1 else t[..., s:s + tile]
+
+    parts = [run(tuple(cut(t, s) for t in per_pixel)) for s in range(0, pixels, tile)]
+    if recompute:
+        return tuple(torch.cat([part[i] for part in parts], dim=-1) for i in range(len(parts[0])))
+    # No autograd: write the tiles into preallocated outputs instead of concatenating copies.
+    outs = tuple(t.new_empty(t.shape[0], 3, pixels) for t in parts[0])
+    for s, part in zip(range(0, pixels, tile), parts):
+        for out, t in zip(outs, part):
+            out[..., s:s + tile].copy_(t)
+    return outs
 
 
 def _to_image(t: Tensor, x: _Flat) -> Tensor:
     return t.reshape(x.batch, 3, x.height, x.width).to(x.out_dtype)
-
-
-def _apply_mask(t: Tensor, x: _Flat, fill: Tensor) -> Tensor:
-    if x.mask is None:
-        return t
-    return torch.where(x.mask, t, fill)
 
 
 def shade_terms(
@@ -382,9 +459,8 @@ def shade_terms(
     """
     check_options(model, squarings, lambda_form)
     x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None)
-    terms = _shade_flat(x, model, squarings, lambda_form, two_sided)
-    zero = terms.ambient.new_zeros(())
-    return ShadingTerms(*(_to_image(_apply_mask(t, x, zero), x) for t in terms))
+    terms = _shade_flat(x, model, squarings, lambda_form, two_sided, split_terms=True)
+    return ShadingTerms(*(_to_image(t, x) for t in terms))
 
 
 def shade(
@@ -440,9 +516,8 @@ def shade(
     check_options(model, squarings, lambda_form)
     x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
                  background)
-    terms = _shade_flat(x, model, squarings, lambda_form, two_sided)
-    total = terms.emission + terms.ambient + terms.diffuse + terms.specular
-    return _to_image(_apply_mask(total, x, x.background), x)
+    (image,) = _shade_flat(x, model, squarings, lambda_form, two_sided, split_terms=False)
+    return _to_image(image, x)
 
 
 class PhongShading(nn.Module):
