@@ -246,6 +246,7 @@ class TestShade:
         monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", 5)
         monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
         assert shading._tiling(2, 72, 7) == (5, 2)
+        assert shading._tiling(2, 4, 7) == (None, 2)
         tiled = run()
         torch.testing.assert_close(tiled[0], whole[0])
         torch.testing.assert_close(tiled[1], whole[1])
@@ -576,20 +577,30 @@ class TestCompile:
         torch.testing.assert_close(compiled(n, p, cam, lights, mat), layer(n, p, cam, lights, mat),
                                    rtol=1e-5, atol=1e-5)
 
-    def test_torch_export(self):
-        n, p, cam, lights, mat = self._inputs()
-
+    def test_torch_export_dynamic_shapes(self):
         class Scene(torch.nn.Module):
             def __init__(self):
                 super().__init__()
                 self.layer = tp.PhongShading(model="blinn-phong")
 
-            def forward(self, n, p, cam, lights: tp.Lights, kd):
+            def forward(self, n, p, cam, light_position, light_diffuse, light_specular, kd):
+                lights = tp.Lights(light_position, light_diffuse, light_specular)
                 return self.layer(n, p, cam, lights, tp.Material(0.1, kd, 0.5, 20.0))
 
-        kd = torch.rand(2, 3, 4, 5)
-        exported = torch.export.export(Scene(), (n, p, cam, lights, kd))
-        torch.testing.assert_close(exported.module()(n, p, cam, lights, kd), Scene()(n, p, cam, lights, kd))
+        def inputs(b, h, w, m, seed):
+            n, p = random_gbuffer(b, h, w, dtype=torch.float32, seed=seed)
+            lights = random_lights(b, m, kinds=("point", "directional"), dtype=torch.float32, seed=seed)
+            return (n, p, torch.rand(b, 3) + 2, lights.position, lights.diffuse, lights.specular,
+                    torch.rand(b, 3, h, w))
+
+        B, H, W, M = (torch.export.Dim(k, min=2, max=64) for k in "BHWM")
+        pixel = {0: B, 2: H, 3: W}
+        light = {0: B, 1: M}
+        exported = torch.export.export(Scene(), inputs(2, 4, 5, 3, 0),
+                                       dynamic_shapes=(pixel, pixel, {0: B}, light, light, light, pixel))
+        for shape in ((2, 4, 5, 3), (3, 6, 2, 7)):  # one exported program, other B, H, W and M
+            args = inputs(*shape, seed=1)
+            torch.testing.assert_close(exported.module()(*args), Scene()(*args))
 
 
 class TestMemory:

@@ -47,7 +47,7 @@ def check_shape(x: Tensor, name: str, spec: Sequence[int | str], sizes: dict[str
         return
     for s, d in zip(spec, x.shape):
         if isinstance(s, str):
-            check_broadcast_dim(name, s, int(d), sizes, spec, tuple(x.shape), allow_one=s.startswith("B"))
+            check_broadcast_dim(name, s, d, sizes, spec, tuple(x.shape), allow_one=s.startswith("B"))
 
 
 def check_broadcast_dim(

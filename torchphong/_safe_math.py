@@ -7,10 +7,12 @@ input before any gating happens.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-__all__ = ["length_floor", "safe_length", "safe_normalize", "safe_pow"]
+__all__ = ["length_floor", "log_floor", "safe_length", "safe_normalize", "safe_pow"]
 
 
 def length_floor(dtype: torch.dtype) -> float:
@@ -39,13 +41,27 @@ def safe_normalize(v: Tensor, dim: int) -> Tensor:
     return v / length
 
 
-def safe_pow(base: Tensor, exponent: Tensor | float, gate: Tensor) -> Tensor:
-    """``base ** exponent`` where ``gate`` holds and 0 elsewhere, finite in value and gradient.
+def log_floor(dtype: torch.dtype) -> float:
+    """The log of the smallest power result kept: about ``1.8e-35`` in float32, ``1e-304`` in float64.
 
-    Outside the gate the base is replaced by 1 before the power (``1 ** e = 1``, ``d/de = log(1) = 0``);
-    inside it the base is floored at ``sqrt(tiny)`` so that ``e * base ** (e - 1)`` cannot overflow for
-    exponents below 1. The floor changes values only for bases below about ``1e-19`` (float32).
+    Powers that would fall below it are held at it instead of underflowing into subnormal numbers, which
+    x86 CPUs process up to 100x slower (an image's unlit highlights are full of them). The difference is
+    below any tolerance, and no gradient flows through the floor.
+    """
+    return 0.9 * math.log(torch.finfo(dtype).tiny)
+
+
+def safe_pow(base: Tensor, exponent: Tensor | float, gate: Tensor) -> Tensor:
+    """``base ** exponent`` where ``gate`` holds and 0 elsewhere, finite in value and gradient for exponents >= 0.
+
+    The base is floored at ``sqrt(tiny)`` *before* the power, everywhere: the discarded branch of the final
+    ``where`` then holds a finite power with finite derivatives (``e * base ** (e - 1) <= e / sqrt(tiny)``,
+    ``base ** e * log(base)``), so no NaN leaks into the gradient through it, and exponents below 1 cannot
+    overflow the derivative inside the gate. The floor changes values only for bases below about ``1e-19``
+    (float32), and the clamp passes zero gradient to bases below it. Results are held at or above
+    ``exp(log_floor)`` (see :func:`log_floor`).
     """
     floor = float(torch.finfo(base.dtype).tiny) ** 0.5
-    safe_base = torch.where(gate, base.clamp_min(floor), torch.ones_like(base))
-    return torch.where(gate, safe_base.pow(exponent), torch.zeros_like(base))
+    # exp(e * log(b)) rather than pow(b, e): with a tensor exponent ATen's pow runs a scalar loop on CPU.
+    log_power = (exponent * torch.log(base.clamp_min(floor))).clamp_min(log_floor(base.dtype))
+    return torch.where(gate, torch.exp(log_power), 0.0)

@@ -74,7 +74,7 @@ class Lights:
     def __post_init__(self) -> None:
         pos = check_tensor(self.position, "lights.position")
         check_shape(pos, "lights.position", ["B", "M", 4])
-        sizes = {"B": int(pos.shape[0]), "M": int(pos.shape[1])}
+        sizes = {"B": pos.shape[0], "M": pos.shape[1]}
         given = []
         for name, tail in _FIELDS[1:]:
             value = getattr(self, name)
@@ -91,12 +91,12 @@ class Lights:
     @property
     def batch_size(self) -> int:
         """The largest batch size among the fields (the others are 1)."""
-        return max(int(t.shape[0]) for t in self._tensors())
+        return max(t.shape[0] for t in self._tensors())
 
     @property
     def num_lights(self) -> int:
         """``M``, the number of lights per scene."""
-        return int(self.position.shape[1])
+        return self.position.shape[1]
 
     @property
     def dtype(self) -> torch.dtype:

@@ -28,6 +28,7 @@ not grow with ``M``, and under autograd each chunk is recomputed in the backward
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -35,7 +36,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from ._checks import check_same_dtype_device, check_shape, check_tensor, common_batch, compute_dtype
-from ._safe_math import safe_length, safe_normalize, safe_pow
+from ._safe_math import length_floor, log_floor, safe_normalize, safe_pow
 from .lights import Lights
 from .material import Material, material_to_pixels
 
@@ -82,11 +83,12 @@ def check_options(model: str, squarings: int, lambda_form: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- the maths
 def _light_sums(
-    n: Tensor,
-    p: Tensor,
-    v: Tensor,
+    n_aug: Tensor,
+    v_aug: Tensor,
+    p_aug: Tensor,
     ndv: Tensor,
     vsq: Tensor,
+    p: Tensor,
     alpha: Tensor,
     l_pos: Tensor,
     l_dif: Tensor,
@@ -103,10 +105,11 @@ def _light_sums(
     """Sum the contributions of one chunk of lights over one tile of pixels.
 
     Args:
-        n: ``(B, 3, P)`` unit normals (zero where the normal was zero).
-        p: ``(B, 3, P)`` positions.
-        v: ``(B, 3, P)`` or ``(B, 3, 1)`` unit view directions.
+        n_aug: ``(B, 4, P)``: unit normal N (zero where the normal was zero) stacked on P.N.
+        v_aug: ``(B, 4, P)``: unit view direction V stacked on P.V.
+        p_aug: ``(B, 4, P)``: position P stacked on ones (only read by spot lights).
         ndv: ``(B, 1, P)`` N.V. vsq: ``(B, 1, P)`` |V|^2 (1, or 0 for a degenerate view).
+        p: ``(B, 3, P)`` positions.
         alpha: ``(B, 1, P)`` or ``(B, 1, 1)`` shininess, >= 0.
         l_*: the chunk's light tensors, ``(B, Mc, 4)``, ``(B, Mc, 3)`` or ``(B, Mc)``; ``None`` for an optional
             field left at its default, whose arithmetic is then skipped.
@@ -115,40 +118,62 @@ def _light_sums(
         ``(ambient, diffuse, specular)`` sums over the chunk, each ``(B, 3, P)`` (ambient ``None`` when the
         lights have no ambient intensity), without material constants.
     """
-    w = l_pos[..., 3:4]  # (B, Mc, 1)
-    # L = xyz - w * P is the vector to a point light (w=1) or the constant direction (w=0), branch-free.
-    to_light = l_pos[..., :3, None] - w[..., None] * p[:, None]  # (B, Mc, 3, P)
-    dist, dist_sq = safe_length(to_light, dim=2)  # (B, Mc, 1, P)
-    l_hat = to_light / dist
-    dist, dist_sq = dist.squeeze(2), dist_sq.squeeze(2)
-    ndl = (l_hat * n[:, None]).sum(2)  # (B, Mc, P)
-    ldv = (l_hat * v[:, None]).sum(2)
-
-    # f_m: attenuation and spot cone, for w=1 lights only; skipped entirely when left at their defaults.
+    xyz, w = l_pos[..., :3], l_pos[..., 3:4]  # (B, Mc, 3), (B, Mc, 1)
     is_point = w != 0
+    # L = xyz - w * P is the vector to a point light (w=1) or the constant direction (w=0), branch-free.
+    # Its length is computed from L itself (no cancellation); its dot products with N, V and the spot axis
+    # are batched matmuls of per-light rows with per-pixel columns: L.N = [xyz, -w] @ [N; P.N].
+    to_light = xyz[..., None] - w[..., None] * p[:, None]  # (B, Mc, 3, P)
+    dist_sq = (to_light * to_light).sum(2)  # (B, Mc, P)
+    floor = length_floor(p.dtype)
+    # Flooring the squared length keeps sqrt's derivative finite; the clamp passes zero gradient below it.
+    dist = dist_sq.clamp_min(floor * floor).sqrt()
+    inv_dist = dist.reciprocal()
+    fused = torch.compiler.is_compiling()
+    if fused:
+        # Under torch.compile the elementwise form fuses into one loop; matmuls would cut it into kernels
+        # with (B, Mc, P) intermediates in memory between them.
+        l_hat = to_light * inv_dist[:, :, None]
+        ndl = (l_hat * n_aug[:, None, :3]).sum(2)
+        ldv = (l_hat * v_aug[:, None, :3]).sum(2)
+    else:
+        rows = torch.cat([xyz, -w], dim=-1)  # (B, Mc, 4)
+        ndl = _bmm(rows, n_aug) * inv_dist
+        ldv = _bmm(rows, v_aug) * inv_dist
+
+    # f_m = attenuation * spot. Directional lights get neutral coefficients per light (not per pixel), so
+    # the per-pixel formulas give exactly 1 for them.
     f = None
     if l_att is not None:
-        c, lin, quad = l_att[..., 0:1], l_att[..., 1:2], l_att[..., 2:3]
-        denom = (c + lin * dist + quad * dist_sq).clamp_min(torch.finfo(dist.dtype).eps)
-        f = torch.where(is_point, denom.reciprocal(), torch.ones_like(denom))
+        one, zero = torch.ones_like(w), torch.zeros_like(w)
+        c = torch.where(is_point, l_att[..., 0:1], one)
+        lin = torch.where(is_point, l_att[..., 1:2], zero)
+        quad = torch.where(is_point, l_att[..., 2:3], zero)
+        denom = c + lin * dist + quad * dist_sq
+        f = denom.clamp_min(torch.finfo(dist.dtype).eps).reciprocal()
     if l_sdir is not None:
-        s_hat = safe_normalize(l_sdir, dim=-1)
-        cos_spot = -(l_hat * s_hat[..., None]).sum(2)
-        exponent = l_sexp[..., None] if l_sexp is not None else torch.zeros_like(cos_spot[..., :1])
-        cutoff = l_scut[..., None] if l_scut is not None else torch.full_like(cos_spot[..., :1], -1.0)
+        s_hat = safe_normalize(l_sdir, dim=-1) * is_point
+        if fused:
+            cos_spot = -(l_hat * s_hat[..., None]).sum(2)
+        else:
+            # -L.S = -(xyz.S) + w (P.S) = [w S, -xyz.S] @ [P; 1]
+            spot_rows = torch.cat([w * s_hat, -(xyz * s_hat).sum(-1, keepdim=True)], dim=-1)
+            cos_spot = _bmm(spot_rows, p_aug) * inv_dist
+        exponent = (l_sexp[..., None] if l_sexp is not None else torch.zeros_like(w)).clamp_min(0.0) * is_point
+        cutoff = l_scut[..., None] if l_scut is not None else torch.full_like(w, -1.0)
+        cutoff = torch.where(is_point, cutoff, torch.full_like(w, -2.0))
+        # max(0, cos)^e inside the cone (0^0 = 1), 0 outside it.
         in_cone = safe_pow(cos_spot, exponent, cos_spot > 0) + (cos_spot <= 0) * (exponent == 0)
-        spot = torch.where(is_point & (cos_spot < cutoff), torch.zeros_like(in_cone),
-                           torch.where(is_point, in_cone, torch.ones_like(in_cone)))
+        spot = torch.where(cos_spot < cutoff, 0.0, in_cone)
         f = spot if f is None else f * spot
 
     if model == "blinn-phong" or lambda_form != "dot":
-        lsq = dist_sq / (dist * dist)  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
+        lsq = dist_sq * inv_dist * inv_dist  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
     if model == "blinn-phong":
         h_sq = lsq + vsq + 2.0 * ldv  # |L + V|^2
-        h_len = torch.sqrt(h_sq.clamp_min(torch.finfo(h_sq.dtype).eps ** 2))
-        dot = (ndl + ndv) / h_len  # N.H without materialising H
+        dot = (ndl + ndv) * torch.rsqrt(h_sq.clamp_min(torch.finfo(h_sq.dtype).eps ** 2))  # N.H, no H
     else:
-        dot = 2.0 * ndl * ndv - ldv  # R.V = 2 (L.N)(N.V) - L.V, without materialising R
+        dot = ndl * (2.0 * ndv) - ldv  # R.V = 2 (L.N)(N.V) - L.V, no R
     gate = (ndl > 0) & (dot > 0)
 
     if model == "phong-fast":
@@ -158,23 +183,40 @@ def _light_sums(
             lam = 0.5 * (lsq + vsq) - dot  # (R - V).(R - V) / 2 with |R| = |L|
         else:
             lam = 0.5 * (lsq * vsq - dot * dot)  # |R x V|^2 / 2 by Lagrange's identity
-        base = (1.0 - alpha * (2.0 ** -squarings) * lam).clamp_min(0.0)
+        base = 1.0 - alpha * (2.0 ** -squarings) * lam
+        # max(0, .) then a floor so that the squarings end at exp(log_floor) rather than in subnormals.
+        base = torch.where(base > 0, base.clamp_min(math.exp(log_floor(base.dtype) * 2.0 ** -squarings)), 0.0)
         for _ in range(squarings):
             base = base * base
-        spec_factor = torch.where(gate, base, torch.zeros_like(base))
+        spec_factor = torch.where(gate, base, 0.0)
     else:
         spec_factor = safe_pow(dot, alpha, gate)
 
     diffuse_factor = ndl.clamp_min(0.0)
     if f is not None:
         diffuse_factor, spec_factor = f * diffuse_factor, f * spec_factor
-    # Channel mixing over the chunk as batched matmuls: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
+    # Channel mixing over the chunk: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
+    mix = _mix_fused if fused else _mix
     amb = None
     if l_amb is not None:
-        amb = torch.einsum("bmc,bmp->bcp", l_amb, f) if f is not None else l_amb.sum(1)[..., None]
-    dif = torch.einsum("bmc,bmp->bcp", l_dif, diffuse_factor)
-    spec = torch.einsum("bmc,bmp->bcp", l_spec, spec_factor)
-    return amb, dif, spec
+        amb = mix(l_amb, f) if f is not None else l_amb.sum(1)[..., None]
+    return amb, mix(l_dif, diffuse_factor), mix(l_spec, spec_factor)
+
+
+def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
+    return _bmm(intensity.transpose(1, 2), factor)
+
+
+def _mix_fused(intensity: Tensor, factor: Tensor) -> Tensor:
+    return (intensity[..., None] * factor[:, :, None]).sum(1)
+
+
+def _bmm(a: Tensor, b: Tensor) -> Tensor:
+    """Batched matmul with a batch size of 1 broadcast (``torch.matmul`` broadcasts too, but is far slower)."""
+    if a.shape[0] != b.shape[0]:
+        batch = max(a.shape[0], b.shape[0])
+        a, b = a.expand(batch, *a.shape[1:]), b.expand(batch, *b.shape[1:])
+    return torch.bmm(a, b)
 
 
 class _Flat(NamedTuple):
@@ -323,7 +365,7 @@ def _shade_tile(
     squarings: int,
     lambda_form: str,
     two_sided: bool,
-    light_chunk: int,
+    light_chunk: int | None,
     split_terms: bool,
     batch: int,
 ) -> tuple[Tensor, ...]:
@@ -339,20 +381,26 @@ def _shade_tile(
         flip = torch.where(ndv < 0, -torch.ones_like(ndv), torch.ones_like(ndv))
         n, ndv = n * flip, ndv * flip
     vsq = (v * v).sum(1, keepdim=True)
+    # Per-pixel columns for the per-light matmuls in _light_sums.
+    n_aug = torch.cat([n, (p * n).sum(1, keepdim=True)], dim=1)
+    v_aug = torch.cat([v.expand_as(p), (p * v).sum(1, keepdim=True)], dim=1)
+    p_aug = torch.cat([p, torch.ones_like(p[:, :1])], dim=1) if lights[5] is not None else p
 
-    num_lights = lights[0].shape[1]
-    amb = dif = spec = None
-    for start in range(0, num_lights, light_chunk):
-        part = lights if light_chunk >= num_lights else tuple(
-            None if t is None else t[:, start:start + light_chunk] for t in lights)
-        a, d, s = _light_sums(n, p, v, ndv, vsq, alpha, *part, model, squarings, lambda_form)
-        if dif is None:
-            amb, dif, spec = a, d, s
-        else:
-            amb = None if a is None else amb + a
-            dif, spec = dif + d, spec + s
-    if dif is None:  # M = 0: ambient light and emission only
-        dif = spec = n.new_zeros(1, 3, 1)
+    if light_chunk is None:  # all lights at once (compiled and exported graphs; M may be 0)
+        amb, dif, spec = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *lights, model, squarings,
+                                     lambda_form)
+    else:
+        amb = dif = spec = None
+        for start in range(0, lights[0].shape[1], light_chunk):
+            part = tuple(None if t is None else t[:, start:start + light_chunk] for t in lights)
+            a, d, s = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *part, model, squarings, lambda_form)
+            if dif is None:
+                amb, dif, spec = a, d, s
+            else:
+                amb = None if a is None else amb + a
+                dif, spec = dif + d, spec + s
+        if dif is None:  # M = 0: ambient light and emission only
+            dif = spec = n.new_zeros(1, 3, 1)
 
     if ia is not None and amb is not None:
         amb = ia + amb
@@ -362,7 +410,7 @@ def _shade_tile(
     if split_terms:
         terms = (n.new_zeros(shape) if amb is None else (ka * amb).expand(shape), (kd * dif).expand(shape),
                  (ks * spec).expand(shape), n.new_zeros(shape) if ke is None else ke.expand(shape))
-        return tuple(t if mask is None else torch.where(mask, t, torch.zeros_like(t)) for t in terms)
+        return tuple(t if mask is None else torch.where(mask, t, 0.0) for t in terms)
     total = kd * dif + ks * spec
     if amb is not None:
         total = total + ka * amb
@@ -370,21 +418,21 @@ def _shade_tile(
         total = total + ke
     total = total.expand(shape)
     if mask is not None:
-        total = torch.where(mask, total, bg if bg is not None else torch.zeros_like(total))
+        total = torch.where(mask, total, bg) if bg is not None else torch.where(mask, total, 0.0)
     elif bg is not None:
         total = total + 0 * bg  # background only shows through the mask; keep its gradient defined (zero)
     return (total,)
 
 
-def _tiling(batch: int, pixels: int, num_lights: int) -> tuple[int, int]:
-    """``(pixels per tile, lights per chunk)``."""
+def _tiling(batch: int, pixels: int, num_lights: int) -> tuple[int | None, int | None]:
+    """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go."""
     if torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
-        # One tile and one chunk: a compiled or exported graph then keeps H, W and M dynamic, with no loop
-        # unrolled into it (and the compiler fuses the ops itself).
-        return pixels, max(num_lights, 1)
+        # One tile and one chunk: a compiled or exported graph then keeps B, H, W and M dynamic, with no
+        # loop unrolled into it (and the compiler fuses the ops itself).
+        return None, None
     chunk = max(1, min(num_lights, _LIGHT_CHUNK))
     tile = max(_MIN_TILE_PIXELS, _TILE_ELEMENTS // (batch * chunk))
-    return min(tile, pixels), chunk
+    return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
 
 
 def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_sided: bool,
@@ -392,7 +440,7 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
     """Shade the flat inputs tile by tile; returns flat ``(B, 3, P)`` outputs (one, or four terms)."""
     pixels = x.height * x.width
     per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
-    tile, chunk = _tiling(x.batch, pixels, int(x.lights[0].shape[1]))
+    tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1])
     options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
                    lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
                    batch=x.batch)
@@ -407,7 +455,7 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
             return checkpoint(_shade_tile, *args, *x.lights, use_reentrant=False, **options)
         return _shade_tile(*args, *x.lights, **options)
 
-    if tile >= pixels:
+    if tile is None:
         return run(per_pixel)
 
     def cut(t: Tensor | None, s: int) -> Tensor | None:
