@@ -10,6 +10,8 @@ from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, sh
 
 __version__ = "0.1.0"
 
+from . import onnx  # noqa: E402  (after __version__, which it records; onnx itself is imported lazily)
+
 __all__ = [
     "Lights",
     "Material",
@@ -19,5 +21,6 @@ __all__ = [
     "PhongShading",
     "MODELS",
     "LAMBDA_FORMS",
+    "onnx",
     "__version__",
 ]

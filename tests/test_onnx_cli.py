@@ -1,0 +1,138 @@
+"""The ``torchphong export`` and ``torchphong check`` commands, and torchphong without the [onnx] extra."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from torchphong.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _needs_onnx():
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(scope="module")
+def fast_file(tmp_path_factory):
+    _needs_onnx()
+    path = tmp_path_factory.mktemp("cli") / "fast.onnx"
+    assert main(["export", str(path), "--model", "phong-fast", "--squarings", "4", "--lambda-form", "cross",
+                 "--opset", "17"]) == 0
+    return path
+
+
+class TestExportCommand:
+    def test_smoke(self, fast_file, capsys):
+        import onnx
+
+        meta = {p.key: json.loads(p.value) for p in onnx.load(str(fast_file)).metadata_props
+                if p.key != "torchphong.version"}
+        assert meta["torchphong.model"] == "phong-fast" and meta["torchphong.squarings"] == 4
+        assert meta["torchphong.lambda_form"] == "cross"
+        assert {o.domain: o.version for o in onnx.load(str(fast_file)).opset_import}[""] == 17
+
+    def test_check_flag_and_float16(self, tmp_path, capsys):
+        _needs_onnx()
+        path = tmp_path / "sub" / "half.onnx"
+        assert main(["export", str(path), "--dtype", "float16", "--check"]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"wrote {path} (phong, opset 18, float16")
+        assert "PASS: 8/8 cases" in out and "float16" in out
+
+    def test_exception(self, tmp_path, capsys):
+        _needs_onnx()
+        assert main(["export", str(tmp_path / "x.onnx"), "--opset", "12"]) == 2
+        err = capsys.readouterr().err
+        assert err == "torchphong export: error: opset: expected an ONNX opset in 17..20, got 12\n"
+        assert main(["export", str(tmp_path / "x.onnx"), "--model", "phong-fast", "--squarings", "40"]) == 2
+        assert "squarings" in capsys.readouterr().err
+        with pytest.raises(SystemExit) as exc:
+            main(["export", str(tmp_path / "x.onnx"), "--model", "gouraud"])
+        assert exc.value.code == 2
+        assert not (tmp_path / "x.onnx").exists()
+
+
+class TestCheckCommand:
+    def test_pass_table(self, fast_file, capsys):
+        assert main(["check", str(fast_file), "--threads", "1"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        assert out[0] == f"{fast_file}:"
+        header = out[1].split()
+        assert header[:3] == ["case", "shape", "model"] and "abs" in header and "rel" in header
+        rows = [line for line in out[3:-1]]
+        assert len(rows) == 8 and all(line.rstrip().endswith("pass") for line in rows)
+        assert any("B=3 H=6 W=4 M=8" in r and "phong-fast n=4 cross" in r for r in rows)
+        assert out[-1].startswith("PASS: 8/8 cases within rtol 0.0001, atol 1e-05 (float32, opset 17)")
+
+    def test_fail_exits_nonzero(self, fast_file, capsys, tmp_path):
+        report = tmp_path / "r.json"
+        assert main(["check", str(fast_file), "--model", "blinn-phong", "--shapes", "2,8,8,4", "1x5x6x8",
+                     "--json", str(report)]) == 1
+        out = capsys.readouterr().out
+        assert "FAIL" in out and "B=1 H=5 W=6 M=8" in out
+        data = json.loads(report.read_text())
+        assert data["passed"] is False and len(data["cases"]) == 4
+
+    @pytest.mark.parametrize("content", [None, b"", b"\x00\xff" * 40, "truncated"])
+    def test_bad_file(self, fast_file, tmp_path, capsys, content):
+        path = tmp_path / "bad.onnx"
+        if content == "truncated":
+            path.write_bytes(fast_file.read_bytes()[:2000])
+        elif content is not None:
+            path.write_bytes(content)
+        assert main(["check", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"torchphong check: error: {path}: ")
+        assert "Traceback" not in err
+
+    def test_bad_shapes_argument(self, fast_file, capsys):
+        with pytest.raises(SystemExit) as exc:
+            main(["check", str(fast_file), "--shapes", "1,2,3"])
+        assert exc.value.code == 2
+        assert "expected B,H,W,M" in capsys.readouterr().err
+
+    def test_subprocess_one_line(self, tmp_path):
+        # The installed entry point: one line on stderr, exit 2, no traceback.
+        _needs_onnx()
+        bad = tmp_path / "bad.onnx"
+        bad.write_bytes(b"not an onnx file at all")
+        proc = subprocess.run([sys.executable, "-m", "torchphong", "check", str(bad)], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2
+        assert proc.stderr.count("\n") == 1 and "not a readable ONNX model" in proc.stderr
+
+
+def test_without_the_onnx_extra(tmp_path):
+    # onnx and onnxruntime hidden: torchphong imports, tp.onnx is there, using it names the extra.
+    script = textwrap.dedent("""
+        import sys
+        class Block:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("onnx", "onnxruntime", "onnxscript"):
+                    raise ImportError(f"No module named {name!r}", name=name)
+        sys.meta_path.insert(0, Block())
+        import torchphong as tp
+        x = tp.onnx.example_inputs(1, 2, 3, 1)
+        assert tp.onnx.ShadingGraph()(**x).shape == (1, 3, 2, 3)
+        try:
+            tp.onnx.export("x.onnx")
+        except ImportError as exc:
+            assert "pip install 'torchphong[onnx]'" in str(exc), exc
+        else:
+            raise AssertionError("export worked without onnx")
+        from torchphong.cli import main
+        sys.exit(main(["check", "x.onnx"]))
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("torchphong check: error: torchphong.onnx needs onnx and onnxruntime")
+    assert proc.stderr.count("\n") == 1

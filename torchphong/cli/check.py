@@ -1,0 +1,59 @@
+"""``torchphong check FILE``: run an exported shading graph in onnxruntime against torchphong and print the table.
+
+Exits 0 when every case is within tolerance, 1 when one is not, 2 on bad input (a missing or corrupt file, a
+graph without the shading interface, an unsupported opset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..shading import LAMBDA_FORMS, MODELS
+
+
+def _shape(text: str) -> tuple[int, int, int, int]:
+    parts = text.replace("x", ",").split(",")
+    try:
+        values = tuple(int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (four positive ints), got {text!r}") from None
+    if len(values) != 4 or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (four positive ints), got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check", help="check an exported ONNX file against torchphong in onnxruntime",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", help="the .onnx file")
+    p.add_argument("--shapes", type=_shape, nargs="+", metavar="B,H,W,M",
+                   help="random scenes to run instead of the default cases")
+    p.add_argument("--rtol", type=float, help="relative tolerance (default: by dtype, 1e-4 for float32)")
+    p.add_argument("--atol", type=float, help="absolute tolerance (default: by dtype, 1e-5 for float32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
+    p.add_argument("--json", metavar="OUT", help="also write the report as JSON")
+    g = p.add_argument_group("model options", "for files without torchphong metadata (override it otherwise)")
+    g.add_argument("--model", choices=MODELS)
+    g.add_argument("--squarings", type=int)
+    g.add_argument("--lambda-form", choices=LAMBDA_FORMS)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        from .. import onnx as tponnx
+
+        tponnx._require()
+    except ImportError as exc:
+        raise OSError(str(exc)) from None
+    report = tponnx.validate(args.file, shapes=args.shapes, rtol=args.rtol, atol=args.atol, seed=args.seed,
+                             model=args.model, squarings=args.squarings, lambda_form=args.lambda_form,
+                             threads=args.threads)
+    print(f"{args.file}:")
+    print(report.table())
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report.to_dict(), f, indent=2)
+    return 0 if report.passed else 1

@@ -1,0 +1,46 @@
+"""``torchphong export``: write the shading layer as an ONNX graph with the fixed interface (README, "ONNX export")."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
+
+_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ..onnx import DEFAULT_OPSET, OPSETS
+
+    p = sub.add_parser("export", help="export the shading layer to ONNX", description=__doc__)
+    p.add_argument("out", help="the .onnx file to write (parent folders are created)")
+    p.add_argument("--model", choices=MODELS, default="phong")
+    p.add_argument("--squarings", type=int, default=3, help=f"n for phong-fast, 0..{MAX_SQUARINGS} (default: 3)")
+    p.add_argument("--lambda-form", choices=LAMBDA_FORMS, default="dot", help="lambda for phong-fast")
+    p.add_argument("--two-sided", action="store_true", help="flip normals that face away from the viewer")
+    p.add_argument("--opset", type=int, default=DEFAULT_OPSET,
+                   help=f"ONNX opset, {OPSETS[0]}..{OPSETS[-1]} (default: %(default)s)")
+    p.add_argument("--dtype", choices=sorted(_DTYPES), default="float32", help="input and output dtype")
+    p.add_argument("--check", action="store_true", help="then run the parity check (as torchphong check)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        from .. import onnx as tponnx
+
+        tponnx._require()
+    except ImportError as exc:
+        raise OSError(str(exc)) from None
+    path = tponnx.export(args.out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
+                         opset=args.opset, dtype=_DTYPES[args.dtype])
+    extra = f", squarings={args.squarings}, lambda_form={args.lambda_form}" if args.model == "phong-fast" else ""
+    print(f"wrote {path} ({args.model}{extra}, opset {args.opset}, {args.dtype}, "
+          f"{path.stat().st_size / 1024:.1f} KiB)")
+    if not args.check:
+        return 0
+    report = tponnx.validate(path)
+    print(report.table())
+    return 0 if report.passed else 1
