@@ -25,7 +25,8 @@ MODELS = [
 
 
 def _id(opts: dict) -> str:
-    return opts["model"] + (f"-n{opts['squarings']}-{opts['lambda_form']}" if opts["model"] == "phong-fast" else "")
+    fast = f"-n{opts['squarings']}-{opts['lambda_form']}" if opts["model"] == "phong-fast" else ""
+    return opts["model"] + fast + ("-two-sided" if opts.get("two_sided") else "")
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +171,7 @@ class TestParity:
         path = exported(MODELS[3])
         sess = tponnx.session(path, optimize=True, threads=1)
         graph = tponnx.ShadingGraph(**MODELS[3])
-        for b, h, w, m in [(1, 3, 11, 1), (4, 7, 5, 8), (2, 16, 16, 20)]:
+        for b, h, w, m in [(1, 3, 11, 1), (4, 7, 5, 8), (2, 16, 16, 20), (2, 3, 4, 0)]:
             x = tponnx.example_inputs(b, h, w, m, seed=b + m)
             out = tponnx.run(sess, x)["image"]
             assert out.shape == (b, 3, h, w)
@@ -204,10 +205,45 @@ class TestParity:
         for o in outs[1:]:
             torch.testing.assert_close(o, outs[0], rtol=1e-5, atol=1e-6)
 
+    def test_two_sided(self, exported):
+        opts = {**MODELS[0], "two_sided": True}
+        report = tponnx.validate(exported(opts), threads=1)
+        assert report.passed, report.table()
+        assert "two-sided" in report.cases[0].model
+        assert not tponnx.validate(exported(opts), two_sided=False, threads=1).passed
+
     def test_user_inputs(self, exported):
         x = tponnx.example_inputs(2, 3, 4, 5, seed=7)
         report = tponnx.validate(exported(MODELS[0]), inputs=[x], threads=1)
         assert report.passed and [c.case for c in report.cases] == ["given set 0"] * 2
+
+
+class TestStandardSet:
+    def test_manifest(self, tmp_path):
+        import json
+
+        manifest = tponnx.export_standard_set(tmp_path, opsets=(17,), dtypes=(torch.float16,),
+                                              models=tponnx.STANDARD_MODELS[-1:], threads=1)
+        assert manifest == json.loads((tmp_path / "manifest.json").read_text())
+        assert manifest["passed"] and len(manifest["models"]) == 1
+        entry = manifest["models"][0]
+        assert entry["file"] == "phong-fast-n6-cross-opset17-float16.onnx" and (tmp_path / entry["file"]).exists()
+        assert entry["options"] == {"model": "phong-fast", "squarings": 6, "lambda_form": "cross",
+                                    "two_sided": False, "dtype": "float16"}
+        assert entry["opset"] == 17
+        assert [i["name"] for i in entry["inputs"]] == list(tponnx.INPUT_NAMES)
+        assert entry["inputs"][3] == {"name": "light_position", "shape": ["B", "M", 4], "dtype": "float16"}
+        assert entry["outputs"] == [{"name": "image", "shape": ["B", 3, "H", "W"], "dtype": "float16"}]
+        assert set(entry["versions"]) >= {"torch", "onnx", "onnxruntime", "torchphong"}
+        assert entry["parity"]["passed"] and len(entry["parity"]["cases"]) == 8
+        assert entry["parity"]["rtol"] == tponnx.TOLERANCES[torch.float16]["rtol"]
+        assert "PASS: 8/8" in (tmp_path / "parity_report.txt").read_text()
+
+    def test_exception(self, tmp_path):
+        with pytest.raises(ValueError, match="opsets"):
+            tponnx.export_standard_set(tmp_path, opsets=(15,))
+        with pytest.raises(ValueError, match="dtype"):
+            tponnx.export_standard_set(tmp_path, dtypes=(torch.bfloat16,))
 
 
 class MaterialNet(nn.Module):
@@ -237,17 +273,18 @@ def _net_inputs(b, h, w, m, seed=0):
     return {"photo": photo, **{k: x[k] for k in keep}}
 
 
-class TestComposed:
-    @pytest.fixture(scope="class")
-    def net_file(self, tmp_path_factory):
-        torch.manual_seed(0)
-        net = MaterialNet().eval()
-        axes = {k: v for k, v in tponnx.DYNAMIC_AXES.items() if not k.startswith("material_")}
-        axes["photo"] = {0: "B", 2: "H", 3: "W"}
-        path = tponnx.export_module(net, tmp_path_factory.mktemp("net") / "net.onnx", _net_inputs(2, 6, 9, 3),
-                                    dynamic_axes=axes, opset=18, metadata={"torchphong.network": "MaterialNet"})
-        return net, path
+@pytest.fixture(scope="module")
+def net_file(tmp_path_factory):
+    torch.manual_seed(0)
+    net = MaterialNet().eval()
+    axes = {k: v for k, v in tponnx.DYNAMIC_AXES.items() if not k.startswith("material_")}
+    axes["photo"] = {0: "B", 2: "H", 3: "W"}
+    path = tponnx.export_module(net, tmp_path_factory.mktemp("net") / "net.onnx", _net_inputs(2, 6, 9, 3),
+                                dynamic_axes=axes, opset=18, metadata={"torchphong.network": "MaterialNet"})
+    return net, path
 
+
+class TestComposed:
     def test_one_checked_graph(self, net_file):
         _, path = net_file
         model = tponnx.load(path)  # checker (full_check) and strict shape inference
@@ -264,12 +301,13 @@ class TestComposed:
         assert len(report.cases) == 4 and all(c.finite for c in report.cases)
 
 
-class TestSessionRun:
-    @pytest.fixture(scope="class")
-    def sess(self, tmp_path_factory):
-        path = tponnx.export(tmp_path_factory.mktemp("run") / "p.onnx")
-        return tponnx.session(path, threads=1)
+@pytest.fixture(scope="module")
+def sess(tmp_path_factory):
+    path = tponnx.export(tmp_path_factory.mktemp("run") / "p.onnx")
+    return tponnx.session(path, threads=1)
 
+
+class TestSessionRun:
     def test_smoke(self, sess):
         out = tponnx.run(sess, tponnx.example_inputs(1, 2, 3, 1))
         assert list(out) == ["image"] and out["image"].shape == (1, 3, 2, 3)
@@ -431,7 +469,9 @@ class TestModule:
             tponnx.ShadingGraph("phong-fast", 3, "sum")
         with pytest.raises(TypeError, match="two_sided"):
             tponnx.ShadingGraph(two_sided=1)
-        with pytest.raises(ValueError, match="num_lights: expected an int >= 1"):
-            tponnx.example_inputs(num_lights=0)
+        with pytest.raises(ValueError, match="num_lights: expected an int >= 0"):
+            tponnx.example_inputs(num_lights=-1)
+        with pytest.raises(ValueError, match="height: expected an int >= 1"):
+            tponnx.example_inputs(height=0)
         with pytest.raises(ValueError, match="materials"):
             tponnx.example_inputs(materials="texture")

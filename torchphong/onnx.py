@@ -277,7 +277,7 @@ def example_inputs(
     of the surface and mask about a fifth of the pixels.
 
     Args:
-        batch, height, width, num_lights: ``B``, ``H``, ``W``, ``M``, each >= 1.
+        batch, height, width, num_lights: ``B``, ``H``, ``W`` (>= 1) and ``M`` (>= 0).
         materials: ``"per-pixel"`` (``(B, 3, H, W)`` maps), ``"per-batch"`` (``(B, 3, 1, 1)``) or ``"shared"``
             (batch 1, grey ``(1, 1, 1, 1)`` ambient and specular, ``(1, 3, H, W)`` diffuse, mask ``(1, 1, H, W)``).
         edge_cases: add the cases where the maths has guards: zero-length and back-facing normals, a light on a
@@ -295,9 +295,10 @@ def example_inputs(
         >>> x["light_position"].shape, x["material_diffuse"].shape
         (torch.Size([3, 8, 4]), torch.Size([3, 3, 1, 1]))
     """
-    for name, value in (("batch", batch), ("height", height), ("width", width), ("num_lights", num_lights)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+    for name, value, low in (("batch", batch, 1), ("height", height, 1), ("width", width, 1),
+                             ("num_lights", num_lights, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
     if materials not in ("per-pixel", "per-batch", "shared"):
         raise ValueError(f"materials: expected 'per-pixel', 'per-batch' or 'shared', got {materials!r}")
     _dtype_info(dtype)
@@ -383,8 +384,9 @@ def _add_edge_cases(x: dict[str, Tensor]) -> None:
     if b >= 1:
         p[0, :, i] = x["camera_position"][0]
     i = pixel()                                                # light 0 exactly on a surface point
-    x["light_position"][:, 0, :3] = p[:, :, i]
-    x["light_position"][:, 0, 3] = 1.0
+    if m >= 1:
+        x["light_position"][:, 0, :3] = p[:, :, i]
+        x["light_position"][:, 0, 3] = 1.0
     if m >= 2:                                                 # grazing directional light (L.N = 0 exactly)
         i = pixel()
         n[:, :, i] = torch.tensor([0.0, 0.0, 1.0])
@@ -819,8 +821,8 @@ def _check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str) 
                                      f"{'/'.join(str(a) for a in sorted(allowed - {1})) or 1}, got {shape}")
             elif sizes.setdefault(s, d) != d:
                 raise ValueError(f"{where}: {name}: expected shape {_fmt_spec(spec)} with {s}={sizes[s]}, got {shape}")
-            elif d < 1:
-                raise ValueError(f"{where}: {name}: axis {s} must be >= 1, got {shape}")
+            elif d < (0 if s == "M" else 1):
+                raise ValueError(f"{where}: {name}: axis {s} must be >= {0 if s == 'M' else 1}, got {shape}")
 
 
 # --------------------------------------------------------------------------------------------- parity
@@ -1032,9 +1034,9 @@ def validate(
 
     Args:
         path: the ``.onnx`` file.
-        shapes: ``(B, H, W, M)`` tuples of random scenes to run; default: four cases covering B=1 and 3, H != W,
-            M=1 and 8, per-pixel, per-batch and shared (batch-1) materials, shininess up to 256, masked pixels
-            and the edge cases of :func:`example_inputs`.
+        shapes: ``(B, H, W, M)`` tuples of random scenes to run (``M`` may be 0); default: four cases covering
+            B=1 and 3, H != W, M=1 and 8, per-pixel, per-batch and shared (batch-1) materials, shininess up to
+            256, masked pixels and the edge cases of :func:`example_inputs`.
         inputs: your own input dicts instead (checked against the interface first).
         rtol, atol: default from :data:`TOLERANCES` for the graph's dtype.
         seed: seed of the random inputs.
@@ -1075,8 +1077,9 @@ def validate(
         sets, names = [], []
         for i, s in enumerate(shapes):
             if (not isinstance(s, Sequence) or len(s) != 4
-                    or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in s)):
-                raise ValueError(f"shapes[{i}]: expected (B, H, W, M) with positive ints, got {s!r}")
+                    or any(isinstance(v, bool) or not isinstance(v, int) or v < (0 if j == 3 else 1)
+                           for j, v in enumerate(s))):
+                raise ValueError(f"shapes[{i}]: expected (B, H, W, M) with B, H, W >= 1 and M >= 0, got {s!r}")
             sets.append(example_inputs(*s, dtype=dtype, seed=seed + i))
             names.append("random, per-pixel materials")
         if not sets:
@@ -1190,7 +1193,7 @@ def export_standard_set(
                     progress(f"{path.name}{verdict}")
     manifest = {
         "interface": {"inputs": {k: _fmt_spec(v) for k, v in _SPEC.items()}, "outputs": {"image": _fmt_spec(
-            _OUTPUT_SPEC)}, "dynamic_axes": DYNAMIC_AXES},
+            _OUTPUT_SPEC)}, "dynamic_axes": {k: {str(a): n for a, n in v.items()} for k, v in DYNAMIC_AXES.items()}},
         "versions": _versions(),
         "tolerances": {_DTYPES[d][0]: t for d, t in TOLERANCES.items()},
         "passed": all(e["parity"] is None or e["parity"]["passed"] for e in entries),

@@ -17,9 +17,9 @@ def _shape(text: str) -> tuple[int, int, int, int]:
     try:
         values = tuple(int(p) for p in parts)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected B,H,W,M (four positive ints), got {text!r}") from None
-    if len(values) != 4 or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected B,H,W,M (four positive ints), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, M may be 0), got {text!r}") from None
+    if len(values) != 4 or min(values[:3]) < 1 or values[3] < 0:
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, M may be 0), got {text!r}")
     return values  # type: ignore[return-value]
 
 
