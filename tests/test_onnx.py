@@ -107,7 +107,8 @@ class TestExport:
                                         dynamic_axes=tponnx.DYNAMIC_AXES)
             histograms.append(collections.Counter(n.op_type for n in _graph(path).node))
         assert histograms[0] == histograms[1]
-        assert histograms[0]["Einsum"] == 3  # ambient, diffuse, specular sums over all M lights at once
+        # Ambient, diffuse and specular are summed over all M lights at once by matrix products.
+        assert histograms[0]["MatMul"] + histograms[0]["Einsum"] >= 3
         assert not {"Loop", "Scan", "If", "SequenceConstruct"} & set(histograms[0])
 
     def test_standard_ops_only(self, exported):
@@ -289,7 +290,10 @@ class TestComposed:
         _, path = net_file
         model = tponnx.load(path)  # checker (full_check) and strict shape inference
         ops = collections.Counter(n.op_type for n in model.graph.node)
-        assert ops["Conv"] == 2 and ops["Einsum"] == 3
+        shading = collections.Counter(n.op_type for n in _graph(tponnx.export_module(
+            tponnx.ShadingGraph("phong"), path.parent / "alone.onnx", tponnx.example_inputs(2, 6, 9, 3),
+            dynamic_axes=tponnx.DYNAMIC_AXES)).node)
+        assert ops["Conv"] == 2 and ops["MatMul"] == shading["MatMul"] >= 3
         assert model.graph.input[0].name == "photo" and [o.name for o in model.graph.output] == ["image"]
 
     def test_parity(self, net_file):
