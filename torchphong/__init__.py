@@ -4,6 +4,11 @@ Images are NCHW, ``(B, C, H, W)``, as in kornia. The maths lives in stateless fu
 (:func:`shade`, :func:`shade_terms`); :class:`PhongShading` is a thin ``nn.Module`` over them.
 """
 
+from . import camera as camera
+from . import color as color
+from . import gbuffer as gbuffer
+from . import scene as scene
+from .gbuffer import GBuffer
 from .lights import Lights
 from .material import Material
 from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, shade_terms
@@ -11,6 +16,7 @@ from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, sh
 __version__ = "0.1.0"
 
 __all__ = [
+    "GBuffer",
     "Lights",
     "Material",
     "shade",

@@ -1,22 +1,55 @@
-"""G-buffers: the per-pixel surface description that :func:`torchphong.shade` consumes."""
+"""G-buffers: the per-pixel surface description that :func:`torchphong.shade` consumes, and where they come from.
+
+- :class:`GBuffer`, the dataclass every source returns;
+- :func:`from_mesh`: ray casting triangle meshes (trimesh: Embree through ``embreex`` when installed, its
+  pure-numpy intersector otherwise) seen by kornia ``PinholeCamera`` s;
+- :func:`from_depth`: depth maps unprojected with kornia's own depth geometry
+  (:func:`kornia.geometry.depth.depth_to_3d_v2`, :func:`kornia.geometry.depth.depth_to_normals`).
+
+Every source returns world-frame positions and unit normals facing the side the camera sees, so that
+``gbuffer.shade(camera_position, lights)`` or ``tp.shade(**gbuffer, ...)`` needs nothing else.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
+from kornia.color import rgb_to_linear_rgb
+from kornia.geometry.camera import PinholeCamera
+from kornia.geometry.depth import depth_to_3d_v2, depth_to_normals
+from kornia.geometry.grid import create_meshgrid
+from kornia.geometry.linalg import inverse_transformation
 from torch import Tensor
 
+from ._checks import check_shape, check_tensor
+from .camera import camera_position, check_camera
 from .lights import Lights
 from .material import Material
 from .shading import shade
 
-__all__ = ["GBuffer"]
+if TYPE_CHECKING:  # trimesh is the optional ``[mesh]`` extra: imported when a mesh is used
+    import trimesh
+
+__all__ = ["GBuffer", "from_mesh", "from_depth", "load_meshes", "BACKENDS", "NORMALS", "DEFAULT_MATERIAL",
+           "available_backends"]
 
 # The fields that tp.shade takes by name, in the order ``**gbuffer`` yields them.
 _SHADE_KEYS = ("normal", "position", "mask", "material")
+
+BACKENDS = ("auto", "embree", "numpy")
+NORMALS = ("smooth", "flat", "auto")
+
+# normals="auto" smooths across edges whose faces meet at less than this angle and keeps sharper edges.
+CREASE_DEGREES = 30.0
+
+# What from_mesh shades a mesh with when no material is given (its colours, if any, modulate the diffuse).
+DEFAULT_MATERIAL = Material(ambient=0.1, diffuse=0.8, specular=0.3, shininess=32.0)
 
 
 @dataclass(eq=False)
@@ -31,6 +64,8 @@ class GBuffer:
         face_index: ``(B, 1, H, W)`` int64 index of the face hit (-1 on background), or ``None``.
         material_id: ``(B, 1, H, W)`` int64 material group of the hit (-1 on background), or ``None``.
         material: per-pixel :class:`~torchphong.Material` maps, or ``None``.
+        barycentric: ``(B, 3, H, W)`` barycentric coordinates of the hit in its face (0 on background), or
+            ``None`` (meshes only).
 
     ``tp.shade(**gbuffer, camera_position=..., lights=...)`` passes normal, position, mask and material.
     """
@@ -42,6 +77,7 @@ class GBuffer:
     face_index: Tensor | None = None
     material_id: Tensor | None = None
     material: Material | None = None
+    barycentric: Tensor | None = None
 
     # Mapping protocol, so that ``**gbuffer`` unpacks into tp.shade.
     def keys(self) -> list[str]:
@@ -88,3 +124,507 @@ class GBuffer:
         if material is None:
             raise ValueError("material: this GBuffer has no material maps; pass material=")
         return shade(self.normal, self.position, camera_position, lights, material, mask=self.mask, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------------- meshes
+
+
+def _trimesh():
+    try:
+        import trimesh
+    except ImportError as exc:  # pragma: no cover - trimesh is in every test environment
+        raise ImportError("from_mesh needs trimesh: pip install 'torchphong[mesh]'") from exc
+    return trimesh
+
+
+def available_backends() -> tuple[str, ...]:
+    """The ray casting backends usable here: ``("embree", "numpy")`` with ``embreex`` installed, else ``("numpy",)``.
+
+    Example:
+        >>> "numpy" in available_backends()
+        True
+    """
+    return ("embree", "numpy") if _trimesh().ray.has_embree else ("numpy",)
+
+
+def load_meshes(sources: Any) -> list[trimesh.Trimesh]:
+    """Load mesh files (or pass meshes through) into a flat list of triangle meshes, world frame.
+
+    Args:
+        sources: a path, a ``trimesh.Trimesh``, a ``trimesh.Scene`` (its geometry with the scene graph's
+            transforms applied), or a sequence of those.
+
+    Returns:
+        One ``trimesh.Trimesh`` per geometry, in order.
+
+    Raises:
+        ValueError: a file that does not exist or trimesh cannot read, or a mesh without triangles.
+
+    Example:
+        >>> import trimesh
+        >>> [len(m.faces) for m in load_meshes([trimesh.creation.box(), trimesh.creation.icosphere(1)])]
+        [12, 80]
+    """
+    return [m for group in _load_groups(sources) for m in group]
+
+
+def _load_groups(sources: Any) -> list[list[trimesh.Trimesh]]:
+    """One group of meshes per source (a Scene or a file with several geometries is one group)."""
+    trimesh = _trimesh()
+    if isinstance(sources, (str, Path, trimesh.Trimesh, trimesh.Scene)):
+        sources = [sources]
+    if not isinstance(sources, Sequence) or len(sources) == 0:
+        raise ValueError(f"meshes: expected a mesh, a path or a non-empty sequence of them, got {sources!r}")
+    return [_load_one(s, f"meshes[{i}]") for i, s in enumerate(sources)]
+
+
+def _load_one(source: Any, name: str) -> list[trimesh.Trimesh]:
+    trimesh = _trimesh()
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise ValueError(f"{name}: mesh file {str(path)!r} does not exist")
+        try:
+            source = trimesh.load(path)
+        except Exception as exc:  # trimesh raises many types for unreadable files; report them uniformly
+            raise ValueError(f"{name}: trimesh cannot read {str(path)!r}: {exc}") from exc
+        name = f"{name} ({path.name})"
+    if isinstance(source, trimesh.Scene):
+        meshes = [g for g in source.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
+    elif isinstance(source, trimesh.Trimesh):
+        meshes = [source]
+    else:
+        raise ValueError(f"{name}: expected a triangle mesh (trimesh.Trimesh or Scene), got {type(source).__name__}")
+    meshes = [m for m in meshes if len(m.faces) > 0]
+    if not meshes:
+        raise ValueError(f"{name}: the mesh is empty (no triangles)")
+    return meshes
+
+
+def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` sRGB in [0, 1] to linear, with kornia's transfer function."""
+    t = torch.from_numpy(np.ascontiguousarray(rgb.T, dtype=np.float64))[None, :, :, None]
+    return rgb_to_linear_rgb(t)[0, :, :, 0].T.numpy()
+
+
+class _Colour:
+    """The diffuse colour a mesh carries (vertex, face or UV-texture colours), evaluated at ray hits."""
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        self.kind: str | None = None
+        vis = mesh.visual
+        kind = getattr(vis, "kind", None)
+        if kind == "texture":
+            mat = getattr(vis, "material", None)
+            image = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
+            if getattr(vis, "uv", None) is not None and image is not None:
+                self.kind, self.uv, self.image = "texture", np.asarray(vis.uv, dtype=np.float64), image
+                self.faces = np.asarray(mesh.faces)
+            elif mat is not None:
+                self.kind = "constant"
+                self.value = _srgb_to_linear(np.asarray(mat.main_color[:3], dtype=np.float64)[None] / 255.0)
+        elif kind == "vertex":
+            self.kind = "vertex"
+            self.value = _srgb_to_linear(np.asarray(vis.vertex_colors[:, :3], dtype=np.float64) / 255.0)
+            self.faces = np.asarray(mesh.faces)
+        elif kind == "face":
+            self.kind = "face"
+            self.value = _srgb_to_linear(np.asarray(vis.face_colors[:, :3], dtype=np.float64) / 255.0)
+
+    def __call__(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray | None:
+        """Linear RGB ``(n, 3)`` at hits on local faces ``face`` with barycentric coordinates ``bary``."""
+        if self.kind == "vertex":
+            return np.einsum("nk,nkc->nc", bary, self.value[self.faces[face]])
+        if self.kind == "face":
+            return self.value[face]
+        if self.kind == "constant":
+            return np.broadcast_to(self.value, (len(face), 3))
+        if self.kind == "texture":
+            uv = np.einsum("nk,nkc->nc", bary, self.uv[self.faces[face]])
+            rgba = _trimesh().visual.uv_to_interpolated_color(uv, self.image)
+            return _srgb_to_linear(np.asarray(rgba[:, :3], dtype=np.float64) / 255.0)
+        return None
+
+
+class _PackedScene:
+    """The meshes of one scene packed into one triangle soup for one ray-casting structure."""
+
+    def __init__(self, groups: list[list[trimesh.Trimesh]], normals: Sequence[str], backend: str) -> None:
+        trimesh = _trimesh()
+        meshes = [m for g in groups for m in g]
+        self.group_of_mesh = np.array([i for i, g in enumerate(groups) for _ in g], dtype=np.int64)
+        self.face_offset = np.cumsum([0] + [len(m.faces) for m in meshes])
+        self.vertex_offset = np.cumsum([0] + [len(m.vertices) for m in meshes])
+        self.colours = [_Colour(m) for m in meshes]
+        self.has_colour = any(c.kind is not None for c in self.colours)
+        self.faces = np.concatenate([np.asarray(m.faces) + o for m, o in zip(meshes, self.vertex_offset)])
+        self.vertices = np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in meshes])
+        self.face_normals = np.concatenate([m.face_normals for m in meshes])
+        # (F, 3, 3): the normal at each corner of each face, interpolated across the face at the hits.
+        self.corner_normals = np.concatenate([_corner_normals(m, normals[g]) for m, g in zip(meshes,
+                                                                                             self.group_of_mesh)])
+        # (intersector, face offset) pairs. Embree gets all meshes in one structure. trimesh's numpy intersector
+        # gathers candidate triangles along each ray's bounding box, so it runs far faster mesh by mesh (a large
+        # ground plane next to a small detailed object would otherwise make every ray test the object).
+        if backend == "numpy" or (backend == "auto" and not trimesh.ray.has_embree) or len(meshes) == 1:
+            # A single mesh is the caller's own object, so trimesh's cached intersector is reused.
+            self.parts = [(_intersector(m, backend), o) for m, o in zip(meshes, self.face_offset)]
+        else:
+            soup = trimesh.Trimesh(self.vertices, self.faces, process=False)
+            self.parts = [(_intersector(soup, backend), 0)]
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+        """Ray cast ``n`` rays; return per-ray arrays (float64 geometry, -1 ids where nothing was hit)."""
+        trimesh = _trimesh()
+        n = len(origins)
+        best = np.full(n, np.inf)
+        loc = np.zeros((n, 3))
+        tri = np.full(n, -1, dtype=np.int64)
+        for intersector, offset in self.parts:
+            p_loc, p_ray, p_tri = intersector.intersects_location(origins, directions, multiple_hits=False)
+            dist = np.einsum("nc,nc->n", p_loc - origins[p_ray], directions[p_ray])
+            # First hit per ray: a backend may report a ray twice, and parts compete for the nearest.
+            if len(p_ray) > 1 and not bool(np.all(p_ray[1:] > p_ray[:-1])):
+                order = np.lexsort((dist, p_ray))
+                p_ray, keep = np.unique(p_ray[order], return_index=True)
+                keep = order[keep]
+            else:
+                keep = np.arange(len(p_ray))
+            closer = dist[keep] < best[p_ray]
+            sel, keep = p_ray[closer], keep[closer]
+            best[sel], loc[sel], tri[sel] = dist[keep], p_loc[keep], p_tri[keep] + offset
+        ray = np.flatnonzero(tri >= 0)
+        loc, tri = loc[ray], tri[ray]
+        out = {
+            "position": np.zeros((n, 3)), "normal": np.zeros((n, 3)), "bary": np.zeros((n, 3)),
+            "face": np.full(n, -1, dtype=np.int64), "group": np.full(n, -1, dtype=np.int64),
+            "colour": np.ones((n, 3)),
+        }
+        if len(ray) == 0:
+            return out
+        corners = self.vertices[self.faces[tri]]
+        bary = trimesh.triangles.points_to_barycentric(corners, loc)
+        mesh_of_face = np.searchsorted(self.face_offset, tri, side="right") - 1
+        smooth = np.einsum("nk,nkc->nc", bary, self.corner_normals[tri])
+        length = np.linalg.norm(smooth, axis=1, keepdims=True)
+        # Where interpolated corner normals cancel out (degenerate smoothing) the face normal stands in.
+        normal = np.where(length < 1e-8, self.face_normals[tri], smooth / np.maximum(length, 1e-12))
+        out["position"][ray] = loc
+        out["normal"][ray] = normal
+        out["bary"][ray] = bary
+        out["face"][ray] = tri
+        out["group"][ray] = self.group_of_mesh[mesh_of_face]
+        if self.has_colour:
+            for i, colour in enumerate(self.colours):
+                sel = mesh_of_face == i
+                if colour.kind is None or not sel.any():
+                    continue
+                out["colour"][ray[sel]] = colour(tri[sel] - self.face_offset[i], bary[sel])
+        return out
+
+
+def _corner_normals(mesh: trimesh.Trimesh, mode: str) -> np.ndarray:
+    """``(F, 3, 3)`` normals at the face corners for ``normals=mode``."""
+    faces = np.asarray(mesh.faces)
+    face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    if mode == "flat":
+        return np.repeat(face_normals[:, None], 3, axis=1)
+    if mode == "smooth":
+        return np.asarray(mesh.vertex_normals, dtype=np.float64)[faces]
+    # "auto": at each corner, the area-weighted mean of the normals of the faces around that vertex that lie
+    # within the crease angle of this face's normal, so box edges stay sharp and curved surfaces smooth.
+    incident = np.asarray(mesh.vertex_faces)[faces]  # (F, 3, K), -1 padded
+    valid = incident >= 0
+    neighbour = face_normals[incident.clip(0)]  # (F, 3, K, 3)
+    close = np.einsum("fc,fjkc->fjk", face_normals, neighbour) >= np.cos(np.radians(CREASE_DEGREES))
+    weight = np.where(valid & close, np.asarray(mesh.area_faces)[incident.clip(0)], 0.0)
+    total = np.einsum("fjk,fjkc->fjc", weight, neighbour)
+    length = np.linalg.norm(total, axis=-1, keepdims=True)
+    return np.where(length > 0, total / np.maximum(length, 1e-300), face_normals[:, None])
+
+
+def _intersector(geometry: trimesh.Trimesh, backend: str):
+    trimesh = _trimesh()
+    if backend == "numpy":
+        return trimesh.ray.ray_triangle.RayMeshIntersector(geometry)
+    # ``geometry.ray`` is trimesh's cached intersector: Embree when embreex is importable.
+    ray = geometry.ray
+    is_embree = type(ray).__module__.endswith("ray_pyembree")
+    if backend == "embree" and not is_embree:  # pragma: no cover - embreex is importable whenever has_embree
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+        return RayMeshIntersector(geometry)
+    return ray
+
+
+def _check_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "embree" and not _trimesh().ray.has_embree:
+        raise ValueError("backend: 'embree' needs the embreex package (pip install 'torchphong[fast]'); "
+                         "use backend='numpy' or 'auto'")
+    return backend
+
+
+def _per_group(value: Any, name: str, count: int) -> list:
+    if isinstance(value, (list, tuple)):
+        if len(value) != count:
+            raise ValueError(f"{name}: expected one entry per mesh source ({count}), got {len(value)}")
+        return list(value)
+    return [value] * count
+
+
+def _material_value(value: Any, name: str, channels: int, dtype: torch.dtype, device) -> Tensor:
+    """A per-mesh material constant as a ``(channels,)`` tensor (gradients flow to a tensor given)."""
+    if isinstance(value, Tensor):
+        if value.dim() > 1 or (value.dim() == 1 and value.shape[0] not in (1, channels)):
+            raise ValueError(f"{name}: a per-mesh material value must be a float, a 0-d or a ({channels},) tensor, "
+                             f"got shape {tuple(value.shape)}")
+        return value.to(dtype=dtype, device=device).reshape(-1).expand(channels)
+    return torch.full((channels,), float(value), dtype=dtype, device=device)
+
+
+def _material_maps(materials: list[Material], group: Tensor, colour: Tensor | None, mask: Tensor) -> Material:
+    """Per-pixel material maps from one material per group, indexed by ``group`` ``(B, H, W)``."""
+    dtype, device = mask.dtype, mask.device
+    idx = group.clamp_min(0)
+
+    def gather(field: str, channels: int) -> Tensor:
+        table = torch.stack([_material_value(getattr(m, field) if getattr(m, field) is not None else 0.0,
+                                             f"materials[{i}].{field}", channels, dtype, device)
+                             for i, m in enumerate(materials)])
+        return table[idx].permute(0, 3, 1, 2) * mask
+
+    diffuse = gather("diffuse", 3)
+    if colour is not None:
+        diffuse = diffuse * colour
+    emission = gather("emission", 3) if any(m.emission is not None for m in materials) else None
+    return Material(ambient=gather("ambient", 3), diffuse=diffuse, specular=gather("specular", 3),
+                    shininess=gather("shininess", 1), emission=emission)
+
+
+def _scene_groups(meshes: Any, batch: int) -> list[list[list[trimesh.Trimesh]]]:
+    """Scenes (each a list of groups of meshes): one shared scene, or one per batch element."""
+    per_scene = isinstance(meshes, (list, tuple)) and len(meshes) > 0 and all(
+        isinstance(s, (list, tuple)) for s in meshes)
+    if not per_scene:
+        return [_load_groups(meshes)]
+    if len(meshes) not in (1, batch):
+        raise ValueError(f"meshes: expected one scene or one per camera ({batch}), got {len(meshes)} scenes")
+    scenes = [_load_groups(s) for s in meshes]
+    if len({len(s) for s in scenes}) != 1:
+        raise ValueError(f"meshes: every scene needs the same number of mesh sources (materials are per source), "
+                         f"got {[len(s) for s in scenes]}")
+    return scenes
+
+
+def from_mesh(
+    meshes: Any,
+    camera: PinholeCamera,
+    *,
+    materials: Material | Sequence[Material] | None = None,
+    normals: str | Sequence[str] = "smooth",
+    colors: bool = True,
+    backend: str = "auto",
+    progress: bool = False,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> GBuffer:
+    r"""Ray cast triangle meshes into a batched :class:`GBuffer`, one image per camera.
+
+    One ray per pixel centre (kornia's convention: pixel ``(u, v)`` at integer ``(u, v)``) from each camera
+    centre; the first hit gives the pixel's surface. Geometry is computed in float64 (Embree finds the triangle
+    in float32; the hit point is then intersected with that triangle's plane in float64) and cast to ``dtype``.
+
+    Args:
+        meshes: the scene: a mesh file path (anything ``trimesh.load`` reads: OBJ, PLY, GLB, STL, ...), a
+            ``trimesh.Trimesh``, a ``trimesh.Scene``, or a sequence of those (the *mesh sources*). A sequence of
+            such sequences is one scene per camera (all with the same number of sources). World frame.
+        camera: kornia ``PinholeCamera`` with ``B`` cameras sharing one image size ``(H, W)`` (see
+            :mod:`torchphong.camera` for look-at and pose constructors).
+        materials: one :class:`~torchphong.Material` for every source, or one per source; each field a float,
+            a 0-d tensor or a ``(3,)`` tensor (gradients reach tensors given). Default: ambient 0.1, diffuse 0.8,
+            specular 0.3, shininess 32.
+        normals: ``"smooth"`` (vertex normals, ``mesh.vertex_normals``, interpolated with barycentric weights
+            and renormalised), ``"flat"`` (face normals) or ``"auto"`` (smooth across edges whose faces meet at
+            less than 30 degrees, sharp at the others: curved surfaces and boxes alike); one for all sources or
+            one per source.
+        colors: multiply the diffuse constant by the colour the mesh carries where it has one: vertex colours
+            (interpolated), face colours, or a UV-mapped texture (bilinear), sRGB converted to linear with kornia.
+        backend: ``"embree"`` (``embreex``, the ``[fast]`` extra), ``"numpy"`` (trimesh's pure-numpy
+            intersector: no extra dependency, much slower on large images) or ``"auto"`` (Embree when available).
+        progress: show a progress bar (tqdm) over the batch.
+        device: device of the result; default the camera's.
+        dtype: floating point dtype of the result.
+
+    Returns:
+        A :class:`GBuffer` with ``(B, 3, H, W)`` ``position`` (world frame) and unit ``normal`` (the mesh's
+        orientation: outward for a closed mesh; 0 on background), ``(B, 1, H, W)`` bool ``mask``, ``depth``
+        (camera-frame z, 0 on background), int64 ``face_index`` (index into the scene's faces, sources
+        concatenated in order; -1 on background) and ``material_id`` (index of the mesh source; -1 on
+        background), ``(B, 3, H, W)`` ``barycentric``, and per-pixel ``material`` maps (0 on background).
+        A camera that sees nothing gives an empty mask, not an error.
+
+    Raises:
+        ValueError: a missing or unreadable file, an empty mesh, a zero-size image, a non-positive focal length,
+            an unknown backend or normals mode, or a material list of the wrong length.
+
+    Example:
+        >>> import trimesh
+        >>> from torchphong.camera import look_at
+        >>> cam = look_at((0.0, 0.0, 4.0), height=32, width=32)
+        >>> g = from_mesh(trimesh.creation.icosphere(), cam)
+        >>> g.normal.shape, bool(g.mask[0, 0, 16, 16]), bool(g.mask[0, 0, 0, 0])
+        (torch.Size([1, 3, 32, 32]), True, False)
+    """
+    height, width = check_camera(camera)
+    _check_backend(backend)
+    batch = camera.batch_size
+    scenes = _scene_groups(meshes, batch)
+    count = len(scenes[0])
+    normals_list = _per_group(normals, "normals", count)
+    for i, mode in enumerate(normals_list):
+        if mode not in NORMALS:
+            raise ValueError(f"normals[{i}]: expected one of {NORMALS}, got {mode!r}")
+    mats = _per_group(DEFAULT_MATERIAL if materials is None else materials, "materials", count)
+    for i, m in enumerate(mats):
+        if not isinstance(m, Material):
+            raise TypeError(f"materials[{i}]: expected a torchphong.Material, got {type(m).__name__}")
+    device = camera.device() if device is None else torch.device(device)
+    # Validate the material constants before the ray casting, so bad input fails fast.
+    for i, m in enumerate(mats):
+        for field, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("shininess", 1), ("emission", 3)):
+            if getattr(m, field) is not None:
+                _material_value(getattr(m, field), f"materials[{i}].{field}", ch, dtype, device)
+
+    packed = [_PackedScene(s, normals_list, backend) for s in scenes]
+
+    # Rays through the pixel centres, with kornia's unprojection, in float64.
+    cam64 = PinholeCamera(camera.intrinsics.detach().double(), camera.extrinsics.detach().double(),
+                          camera.height, camera.width)
+    uv = create_meshgrid(height, width, normalized_coordinates=False, dtype=torch.float64)
+    uv = uv.reshape(1, -1, 2).expand(batch, -1, -1)
+    far = cam64.unproject(uv, torch.ones(batch, height * width, 1, dtype=torch.float64))
+    origin = camera_position(cam64)
+    forward = cam64.rotation_matrix[:, 2]  # the camera's z axis in world coordinates
+    directions = (far - origin[:, None]).numpy()
+    origins = origin.numpy()
+
+    steps = range(batch)
+    if progress and batch > 1:
+        from tqdm.auto import tqdm
+        steps = tqdm(steps, desc="ray casting", unit="view")
+    hits = []
+    for b in steps:
+        scene = packed[b if len(packed) > 1 else 0]
+        o = np.broadcast_to(origins[b], directions[b].shape)
+        hits.append(scene.cast(o, directions[b]))
+
+    def stack(key: str) -> np.ndarray:
+        return np.stack([h[key] for h in hits]).reshape(batch, height, width, -1)
+
+    def image(a: np.ndarray) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).to(device)
+
+    group = image(stack("group"))
+    mask = group >= 0
+    position = image(stack("position"))
+    depth = ((position - origin.to(device)[:, :, None, None]) * forward.to(device)[:, :, None, None]).sum(1,
+                                                                                                        True)
+    depth = torch.where(mask, depth, torch.zeros_like(depth))
+    fmask = mask.to(dtype)
+    colour = image(stack("colour")).to(dtype) if any(p.has_colour for p in packed) and colors else None
+    return GBuffer(
+        position=position.to(dtype),
+        normal=image(stack("normal")).to(dtype),
+        mask=mask,
+        depth=depth.to(dtype),
+        face_index=image(stack("face")),
+        material_id=group,
+        material=_material_maps(mats, group[:, 0], colour, fmask),
+        barycentric=image(stack("bary")).to(dtype),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------- depth maps
+
+
+def from_depth(
+    depth: Tensor,
+    camera: PinholeCamera | Tensor,
+    *,
+    mask: Tensor | None = None,
+    material: Material | None = None,
+) -> GBuffer:
+    r"""Positions and normals from a depth map, with kornia's depth geometry; differentiable in ``depth``.
+
+    Points come from :func:`kornia.geometry.depth.depth_to_3d_v2` and normals from
+    :func:`kornia.geometry.depth.depth_to_normals` (Sobel tangents of the point map), flipped to face the camera
+    and, for a ``PinholeCamera``, rotated into the world frame.
+
+    Args:
+        depth: ``(B, 1, H, W)`` camera-frame z (kornia's convention), ``H, W >= 2``. Pixels with depth
+            ``<= 0`` or not finite are background.
+        camera: a kornia ``PinholeCamera`` (results in its world frame; batch 1 or ``B``), or ``(B, 3, 3)`` /
+            ``(B, 4, 4)`` intrinsics (results in the camera frame: x right, y down, z forward).
+        mask: ``(B, 1, H, W)`` bool; ``False`` marks more background pixels (for instance a segmentation).
+        material: material to attach as ``gbuffer.material`` (for ``gbuffer.shade``).
+
+    Returns:
+        A :class:`GBuffer` with ``(B, 3, H, W)`` ``position`` and unit ``normal`` facing the camera (0 on
+        background), ``(B, 1, H, W)`` bool ``mask`` and ``depth`` (0 on background), in ``depth.dtype``.
+
+    Note:
+        Sobel normals mix the neighbours of a pixel: within one pixel of a depth discontinuity (a silhouette)
+        they are not the surface's. Gradients are exactly 0 on background pixels and finite elsewhere.
+
+    Example:
+        >>> K = torch.tensor([[[20.0, 0.0, 7.5], [0.0, 20.0, 7.5], [0.0, 0.0, 1.0]]])
+        >>> g = from_depth(torch.full((1, 1, 16, 16), 2.0), K)
+        >>> g.normal[0, :, 8, 8].tolist()  # a fronto-parallel plane faces the camera (-z in the camera frame)
+        [-0.0, -0.0, -1.0]
+    """
+    check_tensor(depth, "depth")
+    check_shape(depth, "depth", ["B", 1, "H", "W"])
+    b, _, h, w = depth.shape
+    if h < 2 or w < 2:
+        raise ValueError(f"depth: expected H, W >= 2 (normals need two tangent directions), got {h}x{w}")
+    extrinsics = None
+    if isinstance(camera, PinholeCamera):
+        ch, cw = check_camera(camera)
+        if (ch, cw) != (h, w):
+            raise ValueError(f"camera: image size {ch}x{cw} does not match depth {h}x{w}")
+        intrinsics, extrinsics = camera.intrinsics[:, :3, :3], camera.extrinsics
+    elif isinstance(camera, Tensor):
+        check_tensor(camera, "camera")
+        if camera.dim() != 3 or camera.shape[-2:] not in ((3, 3), (4, 4)):
+            raise ValueError(f"camera: expected a PinholeCamera or (B, 3, 3) / (B, 4, 4) intrinsics, "
+                             f"got shape {tuple(camera.shape)}")
+        intrinsics = camera[:, :3, :3]
+        if not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+            fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
+            if not bool(((fx > 0) & (fy > 0)).all()):
+                raise ValueError(f"camera: expected positive focal lengths, got fx={fx.tolist()} fy={fy.tolist()}")
+    else:
+        raise TypeError(f"camera: expected a PinholeCamera or an intrinsics tensor, got {type(camera).__name__}")
+    if intrinsics.shape[0] not in (1, b):
+        raise ValueError(f"camera: batch size {intrinsics.shape[0]} does not match depth batch {b}")
+    intrinsics = intrinsics.to(depth.dtype).expand(b, 3, 3)
+
+    valid = torch.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        if not isinstance(mask, Tensor) or mask.shape != depth.shape:
+            raise ValueError(f"mask: expected a {tuple(depth.shape)} tensor, got "
+                             f"{tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__}")
+        valid = valid & mask.bool()
+    # Background depth becomes 0 *before* the geometry, so NaN/Inf never reach it (nor its gradient).
+    d = torch.where(valid, depth, torch.zeros_like(depth))
+    points = depth_to_3d_v2(d[:, 0], intrinsics).permute(0, 3, 1, 2)  # (B, 3, H, W), camera frame
+    normal = -depth_to_normals(d, intrinsics)  # kornia's normals point away from the camera
+    if extrinsics is not None:
+        cam_to_world = inverse_transformation(extrinsics.to(depth.dtype)).expand(b, 4, 4)
+        rot, trans = cam_to_world[:, :3, :3], cam_to_world[:, :3, 3]
+        points = torch.einsum("bij,bjhw->bihw", rot, points) + trans[:, :, None, None]
+        normal = torch.einsum("bij,bjhw->bihw", rot, normal)
+    zero = torch.zeros((), dtype=depth.dtype, device=depth.device)
+    return GBuffer(position=torch.where(valid, points, zero), normal=torch.where(valid, normal, zero), mask=valid,
+                   depth=d, material=material)

@@ -1,0 +1,269 @@
+"""``torchphong render``: ray cast meshes (or the built-in default scene) into a G-buffer, shade it, write a PNG.
+
+With no MESH it renders the default scene: a sphere, a torus and a box on a ground plane under three coloured
+lights. Each stage's time is printed; ``--views N`` renders an orbit of N cameras as one batch (with a progress
+bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from ..camera import camera_position, look_at
+from ..color import difference_image, image_grid, save_png, to_srgb
+from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, available_backends, from_mesh, load_meshes
+from ..lights import Lights
+from ..material import Material
+from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET, default_lights, default_materials, default_meshes
+from ..shading import MODELS
+
+_EPILOG = """\
+light SPEC is KIND:X,Y,Z[:R,G,B]: a point or spot light at X,Y,Z (a spot aims at the camera target) or a
+directional light shining from direction X,Y,Z; R,G,B is its colour (default 1,1,1). Repeat --light for more.
+
+examples:
+  torchphong render                                   the default scene
+  torchphong render bunny.obj --out bunny.png --size 512 512 --model blinn-phong
+  torchphong render a.glb b.ply --light point:2,3,4:1,0.8,0.6 --light directional:-1,1,1:0.2,0.3,0.5
+  torchphong render --compare --views 4               an orbit, three models and |phong - phong-fast|
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="ray cast meshes (or the built-in scene), shade them and write a PNG",
+                       description=__doc__, epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("meshes", nargs="*", metavar="MESH", help="mesh files trimesh reads (OBJ, PLY, GLB, STL, ...); "
+                   "none: the default scene")
+    p.add_argument("--out", default="torchphong-render.png", help="PNG file to write (default: %(default)s)")
+    p.add_argument("--size", type=int, nargs=2, default=(256, 384), metavar=("H", "W"),
+                   help="image size in pixels (default: %(default)s)")
+    cam = p.add_argument_group("camera (default: framing the meshes from the front, slightly above)")
+    cam.add_argument("--eye", type=float, nargs=3, metavar=("X", "Y", "Z"), help="camera centre, world frame")
+    cam.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="point looked at")
+    cam.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"))
+    cam.add_argument("--fov", type=float, default=DEFAULT_FOV, help="vertical field of view, degrees")
+    cam.add_argument("--focal", type=float, help="focal length in pixels (instead of --fov)")
+    cam.add_argument("--views", type=int, default=1, help="N cameras orbiting the target, one batch")
+    lit = p.add_argument_group("lights (default: a warm point, a cool directional and a green spot light)")
+    lit.add_argument("--light", action="append", default=[], metavar="SPEC", help="KIND:X,Y,Z[:R,G,B]; repeatable")
+    lit.add_argument("--lights", type=int, metavar="N", help="N lights of --light-kind on a ring above the scene")
+    lit.add_argument("--light-kind", choices=("point", "directional", "spot"), default="point")
+    lit.add_argument("--light-color", default="1,1,1", metavar="R,G,B", help="colour of the --lights ring")
+    lit.add_argument("--ambient-light", default="0.1,0.1,0.12", metavar="R,G,B")
+    mat = p.add_argument_group("material (applies to every mesh; default: the mesh colours, or the scene's)")
+    mat.add_argument("--diffuse", metavar="R,G,B", help="k_d, one value or three")
+    mat.add_argument("--specular", metavar="R,G,B", help="k_s")
+    mat.add_argument("--ambient", metavar="R,G,B", help="k_a")
+    mat.add_argument("--shininess", type=float, help="alpha >= 0")
+    normals = p.add_mutually_exclusive_group()
+    normals.add_argument("--flat", action="store_const", const="flat", dest="normals", default="auto",
+                         help="flat face normals (default: smooth, sharp at edges over 30 degrees)")
+    normals.add_argument("--smooth", action="store_const", const="smooth", dest="normals",
+                         help="smooth vertex normals everywhere, as stored in the mesh")
+    p.add_argument("--model", choices=MODELS, default="phong")
+    p.add_argument("--compare", action="store_true", help="phong, blinn-phong, phong-fast and |phong - phong-fast|")
+    p.add_argument("--diff-gain", type=float, default=4.0, help="gain of the --compare difference image")
+    p.add_argument("--exposure", type=float, default=1.0)
+    p.add_argument("--background", default="0.02,0.022,0.03", metavar="R,G,B")
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help="ray casting: embree, numpy or auto")
+    p.add_argument("--device", default="cpu", help="torch device for shading (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or timings")
+    p.set_defaults(run=run)
+
+
+# ---------------------------------------------------------------------------------------------------- parsing
+
+
+def _floats(text: str, name: str, counts: Sequence[int] = (1, 3)) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{name}: expected {' or '.join(map(str, counts))} comma-separated numbers, got {text!r}"
+                         ) from None
+    if len(values) not in counts or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name}: expected {' or '.join(map(str, counts))} finite comma-separated numbers, "
+                         f"got {text!r}")
+    return values * 3 if len(values) == 1 and 3 in counts else values
+
+
+def _colour(text: str, name: str) -> torch.Tensor:
+    values = _floats(text, name)
+    if any(v < 0 for v in values):
+        raise ValueError(f"{name}: expected non-negative colour values, got {text!r}")
+    return torch.tensor(values)
+
+
+def _parse_light(spec: str, target: torch.Tensor) -> Lights:
+    parts = spec.split(":")
+    if len(parts) not in (2, 3) or parts[0] not in ("point", "directional", "spot"):
+        raise ValueError(f"--light: expected KIND:X,Y,Z[:R,G,B] with KIND point, directional or spot, got {spec!r}")
+    xyz = torch.tensor(_floats(parts[1], f"--light {spec!r} position", (3,))).view(1, 1, 3)
+    colour = (_colour(parts[2], f"--light {spec!r} colour") if len(parts) == 3 else torch.ones(3)).view(1, 1, 3)
+    return _light(parts[0], xyz, colour, target)
+
+
+def _light(kind: str, xyz: torch.Tensor, colour: torch.Tensor, target: torch.Tensor) -> Lights:
+    if kind == "point":
+        return Lights.point(xyz, colour, colour)
+    if kind == "directional":
+        if float(xyz.norm()) == 0:
+            raise ValueError("--light: a directional light needs a non-zero direction")
+        return Lights.directional(xyz, colour, colour)
+    return Lights.spot(xyz, target.view(1, 1, 3) - xyz, 30.0, 4.0, colour, colour)
+
+
+def _lights(args: argparse.Namespace, center: torch.Tensor, radius: float, target: torch.Tensor) -> Lights:
+    sets = [_parse_light(s, target) for s in args.light]
+    if args.lights is not None:
+        if args.lights <= 0:
+            raise ValueError(f"--lights: expected a positive count, got {args.lights}")
+        colour = _colour(args.light_color, "--light-color").view(1, 1, 3) / args.lights ** 0.5
+        for i in range(args.lights):
+            a = 2 * math.pi * (i + 0.5) / args.lights
+            offset = torch.tensor([math.cos(a), 1.0, math.sin(a)]) * 3.0 * radius
+            xyz = offset.view(1, 1, 3) if args.light_kind == "directional" else (center + offset).view(1, 1, 3)
+            sets.append(_light(args.light_kind, xyz, colour, target))
+    if not sets:
+        return default_lights(center.tolist(), scale=radius / 1.6)
+    return Lights.cat(sets)
+
+
+def _material_overrides(args: argparse.Namespace) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for field in ("diffuse", "specular", "ambient"):
+        text = getattr(args, field)
+        if text is not None:
+            out[field] = _colour(text, f"--{field}")
+    if args.shininess is not None:
+        if not args.shininess >= 0:
+            raise ValueError(f"--shininess: expected >= 0, got {args.shininess}")
+        out["shininess"] = args.shininess
+    return out
+
+
+def _orbit(eye: np.ndarray, target: np.ndarray, up: np.ndarray, views: int) -> np.ndarray:
+    """``views`` eyes rotated about the ``up`` axis through ``target`` (Rodrigues' rotation)."""
+    k = up / np.linalg.norm(up)
+    v = eye - target
+    eyes = []
+    for i in range(views):
+        a = 2 * math.pi * i / views
+        eyes.append(target + v * math.cos(a) + np.cross(k, v) * math.sin(a) + k * np.dot(k, v) * (1 - math.cos(a)))
+    return np.stack(eyes)
+
+
+# ---------------------------------------------------------------------------------------------------- command
+
+
+def run(args: argparse.Namespace) -> int:
+    h, w = args.size
+    if h <= 0 or w <= 0:
+        raise ValueError(f"--size: expected a positive H W, got {h} {w}")
+    if args.views <= 0:
+        raise ValueError(f"--views: expected a positive count, got {args.views}")
+    if args.focal is not None and not args.focal > 0:
+        raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
+    if args.focal is None and not 0 < args.fov < 180:
+        raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
+    if not (math.isfinite(args.exposure) and args.exposure > 0):
+        raise ValueError(f"--exposure: expected a positive number, got {args.exposure}")
+    background = _colour(args.background, "--background")
+    ambient_light = _colour(args.ambient_light, "--ambient-light")
+    overrides = _material_overrides(args)
+    device = torch.device(args.device)
+    timings: list[tuple[str, float, str]] = []
+
+    # Stage 1: the meshes and their materials.
+    t0 = time.perf_counter()
+    if args.meshes:
+        meshes = load_meshes(args.meshes)
+        what = ", ".join(args.meshes)
+        base = DEFAULT_MATERIAL
+        materials = Material(**{**{f: getattr(base, f) for f in ("ambient", "diffuse", "specular", "shininess")},
+                                **overrides})
+        normals = args.normals
+        lo = np.min([m.bounds[0] for m in meshes], axis=0)
+        hi = np.max([m.bounds[1] for m in meshes], axis=0)
+        center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2) or 1.0
+        # Frame the bounding sphere: at this distance it just fits the narrower field of view.
+        focal = args.focal or 0.5 * h / math.tan(math.radians(args.fov) / 2)
+        half_fov = math.atan(0.5 * min(h, w) / focal)
+        direction = np.array([0.0, 0.35, 1.0]) / np.linalg.norm([0.0, 0.35, 1.0])
+        default_eye = center + direction * radius / math.tan(half_fov)
+        default_target = center
+    else:
+        meshes = default_meshes()
+        what = "the default scene"
+        materials = [Material(**{**{f: getattr(m, f) for f in ("ambient", "diffuse", "specular", "shininess")},
+                                 **overrides}) for m in default_materials()]
+        normals = args.normals
+        center, radius = np.array(DEFAULT_TARGET), 1.6
+        default_eye, default_target = np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET)
+    eye = np.array(args.eye, dtype=np.float64) if args.eye else default_eye
+    target = np.array(args.target, dtype=np.float64) if args.target else default_target
+    up = np.array(args.up, dtype=np.float64)
+    camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
+                     torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
+                     dtype=torch.float64)
+    lights = _lights(args, torch.tensor(center, dtype=torch.float32), radius, torch.tensor(target,
+                                                                                          dtype=torch.float32))
+    faces = sum(len(m.faces) for m in meshes)
+    timings.append(("load meshes", time.perf_counter() - t0, f"{len(meshes)} meshes, {faces} faces"))
+
+    # Stage 2: the G-buffer.
+    t0 = time.perf_counter()
+    g = from_mesh(meshes, camera, materials=materials, normals=normals, backend=args.backend,
+                  progress=not args.quiet and args.views > 1, device=device)
+    coverage = float(g.mask.float().mean())
+    backend = args.backend if args.backend != "auto" else ("embree" if _has_embree() else "numpy")
+    timings.append(("G-buffer", time.perf_counter() - t0, f"{backend}, {100 * coverage:.0f}% of pixels hit"))
+
+    # Stage 3: shading.
+    t0 = time.perf_counter()
+    eye_t = camera_position(camera).to(device=device, dtype=torch.float32)
+    lights = lights.to(device=device)
+    kw = {"ambient_light": ambient_light.to(device), "background": background.to(device)}
+    models = MODELS if args.compare else (args.model,)
+    with torch.no_grad():
+        images = {m: g.shade(eye_t, lights, model=m, **kw) for m in models}
+    timings.append(("shading", time.perf_counter() - t0, ", ".join(models)))
+
+    # Stage 4: encoding and writing.
+    t0 = time.perf_counter()
+    if args.compare:
+        srgb = {m: to_srgb(images[m], args.exposure) for m in models}
+        diff = difference_image(srgb["phong"], srgb["phong-fast"], gain=args.diff_gain)
+        panels = torch.stack([srgb["phong"], srgb["blinn-phong"], srgb["phong-fast"], diff], dim=1)  # (B, 4, 3..)
+        grid = image_grid(panels.flatten(0, 1), columns=4)
+        path = save_png(grid, args.out, linear=False)
+        delta = (srgb["phong"] - srgb["phong-fast"]).abs()
+        note = f"panels: phong | blinn-phong | phong-fast | {args.diff_gain:g} x |phong - phong-fast| " \
+               f"(max {float(delta.max()):.3f}, mean {float(delta.mean()):.4f} in sRGB)"
+    else:
+        path = save_png(images[args.model], args.out, exposure=args.exposure)
+        note = ""
+    timings.append(("write PNG", time.perf_counter() - t0, str(path)))
+
+    if not args.quiet:
+        print(f"torchphong render: {what}, {w}x{h}, {args.views} view{'s' if args.views > 1 else ''}")
+        for name, seconds, detail in timings:
+            print(f"  {name:<12} {1e3 * seconds:9.1f} ms   {detail}")
+        if note:
+            print(f"  {note}")
+    if coverage == 0:
+        print("torchphong render: note: the camera sees no surface (empty mask); the image is background only",
+              file=sys.stderr)
+    print(f"wrote {path}")
+    return 0
+
+
+def _has_embree() -> bool:
+    return "embree" in available_backends()
+
