@@ -86,6 +86,15 @@ class TestFromMesh:
         assert bool((g.face_index[:, 0][bg] == -1).all()) and bool((g.material_id[:, 0][bg] == -1).all())
         assert float(g.normal.abs().sum(1)[bg].max()) == 0 and float(g.depth[:, 0][bg].abs().max()) == 0
 
+    def test_device(self, device):
+        cam, _ = sphere_camera(8, 8)
+        g = from_mesh(trimesh.creation.icosphere(1), cam, device=device)
+        for t in (g.position, g.normal, g.mask, g.depth, g.face_index, g.material_id, g.material.diffuse):
+            assert t.device.type == device.type
+        lights = tp.Lights.point(torch.tensor([[[1.0, 2.0, 3.0]]], device=device), torch.ones(1, 1, 3, device=device),
+                                 torch.ones(1, 1, 3, device=device))
+        assert g.shade(camera_position(cam).float().to(device), lights).device.type == device.type
+
     @pytest.mark.parametrize("b,h,w", [(1, 7, 9), (3, 10, 6)])
     def test_cardinality(self, b, h, w):
         eyes = torch.tensor([[0.0, 0.0, 4.0], [0.0, 3.0, 3.0], [3.0, 0.0, 3.0]])[:b]
@@ -336,10 +345,12 @@ def intrinsics(h, w, f, dtype=torch.float64):
 
 
 class TestFromDepth:
-    def test_smoke(self, dtype):
-        g = from_depth(torch.full((1, 1, 6, 7), 2.0, dtype=dtype), intrinsics(6, 7, 5.0, dtype))
+    def test_smoke(self, device, dtype):
+        g = from_depth(torch.full((1, 1, 6, 7), 2.0, dtype=dtype, device=device),
+                       intrinsics(6, 7, 5.0, dtype).to(device))
         assert g.position.shape == g.normal.shape == (1, 3, 6, 7) and g.mask.shape == (1, 1, 6, 7)
         assert g.position.dtype == g.normal.dtype == dtype and bool(g.mask.all())
+        assert g.position.device.type == g.normal.device.type == g.mask.device.type == device.type
 
     @pytest.mark.parametrize("b", [1, 3])
     def test_cardinality(self, b):
@@ -411,7 +422,13 @@ class TestFromDepth:
             g = from_depth(d, k)
             return torch.cat([g.position, g.normal], 1)
 
-        assert torch.autograd.gradcheck(fn, (depth,))
+        # kornia's Sobel is a tiny convolution: on a busy 2-core machine one thread is much faster than two.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            assert torch.autograd.gradcheck(fn, (depth,))
+        finally:
+            torch.set_num_threads(threads)
 
     def test_mask_argument(self):
         depth = torch.full((1, 1, 4, 4), 1.0)

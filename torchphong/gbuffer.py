@@ -386,20 +386,18 @@ def _material_value(value: Any, name: str, channels: int, dtype: torch.dtype, de
 def _material_maps(materials: list[Material], group: Tensor, colour: Tensor | None, mask: Tensor) -> Material:
     """Per-pixel material maps from one material per group, indexed by ``group`` ``(B, H, W)``."""
     dtype, device = mask.dtype, mask.device
-    idx = group.clamp_min(0)
-
-    def gather(field: str, channels: int) -> Tensor:
-        table = torch.stack([_material_value(getattr(m, field) if getattr(m, field) is not None else 0.0,
-                                             f"materials[{i}].{field}", channels, dtype, device)
-                             for i, m in enumerate(materials)])
-        return table[idx].permute(0, 3, 1, 2) * mask
-
-    diffuse = gather("diffuse", 3)
+    fields = [("ambient", 3), ("diffuse", 3), ("specular", 3), ("shininess", 1)]
+    if any(m.emission is not None for m in materials):
+        fields.append(("emission", 3))
+    # One (K, C) table of every field, gathered once: the per-pixel lookup is the costly part at 512x512.
+    table = torch.stack([torch.cat([_material_value(getattr(m, f) if getattr(m, f) is not None else 0.0,
+                                                    f"materials[{i}].{f}", c, dtype, device) for f, c in fields])
+                         for i, m in enumerate(materials)])
+    maps = table[group.clamp_min(0)].permute(0, 3, 1, 2) * mask  # (B, C, H, W), 0 on background
+    out = dict(zip([f for f, _ in fields], maps.split([c for _, c in fields], dim=1)))
     if colour is not None:
-        diffuse = diffuse * colour
-    emission = gather("emission", 3) if any(m.emission is not None for m in materials) else None
-    return Material(ambient=gather("ambient", 3), diffuse=diffuse, specular=gather("specular", 3),
-                    shininess=gather("shininess", 1), emission=emission)
+        out["diffuse"] = out["diffuse"] * colour
+    return Material(**out)
 
 
 def _scene_groups(meshes: Any, batch: int) -> list[list[list[trimesh.Trimesh]]]:
