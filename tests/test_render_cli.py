@@ -82,6 +82,17 @@ class TestRender:
         image = png(out)
         assert (image.reshape(-1, 3) != image[0, 0]).any(axis=1).mean() > 0.1  # both meshes are framed
 
+    def test_flipped_winding_is_lit_the_same(self, tmp_path):
+        quad = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+        outs = []
+        for name, faces in (("front", [[0, 1, 2], [0, 2, 3]]), ("back", [[0, 2, 1], [0, 3, 2]])):
+            path = tmp_path / f"{name}.ply"
+            trimesh.Trimesh(quad, faces, process=False).export(path)
+            outs.append(tmp_path / f"{name}.png")
+            assert main(["render", str(path), "--out", str(outs[-1]), *SIZE, "--quiet", "--eye", "0", "0", "4",
+                         "--target", "0", "0", "0", "--flat"]) == 0
+        assert np.array_equal(png(outs[0]), png(outs[1]))
+
     def test_camera_looking_away_is_not_an_error(self, tmp_path, capsys):
         out = tmp_path / "away.png"
         assert main(["render", "--out", str(out), *SIZE, "--eye", "0", "1", "5", "--target", "0", "1", "10"]) == 0

@@ -466,6 +466,11 @@ def from_mesh(
         ValueError: a missing or unreadable file, an empty mesh, a zero-size image, a non-positive focal length,
             an unknown backend or normals mode, or a material list of the wrong length.
 
+    Note:
+        Ray casting is not differentiable: geometry and camera carry no gradient (the material maps do). For a
+        differentiable path from geometry, render depth with this function and pass it through
+        :func:`from_depth`, or bring a differentiable rasterizer's G-buffer.
+
     Example:
         >>> import trimesh
         >>> from torchphong.camera import look_at

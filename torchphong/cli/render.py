@@ -229,7 +229,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     eye_t = camera_position(camera).to(device=device, dtype=torch.float32)
     lights = lights.to(device=device)
-    kw = {"ambient_light": ambient_light.to(device), "background": background.to(device)}
+    # Two-sided: meshes from the wild have open surfaces and flipped windings; the side the camera sees is lit.
+    kw = {"ambient_light": ambient_light.to(device), "background": background.to(device), "two_sided": True}
     models = MODELS if args.compare else (args.model,)
     with torch.no_grad():
         images = {m: g.shade(eye_t, lights, model=m, **kw) for m in models}
