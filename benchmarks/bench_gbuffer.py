@@ -110,7 +110,9 @@ def main() -> None:
     (RESULTS / "bench_gbuffer.json").write_text(json.dumps({"machine": info, "rows": rows, "verdict": verdict},
                                                            indent=2) + "\n")
     lines = ["# G-buffer benchmark (`benchmarks/bench_gbuffer.py`)", "",
-             f"Median of {args.repeats} runs after one warm-up, in one process. {verdict}.", "",
+             f"Median of {args.repeats} runs after one warm-up, in one process. {verdict}.",
+             f"1-minute load average when it ran: {info['load_average_1min']:.1f} on {info['cpu_count']} cores "
+             "(above the core count, other processes shared the CPU and the figures are pessimistic).", "",
              "| case | backend | faces | size | median (s) |", "|---|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['backend']} | {r['faces']} | {r['size']} | {r['median_s']:.3f} |" for r in rows]
     lines += ["", "Machine and versions:", ""] + [f"- {k}: {v}" for k, v in info.items()] + [""]
