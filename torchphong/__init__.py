@@ -6,8 +6,10 @@ Images are NCHW, ``(B, C, H, W)``, as in kornia. The maths lives in stateless fu
 
 from . import camera as camera
 from . import color as color
+from . import compiled as compiled
 from . import gbuffer as gbuffer
 from . import scene as scene
+from .compiled import shade_compiled
 from .gbuffer import GBuffer
 from .lights import Lights
 from .material import Material
@@ -23,6 +25,7 @@ __all__ = [
     "Material",
     "shade",
     "shade_terms",
+    "shade_compiled",
     "ShadingTerms",
     "PhongShading",
     "MODELS",
