@@ -65,3 +65,15 @@ class TestCompiled:
             call(b, h, w, m, float(b))
             call(b, h, w, m, -float(b))
         assert counters["stats"]["unique_graphs"] == before
+
+    def test_gradcheck(self):
+        f64 = torch.float64
+        n, p, cam, lights, mat = scene(1, 2, 3, 2, dtype=f64)
+
+        def fn(n, kd, shininess, light_diffuse):
+            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
+                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
+            return shade_compiled(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess), model="phong")
+
+        inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess, lights.diffuse)]
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)

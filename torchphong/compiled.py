@@ -28,10 +28,16 @@ def _flat_kernel():
     return _compiled_flat
 
 
+# Each combination of model options, of optional inputs given or not, of grad mode and of sizes 1 (which
+# torch specialises) is a graph of its own: far more than dynamo's default limit of 8 per function.
+_RECOMPILE_LIMIT = 256
+
+
 def _run(x, *options):
     # Duck sizing would tie any two sizes that happen to be equal on the first call (say B == M == 2, or a
     # size 3 to the RGB channels) and recompile when they part; without it the first graph is general.
-    with torch.fx.experimental._config.patch(use_duck_shape=False):
+    with torch.fx.experimental._config.patch(use_duck_shape=False), torch._dynamo.config.patch(
+            recompile_limit=_RECOMPILE_LIMIT, accumulated_recompile_limit=4 * _RECOMPILE_LIMIT):
         return _flat_kernel()(x, *options)
 
 
