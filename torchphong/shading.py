@@ -50,6 +50,8 @@ MAX_SQUARINGS = 16
 # elements (512 KiB in float32). Small intermediates stay in cache and are recycled by the allocator, where
 # image-sized ones cost a fresh page-faulting allocation per op; memory then no longer grows with B*H*W*M.
 _TILE_ELEMENTS = 1 << 17
+# On a GPU the cost is kernel launches, not cache misses: tiles there only bound memory (64 MiB per plane).
+_TILE_ELEMENTS_GPU = 1 << 24
 _LIGHT_CHUNK = 8
 _MIN_TILE_PIXELS = 512
 
@@ -424,14 +426,14 @@ def _shade_tile(
     return (total,)
 
 
-def _tiling(batch: int, pixels: int, num_lights: int) -> tuple[int | None, int | None]:
+def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False) -> tuple[int | None, int | None]:
     """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go."""
     if torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
         # One tile and one chunk: a compiled or exported graph then keeps B, H, W and M dynamic, with no
         # loop unrolled into it (and the compiler fuses the ops itself).
         return None, None
     chunk = max(1, min(num_lights, _LIGHT_CHUNK))
-    tile = max(_MIN_TILE_PIXELS, _TILE_ELEMENTS // (batch * chunk))
+    tile = max(_MIN_TILE_PIXELS, (_TILE_ELEMENTS_GPU if on_gpu else _TILE_ELEMENTS) // (batch * chunk))
     return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
 
 
@@ -440,7 +442,7 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
     """Shade the flat inputs tile by tile; returns flat ``(B, 3, P)`` outputs (one, or four terms)."""
     pixels = x.height * x.width
     per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
-    tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1])
+    tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu")
     options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
                    lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
                    batch=x.batch)
