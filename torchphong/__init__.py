@@ -8,6 +8,8 @@ from .lights import Lights
 from .material import Material
 from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, shade_terms
 
+from . import fit  # noqa: E402  (after the names it uses)
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -19,5 +21,6 @@ __all__ = [
     "PhongShading",
     "MODELS",
     "LAMBDA_FORMS",
+    "fit",
     "__version__",
 ]

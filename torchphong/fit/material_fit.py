@@ -1,0 +1,506 @@
+r"""Material fitting: recover :math:`k_a`, :math:`k_d`, :math:`k_s` (per RGB channel) and :math:`\alpha` from images.
+
+The fit has two stages. The closed-form start (:mod:`.least_squares`) uses that the image is linear in the
+constants for a fixed shininess; the refinement then renders through :func:`torchphong.shade` and minimises the
+chosen loss with L-BFGS or Adam (:mod:`.optimization`), optionally with the light intensities free too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..lights import Lights
+from ..material import Material
+from ..shading import check_options, shade, shade_terms
+from .groups import Grouping
+from .inputs import NAN_POLICIES, check_choice, check_mask, check_observed, check_steps, finite_weight
+from .least_squares import residual_per_group, search_alpha, solve_constants
+from .losses import LOSSES, pixel_loss
+from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, run_optimizer
+from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
+
+__all__ = ["MaterialFit", "fit_material", "QUANTITIES"]
+
+CONSTANTS = ("ambient", "diffuse", "specular")
+QUANTITIES = (*CONSTANTS, "shininess")
+INITS = ("least-squares", "constant")
+# The "constant" start: a plain guess, what gradient descent without the closed form would begin from.
+_GUESS = {"ambient": 0.1, "diffuse": 0.5, "specular": 0.5, "shininess": 10.0}
+
+
+@dataclass(eq=False)
+class MaterialFit:
+    """What :func:`fit_material` found, and how.
+
+    Attributes:
+        material: the fitted :class:`~torchphong.Material`, fields broadcastable to ``(B, 3, H, W)``
+            (shininess ``(B, 1, H, W)``): ``(1, 3, 1, 1)`` for a global fit, maps for per-pixel and per-id fits
+            (0 on pixels outside every group).
+        materials: one :class:`~torchphong.Material` per group (fields ``(3,)`` tensors and a float
+            shininess) for ``"global"`` (one entry) and material-id fits (indexed by id; ``None`` for an id that
+            does not occur); empty for ``"pixel"``.
+        tables: quantity -> ``(G, 3)`` (``(G, 1)`` for shininess) fitted values, one row per group.
+        lights: the lights with fitted intensities when ``fit_lights=True``, else ``None``.
+        loss_history: the loss at the start of every refinement iteration.
+        final_loss: the loss of the returned parameters.
+        iterations: refinement iterations run (in total, when resumed).
+        seconds: wall-clock seconds of the whole fit (closed-form start included).
+        init: how the fit started: ``"least-squares"``, ``"constant"`` or ``"given"``.
+        init_seconds: seconds spent on the start.
+        init_material: the material the refinement started from (same layout as ``material``).
+        optimizer: ``"lbfgs"`` or ``"adam"``.
+        status: ``"converged"``, ``"max_steps"``, ``"callback"`` or ``"nan"`` (the loss became NaN or Inf; the
+            last parameters with a finite loss were kept).
+        message: the status in words.
+        groups: ``"global"``, ``"pixel"`` or ``"ids"``.
+        lit: ``(N, 1, H, W)`` bool, pixels that were fitted and are lit by at least one light, where
+            :math:`k_d` is observed.
+        notes: anything the fit could not do as asked (e.g. :math:`k_a` without ambient light).
+        resumed_from: the iteration a resumed fit started at, else ``None``.
+    """
+
+    material: Material
+    materials: list[Material | None]
+    tables: dict[str, Tensor]
+    lights: Lights | None
+    loss_history: list[float]
+    final_loss: float
+    iterations: int
+    seconds: float
+    init: str
+    init_seconds: float
+    init_material: Material
+    optimizer: str
+    status: str
+    message: str
+    groups: str
+    lit: Tensor
+    notes: list[str] = field(default_factory=list)
+    resumed_from: int | None = None
+
+    def __repr__(self) -> str:
+        return (f"MaterialFit(groups={self.groups!r}, init={self.init!r}, optimizer={self.optimizer!r}, "
+                f"iterations={self.iterations}, final_loss={self.final_loss:.3e}, seconds={self.seconds:.2f}, "
+                f"status={self.status!r})")
+
+
+def _groupings(groups: object, shared: Sequence[str], batch: int, bg: int, height: int, width: int,
+               device: torch.device, process_group) -> tuple[str, dict[str, Grouping], Grouping, Tensor]:
+    """The grouping of every quantity, the main one, and the ``(N, 1, H, W)`` pixels that belong to a group."""
+    repeat = batch // bg
+    all_pixels = torch.ones(batch, 1, height, width, dtype=torch.bool, device=device)
+    if isinstance(groups, str):
+        check_choice(groups, "groups", ("global", "pixel"))
+        main = Grouping.make(groups, bg, repeat, height, width)
+        kind, member = groups, all_pixels
+    elif isinstance(groups, Tensor):
+        if groups.is_floating_point() or groups.dtype == torch.bool or groups.is_complex():
+            raise TypeError(f"groups: expected an integer material-id map, got dtype {groups.dtype}")
+        if groups.dim() != 4 or groups.shape[1] != 1 or tuple(groups.shape[2:]) != (height, width) or \
+                groups.shape[0] not in (1, bg, batch):
+            raise ValueError(f"groups: expected a ({batch} or 1, 1, {height}, {width}) material-id map, "
+                             f"got shape {tuple(groups.shape)}")
+        if groups.device != device:
+            raise ValueError(f"groups: expected device {device}, got {groups.device}")
+        ids = groups.long()
+        if ids.shape[0] != batch:
+            ids = ids.repeat_interleave(batch // ids.shape[0], 0)
+        size = torch.tensor(int(ids.max()) + 1 if ids.numel() else 0, device=device)
+        if process_group is not None:
+            import torch.distributed as dist
+
+            dist.all_reduce(size, op=dist.ReduceOp.MAX, group=process_group)
+        size = int(size)
+        if size <= 0:
+            raise ValueError("groups: the material-id map holds no id >= 0 (negative ids mark pixels without one)")
+        main = Grouping.from_ids(ids, size, bg, repeat)
+        kind, member = "ids", ids >= 0
+    else:
+        raise TypeError(f"groups: expected 'global', 'pixel' or an integer (B, 1, H, W) tensor, got "
+                        f"{type(groups).__name__}")
+    shared_group = main if kind == "global" else Grouping.make("global", bg, repeat, height, width)
+    return kind, {q: shared_group if q in shared else main for q in QUANTITIES}, main, member
+
+
+def fit_material(
+    observed: Tensor,
+    normal: Tensor,
+    position: Tensor,
+    camera_position: Tensor,
+    lights: Lights,
+    *,
+    ambient_light: Tensor | None = None,
+    mask: Tensor | None = None,
+    model: str = "phong",
+    squarings: int = 3,
+    lambda_form: str = "dot",
+    groups: str | Tensor = "global",
+    shared: Sequence[str] = (),
+    fixed: Mapping[str, float | Tensor] | None = None,
+    loss: str = "l2",
+    srgb: bool = False,
+    huber_delta: float = 0.01,
+    init: str | Material = "least-squares",
+    optimizer: str = "auto",
+    steps: int | None = None,
+    lr: float | None = None,
+    tol: float = 1e-9,
+    fit_lights: bool = False,
+    alpha_range: tuple[float, float] = (0.5, 1000.0),
+    nan_policy: str = "raise",
+    progress: bool = True,
+    callback: Callable[[int, float, Material], bool | None] | None = None,
+    checkpoint: str | Path | None = None,
+    checkpoint_every: int = 25,
+    resume: str | Path | None = None,
+    process_group=None,
+) -> MaterialFit:
+    r"""Fit Phong material constants to images whose geometry and lighting are known.
+
+    Args:
+        observed: ``(B, 3, H, W)`` linear radiance images (not sRGB-encoded).
+        normal: ``(B, 3, H, W)`` or ``(1, 3, H, W)`` surface normals of the G-buffer, world frame; a batch size of 1
+            means every image shows the same view (e.g. under different lights).
+        position: surface points, the shape of ``normal``.
+        camera_position: ``(B, 3)`` or ``(3,)`` the eye, world frame.
+        lights: :class:`~torchphong.Lights` that lit the images (batch size 1 or ``B``).
+        ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity; without it (and without light ambient
+            terms) :math:`k_a` cannot be observed and stays 0 (said in ``notes``).
+        mask: ``(B, 1, H, W)`` bool or 0/1; only pixels where it is set are fitted.
+        model: the shading model the images are fitted with: ``"phong"``, ``"blinn-phong"`` or
+            ``"phong-fast"`` (with ``squarings`` and ``lambda_form``, as in :func:`torchphong.shade`).
+        groups: the granularity: ``"global"`` (one material for all images), ``"pixel"`` (one per pixel of the
+            G-buffer, shared by the images of one view), or a ``(B, 1, H, W)`` (or ``(1, 1, H, W)``) integer
+            material-id map, one material per id >= 0 shared by all images (negative ids are not fitted).
+        shared: quantities among ``"ambient"``, ``"diffuse"``, ``"specular"``, ``"shininess"`` fitted as one
+            value for all images instead of per group. A single image per pixel determines one constant per
+            pixel, so a per-pixel fit needs several images of the view (under different lights) or ``fixed``.
+        fixed: known quantities, held and not fitted: name -> a float, a ``(3,)`` tensor or a map broadcastable
+            to ``(B, 3, H, W)`` (``(B, 1, H, W)`` for shininess), e.g. ``fixed={"specular": 0.4, "shininess": 30.0}``
+            to recover a per-pixel diffuse texture from one image.
+        loss: ``"l2"``, ``"l1"`` or ``"huber"`` (``huber_delta`` is its threshold), averaged over fitted
+            pixels and channels; ``srgb=True`` compares sRGB-encoded values.
+        init: ``"least-squares"`` (the closed-form start: non-negative least squares for the constants and a
+            1-D search over alpha in ``alpha_range``, always in L2 and linear radiance), ``"constant"`` (a
+            plain guess) or a :class:`~torchphong.Material` to start from.
+        optimizer: ``"lbfgs"``, ``"adam"`` or ``"auto"`` (L-BFGS, or Adam for the L1 loss).
+        steps: refinement iterations at most; default 100 (L-BFGS) or 500 (Adam). 0 returns the start.
+        lr: the optimiser's step size; default 1 (L-BFGS) or 0.02 (Adam, in parameter space).
+        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row.
+        fit_lights: also fit each light's diffuse and specular intensity, as per-channel gains whose geometric
+            mean over the lights is 1 (an overall scale cannot be told apart from the material's).
+        nan_policy: ``"raise"`` (a ``ValueError`` for NaN or Inf in fitted pixels of ``observed``) or
+            ``"mask"`` (leave those pixels out).
+        progress: show a ``tqdm`` progress bar with the current loss.
+        callback: ``callback(iteration, loss, material)`` after every iteration; returning True stops.
+        checkpoint: file to save the fit to every ``checkpoint_every`` iterations and at the end.
+        resume: a checkpoint file to continue from (the closed-form start is skipped).
+        process_group: a ``torch.distributed`` process group (e.g. ``torch.distributed.group.WORLD``): every
+            process passes its own images, the fit is that of all images together (DDP averages the gradients).
+            Per-pixel fits need one shared view (``normal`` of batch size 1) there.
+
+    Returns:
+        :class:`MaterialFit`.
+
+    Raises:
+        ValueError: images and G-buffer of different shapes, a group without lit pixels, NaN observations,
+            an under-determined per-pixel fit, unknown options.
+
+    Example:
+        >>> from torchphong.synthetic import sphere_gbuffer
+        >>> g = sphere_gbuffer(32, 32)
+        >>> lights = Lights.directional(torch.tensor([[[1.0, 1.0, 1.0], [-1.0, 0.5, 1.0]]]),
+        ...                             torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+        >>> true = Material(0.1, torch.tensor([0.7, 0.4, 0.2]), 0.3, 20.0)
+        >>> ia = torch.full((3,), 0.5)
+        >>> image = shade(g.normal, g.position, torch.zeros(3), lights, true, ambient_light=ia, mask=g.mask)
+        >>> fit = fit_material(image, g.normal, g.position, torch.zeros(3), lights, ambient_light=ia,
+        ...                    mask=g.mask, progress=False)
+        >>> [round(v, 3) for v in fit.material.diffuse.flatten().tolist()], round(float(fit.material.shininess), 1)
+        ([0.7, 0.4, 0.2], 20.0)
+    """
+    t_start = time.perf_counter()
+    # ------------------------------------------------------------------ checks (metadata and options first)
+    check_options(model, squarings, lambda_form)
+    check_choice(loss, "loss", LOSSES)
+    check_choice(optimizer, "optimizer", OPTIMIZERS)
+    check_choice(nan_policy, "nan_policy", NAN_POLICIES)
+    if not isinstance(init, Material):
+        check_choice(init, "init", INITS)
+    if isinstance(shared, str) or any(q not in QUANTITIES for q in shared):
+        raise ValueError(f"shared: expected a sequence of names among {QUANTITIES}, got {shared!r}")
+    if not (len(alpha_range) == 2 and 0 < alpha_range[0] < alpha_range[1]):
+        raise ValueError(f"alpha_range: expected (lo, hi) with 0 < lo < hi, got {alpha_range!r}")
+    if not isinstance(lights, Lights):
+        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
+    opt_name = ("adam" if loss == "l1" else "lbfgs") if optimizer == "auto" else optimizer
+    steps = (100 if opt_name == "lbfgs" else 500) if steps is None else steps
+    check_steps(steps)
+    batch, bg, height, width = check_observed(observed, normal, position)
+    if lights.batch_size not in (1, batch):
+        raise ValueError(f"lights: batch size {lights.batch_size} does not match observed (batch size {batch})")
+    device, dtype = observed.device, observed.dtype
+    held = _check_fixed(fixed, batch, height, width, dtype, device)
+    sync, world, rank = make_sync(process_group)
+    kind, grouping, main, member = _groupings(groups, shared, batch, bg, height, width, device, process_group)
+    if kind == "pixel":
+        if process_group is not None and bg > 1 and world > 1:
+            raise ValueError("groups='pixel' with process_group: every process must fit the same view "
+                             f"(normal of batch size 1), got normal of batch size {bg}")
+        _check_pixel_unknowns(shared, held, batch // bg, ambient_light is not None or lights.ambient is not None)
+    valid = member if mask is None else member & check_mask(mask, batch, height, width, device)
+    valid = finite_weight(observed, valid, nan_policy)
+    count = float(sync(valid.sum().to(torch.float64) * 3))
+    if count == 0:
+        raise ValueError("mask: no pixel left to fit (mask, groups and non-finite observations exclude all)")
+    weight = valid.to(dtype)
+    target = torch.where(valid, observed, torch.zeros((), dtype=dtype, device=device))
+    shade_kw = {"ambient_light": ambient_light, "model": model, "squarings": squarings, "lambda_form": lambda_form,
+                "mask": valid}
+
+    # ------------------------------------------------------------------ basis images and what they observe
+    t_init = time.perf_counter()
+    with torch.no_grad():
+        unit = shade_terms(normal, position, camera_position, lights, Material(1.0, 1.0, 1.0, 1.0), **shade_kw)
+
+        def specular_basis(alpha_map: Tensor) -> Tensor:
+            return shade_terms(normal, position, camera_position, lights, Material(0.0, 0.0, 1.0, alpha_map),
+                               **shade_kw).specular
+
+    lit = valid & (unit.diffuse > 0).any(1, keepdim=True)
+    members = sync(main.reduce(valid.to(torch.float64)))[:, 0]
+    lit_rows = sync(main.reduce(lit.to(torch.float64)))[:, 0]
+    present = members > 0
+    if kind != "pixel":
+        unlit = (present & (lit_rows == 0)).nonzero().flatten().tolist()
+        if unlit:
+            what = "the fitted pixels have" if kind == "global" else f"material id(s) {unlit} have"
+            raise ValueError(f"groups: {what} no lit pixels (no light reaches them): k_d cannot be fitted")
+    elif float(lit_rows.sum()) == 0:
+        raise ValueError("groups: no fitted pixel is lit by any light: k_d cannot be fitted")
+    notes: list[str] = []
+    ambient_seen = float(sync((unit.ambient.abs() * weight).sum().to(torch.float64))) > 0
+    if not ambient_seen and "ambient" not in held:
+        held["ambient"] = torch.zeros(1, 3, 1, 1, dtype=dtype, device=device)
+        notes.append("k_a is not observable (no ambient light reaches the fitted pixels); it is held at 0")
+    if "specular" not in held or "shininess" not in held:
+        spec_group = grouping["specular" if "specular" not in held else "shininess"]
+        seen = (valid & (unit.specular > 0).any(1, keepdim=True)).to(torch.float64)
+        highlight = sync(spec_group.reduce(seen))[:, 0]
+        rows = sync(spec_group.reduce(valid.to(torch.float64)))[:, 0]
+        blind = ((rows > 0) & (highlight == 0)).nonzero().flatten().tolist()
+        if blind:
+            where = "any fitted pixel" if spec_group.kind == "global" else (
+                f"{len(blind)} pixel(s)" if spec_group.kind == "pixel" else f"material id(s) {blind}")
+            notes.append(f"k_s and alpha are not observable in {where}: no highlight can be seen there "
+                         "(their values are arbitrary)")
+    fitted = [q for q in QUANTITIES if q not in held]
+
+    signature = {"groups": kind, "shape": list(observed.shape), "model": model, "loss": loss, "srgb": bool(srgb),
+                 "optimizer": opt_name, "fit_lights": bool(fit_lights), "shared": sorted(shared),
+                 "fitted": fitted, "rows": {q: grouping[q].size for q in QUANTITIES}}
+    resume_state = load_checkpoint(resume, "material", signature) if resume is not None else None
+
+    # ------------------------------------------------------------------ the start
+    tables: dict[str, Tensor]
+    if resume_state is not None:
+        init_name = str(resume_state["init"])
+        tables = {q: t.to(device) for q, t in resume_state["init_tables"].items()}
+    elif isinstance(init, Material):
+        init_name = "given"
+        tables = _tables_from_material(init, grouping, valid, batch, height, width, sync)
+    elif init == "constant":
+        init_name = "constant"
+        tables = {q: torch.full((grouping[q].size, 1 if q == "shininess" else 3), _GUESS[q], dtype=torch.float64,
+                                device=device) for q in QUANTITIES}
+    else:
+        init_name = "least-squares"
+        tables = _least_squares_start(target, weight, unit, specular_basis, fitted, held, grouping, alpha_range,
+                                      sync)
+    init_tables = {q: t.clone() for q, t in tables.items() if q in fitted}
+    init_seconds = time.perf_counter() - t_init
+
+    # ------------------------------------------------------------------ refinement through the shading layer
+    theta = {q: (from_alpha if q == "shininess" else from_positive)(init_tables[q]).to(dtype) for q in fitted}
+    num_lights = lights.num_lights
+    if fit_lights:
+        if num_lights < 2:
+            notes.append("fit_lights: a single light's intensity cannot be told apart from the material's; kept")
+        else:
+            theta["light_diffuse"] = torch.zeros(num_lights, 3, dtype=dtype, device=device)
+            theta["light_specular"] = torch.zeros(num_lights, 3, dtype=dtype, device=device)
+
+    def material_of(th) -> Material:
+        k = {q: held[q] if q in held else
+             grouping[q].gather((to_alpha if q == "shininess" else to_positive)(th[q])) for q in QUANTITIES}
+        return Material(k["ambient"], k["diffuse"], k["specular"], k["shininess"])
+
+    def lights_of(th) -> Lights:
+        if "light_diffuse" not in th:
+            return lights
+        return dataclasses.replace(lights, diffuse=lights.diffuse * to_gain(th["light_diffuse"]),
+                                   specular=lights.specular * to_gain(th["light_specular"]))
+
+    def loss_fn(th) -> tuple[Tensor, Tensor]:
+        prediction = shade(normal, position, camera_position, lights_of(th), material_of(th), **shade_kw)
+        local = (pixel_loss(prediction, target, loss, srgb=srgb, delta=huber_delta) * weight).sum()
+        total = sync(local.detach().to(torch.float64)) / count
+        return local * (world / count), total
+
+    objective = Objective(theta, loss_fn)
+    setup_seconds = time.perf_counter() - t_start
+    user_callback = None
+    if callback is not None:
+        def user_callback(iteration: int, value: float) -> bool | None:
+            return callback(iteration, value, material_of(objective.values()))
+
+    outcome = run_optimizer(
+        objective, optimizer=opt_name, steps=steps, lr=lr, tol=tol, progress=progress, desc="fit_material",
+        callback=user_callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+        checkpoint_info=("material", signature, {"init": init_name, "init_tables": init_tables}),
+        resume_state=resume_state, process_group=process_group, rank=rank)
+
+    # ------------------------------------------------------------------ the result
+    final = objective.values()
+    with torch.no_grad():
+        material = material_of(final).detach()
+        fitted_lights = lights_of(final).detach() if "light_diffuse" in final else None
+        init_theta = {q: (from_alpha if q == "shininess" else from_positive)(init_tables[q]).to(dtype)
+                      for q in fitted}
+        init_material = material_of(init_theta).detach()
+        out_tables = _tables_from_material(material, grouping, valid, batch, height, width, sync)
+        for q in fitted:
+            out_tables[q] = (to_alpha if q == "shininess" else to_positive)(final[q]).detach().to(torch.float64)
+        out_tables = {q: t.to(dtype) for q, t in out_tables.items()}
+    materials: list[Material | None] = []
+    if kind != "pixel":
+        for row in range(main.size):
+            if not bool(present[row]):
+                materials.append(None)
+                continue
+            pick = {q: out_tables[q][0 if grouping[q].size == 1 else row] for q in QUANTITIES}
+            materials.append(Material(pick["ambient"], pick["diffuse"], pick["specular"], float(pick["shininess"])))
+    return MaterialFit(
+        material=material, materials=materials, tables=out_tables, lights=fitted_lights,
+        loss_history=outcome.loss_history, final_loss=outcome.final_loss, iterations=outcome.iterations,
+        seconds=setup_seconds + outcome.seconds, init=init_name, init_seconds=init_seconds,
+        init_material=init_material, optimizer=opt_name, status=outcome.status, message=outcome.message,
+        groups=kind, lit=lit, notes=notes, resumed_from=outcome.resumed_from)
+
+
+def _check_fixed(fixed, batch: int, height: int, width: int, dtype: torch.dtype,
+                 device: torch.device) -> dict[str, Tensor]:
+    """Known quantities -> maps in the layout of a Material field, ``(1 or B, C, 1 or H, 1 or W)``."""
+    if fixed is None:
+        return {}
+    if not isinstance(fixed, Mapping):
+        raise TypeError(f"fixed: expected a dict of quantity -> value, got {type(fixed).__name__}")
+    out = {}
+    for q, value in fixed.items():
+        if q not in QUANTITIES:
+            raise ValueError(f"fixed: expected keys among {QUANTITIES}, got {q!r}")
+        c = 1 if q == "shininess" else 3
+        if isinstance(value, bool) or not isinstance(value, (int, float, Tensor)):
+            raise TypeError(f"fixed[{q!r}]: expected a float or a tensor, got {type(value).__name__}")
+        v = value if isinstance(value, Tensor) else torch.tensor(float(value))
+        v = v.to(device=device, dtype=dtype)
+        if v.dim() == 0:
+            v = v.reshape(1, 1, 1, 1)
+        elif v.dim() == 1 and v.shape[0] == c:
+            v = v.reshape(1, c, 1, 1)
+        ok = v.dim() == 4 and v.shape[0] in (1, batch) and v.shape[1] in (1, c) and v.shape[2] in (1, height) \
+            and v.shape[3] in (1, width)
+        if not ok:
+            raise ValueError(f"fixed[{q!r}]: expected a float, a ({c},) tensor or a map broadcastable to "
+                             f"({batch}, {c}, {height}, {width}), got shape {tuple(value.shape)}")
+        out[q] = v
+    if len(out) == len(QUANTITIES):
+        raise ValueError("fixed: every quantity is fixed; there is nothing left to fit")
+    return out
+
+
+def _check_pixel_unknowns(shared: Sequence[str], held: dict[str, Tensor], images: int, ambient: bool) -> None:
+    """One view seen in ``images`` images gives ``3 * images`` values per pixel; more unknowns cannot be fitted."""
+    free = [q for q in QUANTITIES if q not in held and (q != "ambient" or ambient)]
+    per_pixel = [q for q in free if q not in shared]
+    size = {"ambient": 3, "diffuse": 3, "specular": 3, "shininess": 1}
+    unknowns = sum(size[q] for q in per_pixel)
+    global_unknowns = sum(size[q] for q in free if q in shared)
+    values = 3 * images
+    if unknowns > values or (unknowns == values and global_unknowns > 0):
+        raise ValueError(
+            f"groups='pixel': {images} image(s) of the view give {values} values per pixel, fewer than the "
+            f"{unknowns} unknowns per pixel ({', '.join(per_pixel)})"
+            + (f" plus {', '.join(q for q in free if q in shared)} for all pixels" if global_unknowns else "")
+            + "; give more images of the view (under other lights), share quantities with shared=(...) or hold "
+            "known ones with fixed={...}"
+        )
+
+
+def _least_squares_start(target: Tensor, weight: Tensor, unit, specular_basis, fitted: list[str],
+                         held: dict[str, Tensor], grouping: dict[str, Grouping], alpha_range,
+                         sync) -> dict[str, Tensor]:
+    """Variable projection: NNLS constants for every alpha tried, alpha by grid and golden section."""
+    names = [q for q in CONSTANTS if q in fitted]
+    alpha_group = grouping["shininess"]
+    blocks = len({id(grouping[q]) for q in names})
+    state: dict[str, dict[str, Tensor] | None] = {"tables": None}
+    known = target
+    for q in ("ambient", "diffuse"):
+        if q in held:
+            known = known - held[q] * getattr(unit, q) * weight
+
+    def solve(alpha_map: Tensor, sweeps: int) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
+        spec = specular_basis(alpha_map)
+        y = known - held["specular"] * spec * weight if "specular" in held else known
+        bases = {q: spec if q == "specular" else getattr(unit, q) for q in names}
+        tables = solve_constants(y, weight, bases, {q: grouping[q] for q in names}, start=state["tables"],
+                                 sweeps=sweeps, sync=sync)
+        return tables, bases, y
+
+    def alpha_map_of(alpha_rows: Tensor) -> Tensor:
+        return held["shininess"] if "shininess" in held else alpha_group.gather(
+            alpha_rows.reshape(-1, 1).to(target.dtype))
+
+    def evaluate(alpha_rows: Tensor) -> Tensor:
+        # Several blocks alternate; starting from the last solution keeps the sweeps per alpha few.
+        tables, bases, y = solve(alpha_map_of(alpha_rows), sweeps=8)
+        state["tables"] = tables if blocks > 1 else None
+        return residual_per_group(y, weight, bases, {q: grouping[q] for q in names}, tables, alpha_group, sync)
+
+    if "shininess" in held:
+        alpha = torch.ones(alpha_group.size, dtype=torch.float64, device=target.device)
+    else:
+        alpha, _ = search_alpha(evaluate, alpha_group.size, alpha_range, device=target.device)
+    tables, _, _ = solve(alpha_map_of(alpha), sweeps=200)
+    tables["shininess"] = alpha.reshape(-1, 1)
+    return tables
+
+
+def _tables_from_material(material: Material, grouping: dict[str, Grouping], valid: Tensor, batch: int,
+                          height: int, width: int, sync) -> dict[str, Tensor]:
+    """Rows of a user's starting material: the mean of its maps over each group's fitted pixels."""
+    w = valid.to(torch.float64)
+    out = {}
+    for q in QUANTITIES:
+        value = getattr(material, q)
+        c = 1 if q == "shininess" else 3
+        v = value.detach().to(torch.float64) if isinstance(value, Tensor) else torch.tensor(float(value),
+                                                                                            dtype=torch.float64)
+        v = v.to(valid.device)
+        if v.dim() == 1:
+            v = v.reshape(1, -1, 1, 1)
+        v = v.reshape(*v.shape, *([1] * (4 - v.dim()))) if v.dim() < 4 else v
+        v = v.expand(batch, c, height, width)
+        g = grouping[q]
+        total, n = sync(g.reduce(v * w)), sync(g.reduce(w.expand(batch, c, height, width)))
+        out[q] = torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, _GUESS[q]))
+    return out
+
