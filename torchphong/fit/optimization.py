@@ -53,7 +53,7 @@ class Objective(nn.Module):
 
     def __init__(self, theta: dict[str, Tensor], loss_fn: Callable[[nn.ParameterDict], tuple[Tensor, Tensor]]):
         super().__init__()
-        self.theta = nn.ParameterDict({k: nn.Parameter(v.detach().clone()) for k, v in theta.items()})
+        self.theta = nn.ParameterDict({k: nn.Parameter(v.detach().clone(memory_format=torch.contiguous_format)) for k, v in theta.items()})
         self._loss_fn = loss_fn
 
     def forward(self) -> tuple[Tensor, Tensor]:
@@ -206,6 +206,7 @@ def run_optimizer(
                 quiet += 1
                 if quiet >= 3:
                     outcome.status = "converged"
+                    # (for L-BFGS this includes a stalled line search, which finds no decrease either)
                     outcome.message = f"loss changed by at most {tol:g} (relative) in 3 iterations"
                     break
             else:
