@@ -4,11 +4,10 @@ Images are NCHW, ``(B, C, H, W)``, as in kornia. The maths lives in stateless fu
 (:func:`shade`, :func:`shade_terms`); :class:`PhongShading` is a thin ``nn.Module`` over them.
 """
 
+from . import fit  # noqa: E402  (after the names it uses)
 from .lights import Lights
 from .material import Material
 from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, shade_terms
-
-from . import fit  # noqa: E402  (after the names it uses)
 
 __version__ = "0.1.0"
 

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 __all__ = ["main", "build_parser"]
 
 # Sub-command modules, in the order ``torchphong --help`` lists them.
-_COMMANDS = ("demo",)
+_COMMANDS = ("demo", "fit")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,7 +23,7 @@ from .groups import Grouping
 from .inputs import NAN_POLICIES, check_choice, check_mask, check_observed, check_steps, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
-from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, run_optimizer
+from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, rounding_floor, run_optimizer
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
 
 __all__ = ["MaterialFit", "fit_material", "QUANTITIES"]
@@ -350,8 +350,9 @@ def fit_material(
 
     def loss_fn(th) -> tuple[Tensor, Tensor]:
         prediction = shade(normal, position, camera_position, lights_of(th), material_of(th), **shade_kw)
-        local = (pixel_loss(prediction, target, loss, srgb=srgb, delta=huber_delta) * weight).sum()
-        total = sync(local.detach().to(torch.float64)) / count
+        # Summed in float64: L-BFGS's line search compares losses that differ in their 7th digit.
+        local = (pixel_loss(prediction, target, loss, srgb=srgb, delta=huber_delta) * weight).double().sum()
+        total = sync(local.detach()) / count
         return local * (world / count), total
 
     objective = Objective(theta, loss_fn)
@@ -362,7 +363,8 @@ def fit_material(
             return callback(iteration, value, material_of(objective.values()))
 
     outcome = run_optimizer(
-        objective, optimizer=opt_name, steps=steps, lr=lr, tol=tol, progress=progress, desc="fit_material",
+        objective, optimizer=opt_name, steps=steps, lr=lr, tol=tol,
+        floor=rounding_floor(target, weight, count, sync), progress=progress, desc="fit_material",
         callback=user_callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
         checkpoint_info=("material", signature, {"init": init_name, "init_tables": init_tables}),
         resume_state=resume_state, process_group=process_group, rank=rank)

@@ -25,7 +25,7 @@ from ..shading import check_options, shade, shade_terms
 from .groups import Grouping
 from .inputs import NAN_POLICIES, check_choice, check_steps, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
-from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, run_optimizer
+from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, rounding_floor, run_optimizer
 from .parameterization import from_alpha, from_positive, to_alpha, to_positive
 
 __all__ = ["NormalFit", "recover_normals"]
@@ -77,7 +77,7 @@ def recover_normals(
     model: str = "phong",
     squarings: int = 3,
     lambda_form: str = "dot",
-    optimizer: str = "lbfgs",
+    optimizer: str = "adam",
     steps: int | None = None,
     lr: float | None = None,
     tol: float = 1e-9,
@@ -101,8 +101,8 @@ def recover_normals(
         view_direction: ``(B, 3)`` or ``(3,)`` toward the viewer (an orthographic camera), the lights' frame.
         mask: ``(B, 1, H, W)`` bool or 0/1, the pixels to solve.
         model: the reflection model of the refinement (``"phong"``, ``"blinn-phong"``, ``"phong-fast"``).
-        optimizer: ``"lbfgs"`` or ``"adam"`` for the refinement; ``steps`` default 150 (L-BFGS) or 600 (Adam);
-            ``steps=0`` returns the start (the Lambertian normals).
+        optimizer: ``"adam"`` (default, ``lr`` 0.01) or ``"lbfgs"`` for the refinement; ``steps`` default 600
+            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (the Lambertian normals).
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
             and left out of the Lambertian solve.
         nan_policy, progress, callback, checkpoint, resume, process_group: as in
@@ -135,6 +135,9 @@ def recover_normals(
     check_choice(optimizer, "optimizer", OPTIMIZERS[1:])
     check_choice(nan_policy, "nan_policy", NAN_POLICIES)
     steps = (150 if optimizer == "lbfgs" else 600) if steps is None else steps
+    # Adam, not L-BFGS, by default: with per-pixel normals L-BFGS's line search stalls at the highlights' edges
+    # (where the specular gate switches) long before the normals have converged.
+    lr = (0.01 if optimizer == "adam" else None) if lr is None else lr
     check_steps(steps)
     check_tensor(observed, "observed")
     check_shape(observed, "observed", ["B", "K", 3, "H", "W"])
@@ -251,14 +254,15 @@ def recover_normals(
         m = material_of(th)
         m = Material(0.0, images(m.diffuse), m.specular, m.shininess)
         prediction = shade(images(th["normal"]), position, None, per_image, m, **shade_kw)
-        local = (((prediction - target) ** 2) * weight).sum()
-        total = sync(local.detach().to(torch.float64)) / count
+        local = (((prediction - target) ** 2) * weight).double().sum()  # float64: see fit_material
+        total = sync(local.detach()) / count
         return local * (world / count), total
 
     objective = Objective(theta, loss_fn)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(
-        objective, optimizer=optimizer, steps=steps, lr=lr, tol=tol, progress=progress, desc="recover_normals",
+        objective, optimizer=optimizer, steps=steps, lr=lr, tol=tol,
+        floor=rounding_floor(target, weight, count, sync), progress=progress, desc="recover_normals",
         callback=callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
         checkpoint_info=("normals", signature, {}), resume_state=resume_state, process_group=process_group,
         rank=rank)

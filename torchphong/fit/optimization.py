@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-__all__ = ["OPTIMIZERS", "Objective", "Outcome", "run_optimizer", "load_checkpoint", "make_sync"]
+__all__ = ["OPTIMIZERS", "Objective", "Outcome", "run_optimizer", "load_checkpoint", "make_sync", "rounding_floor"]
 
 OPTIMIZERS = ("auto", "lbfgs", "adam")
 CHECKPOINT_FORMAT = "torchphong.fit/1"
@@ -42,6 +42,14 @@ def make_sync(process_group) -> tuple[Callable[[Tensor], Tensor], int, int]:
         return t
 
     return sync, dist.get_world_size(process_group), dist.get_rank(process_group)
+
+
+def rounding_floor(target: Tensor, weight: Tensor, count: float, sync: Callable[[Tensor], Tensor]) -> float:
+    """The mean squared error that rounding alone leaves when the model fits exactly: (100 eps)^2 times the
+    mean squared observation, eps that of the data type. Below it a fit has nothing left to gain."""
+    eps = torch.finfo(target.dtype).eps
+    mean_sq = float(sync(((target.double() * weight.double()) ** 2).sum())) / max(count, 1.0)
+    return (100 * eps) ** 2 * mean_sq
 
 
 class Objective(nn.Module):
@@ -137,6 +145,7 @@ def run_optimizer(
     steps: int,
     lr: float | None,
     tol: float,
+    floor: float,
     progress: bool,
     desc: str,
     callback: Callable[[int, float], bool | None] | None,
@@ -149,7 +158,7 @@ def run_optimizer(
 ) -> Outcome:
     """Refine ``objective.theta`` for up to ``steps`` iterations (counted from the start of the fit).
 
-    Stops early when the loss changed by at most ``tol`` (relative) in 3 iterations in a row, when
+    Stops early when the loss is at most ``floor`` (what rounding alone leaves), when the loss changed by at most ``tol`` (relative) in 3 iterations in a row, when
     ``callback(iteration, loss)`` returns True, or when the loss is not finite: then the last parameters whose
     loss was finite are kept and the outcome says so.
     """
@@ -193,7 +202,7 @@ def run_optimizer(
             outcome.loss_history.append(loss)
             outcome.iterations += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{loss:.3e}", refresh=False)
+            bar.set_postfix(loss=f"{loss:.3e}", refresh=True)
             if checkpoint is not None and checkpoint_info is not None and rank == 0 and \
                     outcome.iterations % max(checkpoint_every, 1) == 0:
                 outcome.seconds = time.perf_counter() - start
@@ -201,6 +210,10 @@ def run_optimizer(
                 save_checkpoint(checkpoint, kind, signature, objective, opt, outcome, extra)
             if callback is not None and callback(outcome.iterations, loss):
                 outcome.status, outcome.message = "callback", "stopped by the callback"
+                break
+            if loss <= floor:
+                outcome.status = "converged"
+                outcome.message = f"loss {loss:.3e} reached the rounding floor of the data type ({floor:.1e})"
                 break
             if prev is not None and abs(prev - loss) <= tol * max(abs(prev), 1e-300):
                 quiet += 1

@@ -1,0 +1,458 @@
+"""Tests of tp.fit: the closed-form start, material fitting, normal recovery, results, checkpoints and the CLI.
+
+Data are rendered by torchphong itself from known materials; the accuracy targets of the issue are checked
+on small images (the benchmark reports them at 128x128 with iterations and seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import pytest
+import torch
+from scipy.optimize import nnls as scipy_nnls
+
+import torchphong as tp
+from torchphong.fit.least_squares import _solve_small, nnls_small
+from torchphong.fit.losses import pixel_loss
+from torchphong.synthetic import sphere_gbuffer
+
+CAMERA = torch.zeros(3)
+LIGHT_DIRS = ((1.0, 1.0, 1.0), (-1.0, 0.5, 1.0), (0.3, -1.0, 1.0), (-0.5, -0.6, 1.5))
+LIGHT_COLOURS = ((1.0, 0.9, 0.8), (0.5, 0.5, 0.6), (0.4, 0.4, 0.4), (0.3, 0.35, 0.3))
+AMBIENT = torch.tensor([0.3, 0.3, 0.3])
+
+
+def four_lights(dtype=torch.float32, per_image=False) -> tp.Lights:
+    """The issue's 4 lights: directional, coloured. ``per_image``: 4 light sets of one light each (B = 4)."""
+    d = torch.tensor([LIGHT_DIRS], dtype=dtype)
+    c = torch.tensor([LIGHT_COLOURS], dtype=dtype)
+    if per_image:
+        d, c = d.transpose(0, 1), c.transpose(0, 1)
+    return tp.Lights.directional(d, c, torch.ones_like(c))
+
+
+def sphere_scene(size=64, dtype=torch.float32, material=None, lights=None, noise=0.0, seed=0):
+    g = sphere_gbuffer(size, size, dtype=dtype)
+    lights = four_lights(dtype) if lights is None else lights
+    material = material or tp.Material(torch.tensor([0.15, 0.1, 0.05], dtype=dtype),
+                                       torch.tensor([0.7, 0.4, 0.2], dtype=dtype),
+                                       torch.tensor([0.3, 0.35, 0.4], dtype=dtype), 35.0)
+    image = tp.shade(g.normal, g.position, CAMERA.to(dtype), lights, material, ambient_light=AMBIENT.to(dtype),
+                     mask=g.mask)
+    if noise:
+        gen = torch.Generator().manual_seed(seed)
+        image = image + noise * torch.randn(image.shape, generator=gen, dtype=dtype)
+    return g, lights, material, image
+
+
+def three_spheres(size=64, dtype=torch.float32):
+    g = sphere_gbuffer(size, size, centers=((-1.2, -0.4, -4.5), (1.2, -0.4, -4.5), (0.0, 1.1, -5.0)),
+                       radii=(0.9, 0.9, 0.8), dtype=dtype)
+    ka = torch.tensor([[0.1, 0.05, 0.05], [0.05, 0.1, 0.2], [0.2, 0.2, 0.2]], dtype=dtype)
+    kd = torch.tensor([[0.8, 0.1, 0.1], [0.1, 0.3, 0.8], [0.5, 0.5, 0.5]], dtype=dtype)
+    ks = torch.tensor([[0.6, 0.6, 0.6], [0.2, 0.2, 0.3], [0.4, 0.3, 0.3]], dtype=dtype)
+    alpha = torch.tensor([60.0, 8.0, 20.0], dtype=dtype)
+    ids = g.material_id.clamp_min(0)[:, 0]
+    material = tp.Material(ka[ids].permute(0, 3, 1, 2), kd[ids].permute(0, 3, 1, 2), ks[ids].permute(0, 3, 1, 2),
+                           alpha[ids][:, None])
+    lights = four_lights(dtype)
+    image = tp.shade(g.normal, g.position, CAMERA.to(dtype), lights, material, ambient_light=AMBIENT.to(dtype),
+                     mask=g.mask)
+    return g, lights, (ka, kd, ks, alpha), image
+
+
+def fit(image, g, lights, **kw):
+    kw.setdefault("progress", False)
+    return tp.fit.fit_material(image, g.normal, g.position, CAMERA.to(image.dtype), lights,
+                               ambient_light=AMBIENT.to(image.dtype), mask=g.mask, **kw)
+
+
+def as3(v):
+    return torch.as_tensor(v).flatten().expand(3) if torch.as_tensor(v).numel() == 1 else torch.as_tensor(v).flatten()
+
+
+# ---------------------------------------------------------------------------------------------- closed form
+class TestLeastSquares:
+    def test_unit_nnls_matches_scipy(self):
+        gen = torch.Generator().manual_seed(0)
+        for k in (1, 2, 3):
+            a = torch.randn(40, 12, k, generator=gen, dtype=torch.float64)
+            b = torch.randn(40, 12, generator=gen, dtype=torch.float64)
+            x = nnls_small(a.transpose(1, 2) @ a, (a.transpose(1, 2) @ b[..., None])[..., 0])
+            ref = torch.stack([torch.from_numpy(scipy_nnls(a[i].numpy(), b[i].numpy())[0]) for i in range(40)])
+            torch.testing.assert_close(x, ref, atol=1e-9, rtol=1e-7)
+
+    def test_unit_solve_small(self):
+        gen = torch.Generator().manual_seed(1)
+        for k in (1, 2, 3):
+            m = torch.randn(7, k, k, generator=gen, dtype=torch.float64)
+            a = m @ m.transpose(1, 2) + 0.1 * torch.eye(k, dtype=torch.float64)
+            b = torch.randn(7, k, generator=gen, dtype=torch.float64)
+            torch.testing.assert_close(_solve_small(a, b), torch.linalg.solve(a, b))
+
+    def test_zero_column_gives_zero(self):
+        g = torch.tensor([[1.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+        torch.testing.assert_close(nnls_small(g, torch.tensor([0.5, 0.0], dtype=torch.float64)),
+                                   torch.tensor([0.5, 0.0], dtype=torch.float64))
+
+
+# ---------------------------------------------------------------------------------------------- fit_material
+class TestFitMaterial:
+    def test_smoke(self):
+        g, lights, _, image = sphere_scene(24)
+        r = fit(image, g, lights, steps=2)
+        assert isinstance(r, tp.fit.MaterialFit)
+        assert r.init == "least-squares" and r.optimizer == "lbfgs" and r.groups == "global"
+        assert r.material.diffuse.shape == (1, 3, 1, 1) and r.material.shininess.shape == (1, 1, 1, 1)
+        assert len(r.materials) == 1 and r.seconds > 0 and r.iterations <= 2
+        assert "MaterialFit(" in repr(r)
+
+    def test_global_noise_free_target(self):
+        # Issue target: every k within 1e-3 absolute, alpha within 1% (128x128, 4 lights).
+        g, lights, true, image = sphere_scene(128)
+        r = fit(image, g, lights)
+        for q in ("ambient", "diffuse", "specular"):
+            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 1e-3, q
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 0.01
+        assert r.final_loss < 1e-10
+
+    def test_global_noise_target(self):
+        # sigma = 0.01 on [0, 1] images: k within 2e-2, alpha within 5%.
+        g, lights, true, image = sphere_scene(128, noise=0.01, seed=3)
+        r = fit(image, g, lights)
+        for q in ("ambient", "diffuse", "specular"):
+            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 2e-2, q
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 0.05
+        assert r.final_loss == pytest.approx(1e-4, rel=0.1)  # the noise variance: no over- or under-fitting
+
+    def test_per_id_target(self):
+        g, lights, (ka, kd, ks, alpha), image = three_spheres(64)
+        r = fit(image, g, lights, groups=g.material_id)
+        assert r.groups == "ids" and len(r.materials) == 3
+        for i, m in enumerate(r.materials):
+            for q, t in (("ambient", ka), ("diffuse", kd), ("specular", ks)):
+                assert (as3(getattr(m, q)) - t[i]).abs().max() < 1e-3, (i, q)
+            assert abs(m.shininess - float(alpha[i])) / float(alpha[i]) < 0.01
+        # The maps put each id's values on its pixels and 0 outside every group.
+        inside = g.material_id[0, 0] == 1
+        torch.testing.assert_close(r.material.diffuse[0, :, inside].mean(1), kd[1], atol=1e-3, rtol=0)
+        assert float(r.material.diffuse[0, :, ~g.mask[0, 0]].abs().max()) == 0
+
+    def test_per_pixel_diffuse_target(self):
+        # One view under 4 single-light images: per-pixel k_d, the rest shared; k_d within 1e-3 on lit pixels.
+        gen = torch.Generator().manual_seed(0)
+        texture = 0.2 + 0.6 * torch.rand(1, 3, 48, 48, generator=gen)
+        g = sphere_gbuffer(48, 48)
+        lights = four_lights(per_image=True)
+        true = tp.Material(0.1, texture, 0.4, 30.0)
+        images = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        r = fit(images, g, lights, groups="pixel", shared=("ambient", "specular", "shininess"))
+        lit = r.lit.any(0, keepdim=True).expand(1, 3, 48, 48)
+        assert lit.sum() > 0.5 * g.mask.sum() * 3
+        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-3
+        assert float((r.tables["specular"] - 0.4).abs().max()) < 1e-3
+        assert abs(float(r.tables["shininess"]) - 30.0) < 0.3
+
+    def test_per_pixel_single_image_with_fixed(self):
+        gen = torch.Generator().manual_seed(1)
+        texture = 0.2 + 0.6 * torch.rand(1, 3, 32, 32, generator=gen)
+        g, lights, _, image = sphere_scene(32, material=tp.Material(0.1, texture, 0.4, 30.0))
+        r = fit(image, g, lights, groups="pixel", fixed={"ambient": 0.1, "specular": 0.4, "shininess": 30.0})
+        lit = r.lit.expand(1, 3, 32, 32)
+        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-3
+        assert float(r.material.specular.flatten()[0]) == pytest.approx(0.4)
+
+    def test_models(self):
+        for model in ("blinn-phong", "phong-fast"):
+            g = sphere_gbuffer(32, 32)
+            lights = four_lights()
+            true = tp.Material(0.1, torch.tensor([0.6, 0.5, 0.3]), 0.5, 40.0)
+            image = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask,
+                             model=model)
+            r = fit(image, g, lights, model=model)
+            assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 1e-3, model
+            assert abs(r.materials[0].shininess - 40.0) < 0.4, model
+
+    def test_closed_form_start_beats_a_guess(self):
+        g, lights, true, image = sphere_scene(32)
+        closed = fit(image, g, lights, steps=0)
+        guess = fit(image, g, lights, init="constant", optimizer="adam", steps=30)
+        assert closed.init == "least-squares" and guess.init == "constant"
+        err = (as3(closed.materials[0].diffuse) - true.diffuse).abs().max()
+        err_guess = (as3(guess.materials[0].diffuse) - true.diffuse).abs().max()
+        assert err < 1e-3 < err_guess
+
+    @pytest.mark.parametrize("loss, srgb", [("l1", False), ("huber", False), ("l2", True), ("huber", True)])
+    def test_loss_value(self, loss, srgb):
+        # The first loss of a fit from a given material is the mean of the per-pixel loss over fitted values,
+        # here written out independently (kornia's sRGB curve).
+        g, lights, _, image = sphere_scene(24, noise=0.02)
+        start = tp.Material(0.1, 0.5, 0.5, 10.0)
+        r = fit(image, g, lights, init=start, loss=loss, srgb=srgb, steps=1, optimizer="adam")
+        pred = tp.shade(g.normal, g.position, CAMERA, lights, start, ambient_light=AMBIENT, mask=g.mask)
+        p, o = pred.double(), image.double()
+        if srgb:
+            def enc(x):
+                return torch.where(x > 0.0031308, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055, 12.92 * x)
+            p, o = enc(p), enc(o)
+        d = (p - o).abs()
+        per = {"l1": d, "huber": torch.where(d < 0.01, 0.5 * d * d, 0.01 * (d - 0.005)), "l2": d * d}[loss]
+        expected = float(per[g.mask.expand_as(per)].mean())
+        assert r.loss_history[0] == pytest.approx(expected, rel=1e-4)
+        assert r.optimizer == "adam"
+
+    def test_gradcheck_loss(self):
+        p = torch.rand(1, 3, 2, 2, dtype=torch.float64, requires_grad=True)
+        o = torch.rand(1, 3, 2, 2, dtype=torch.float64)
+        for kind in ("l2", "l1", "huber"):
+            assert torch.autograd.gradcheck(lambda x, k=kind: pixel_loss(x + 0.01, o, k, srgb=True, delta=0.1), (p,))
+
+    def test_fit_lights(self):
+        # Observations made with lights 30% brighter / 20% dimmer than the nominal ones (gains with geometric
+        # mean 1 per channel, the identifiable part). Fitting the light intensities too explains the images far
+        # better than the material alone can, and moves the gains toward the truth (not to 1e-3: see the report).
+        g = sphere_gbuffer(48, 48)
+        nominal = four_lights()
+        gains = torch.tensor([1.3, 0.8, 1.0, 1.0]).view(1, 4, 1)
+        gains = gains / gains.log().mean().exp()
+        true_lights = dataclasses.replace(nominal, diffuse=nominal.diffuse * gains, specular=nominal.specular * gains)
+        true = tp.Material(0.1, torch.tensor([0.6, 0.5, 0.3]), 0.5, 30.0)
+        image = tp.shade(g.normal, g.position, CAMERA, true_lights, true, ambient_light=AMBIENT, mask=g.mask)
+        plain = fit(image, g, nominal)
+        r = fit(image, g, nominal, fit_lights=True)
+        assert plain.lights is None and r.lights is not None
+        assert r.final_loss < 0.1 * plain.final_loss
+        fitted_gains = (r.lights.diffuse / nominal.diffuse)[0, :, 0]
+        assert (fitted_gains - gains.flatten()).abs().max() < 0.08
+        assert (fitted_gains.log().mean()).abs() < 1e-5  # geometric mean held at 1
+
+    def test_ambient_not_observable_is_said(self):
+        g, lights, _, _ = sphere_scene(24)
+        image = tp.shade(g.normal, g.position, CAMERA, lights, tp.Material(0.2, 0.5, 0.3, 20.0), mask=g.mask)
+        r = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, mask=g.mask, progress=False)
+        assert any("k_a is not observable" in n for n in r.notes)
+        assert float(r.material.ambient.abs().max()) == 0
+        assert (as3(r.materials[0].diffuse) - 0.5).abs().max() < 1e-3
+
+    def test_nan_loss_stops_and_keeps_last_good(self):
+        # The lights are corrupted in place after iteration 2: the next loss is NaN.
+        g, lights, _, image = sphere_scene(24)
+        lights = dataclasses.replace(lights, diffuse=lights.diffuse.clone())
+        seen = []
+
+        def corrupt(iteration, loss, material):
+            seen.append(material.diffuse.clone())
+            if iteration == 2:
+                lights.diffuse.fill_(float("nan"))
+
+        with pytest.warns(RuntimeWarning, match="fit stopped"):
+            r = fit(image, g, lights, init="constant", optimizer="adam", steps=20, callback=corrupt)
+        assert r.status == "nan" and "kept" in r.message
+        assert r.iterations == 2 and len(r.loss_history) == 2
+        assert all(math.isfinite(v) for v in r.loss_history)
+        assert bool(torch.isfinite(r.material.diffuse).all())
+        torch.testing.assert_close(r.material.diffuse, seen[-2])  # after iteration 1: the last finite loss
+
+    def test_checkpoint_resume(self, tmp_path):
+        g, lights, _, image = sphere_scene(24, noise=0.01)
+        kw = {"init": "constant", "optimizer": "adam"}
+        straight = fit(image, g, lights, steps=8, **kw)
+        path = tmp_path / "fit.pt"
+        first = fit(image, g, lights, steps=4, checkpoint=path, **kw)
+        assert first.iterations == 4 and path.is_file()
+        state = torch.load(path, weights_only=True)
+        assert state["iteration"] == 4 and set(state["theta"]) >= {"diffuse", "shininess"}
+        resumed = fit(image, g, lights, steps=8, resume=path, **kw)
+        assert resumed.resumed_from == 4 and resumed.iterations == 8 and resumed.init == "constant"
+        assert resumed.loss_history[:4] == first.loss_history
+        for q in ("ambient", "diffuse", "specular", "shininess"):
+            torch.testing.assert_close(resumed.tables[q], straight.tables[q])
+        with pytest.raises(ValueError, match="different fit"):
+            fit(image, g, lights, steps=8, resume=path, init="constant", optimizer="lbfgs")
+
+    def test_progress_bar(self, capsys):
+        g, lights, _, image = sphere_scene(16)
+        fit(image, g, lights, init="constant", optimizer="adam", steps=3, progress=True)
+        err = capsys.readouterr().err
+        assert "fit_material" in err and "loss=" in err
+
+    def test_float64(self):
+        g, lights, true, image = sphere_scene(32, dtype=torch.float64)
+        r = fit(image, g, lights)
+        assert r.material.diffuse.dtype == torch.float64
+        assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 1e-6
+
+    def test_exception(self):
+        g, lights, _, image = sphere_scene(16)
+        with pytest.raises(ValueError, match="same shape"):
+            fit(image[:, :, :8], g, lights)
+        with pytest.raises(ValueError, match="observed"):
+            fit(image[:, :2], g, lights)
+        bad = image.clone()
+        bad[0, 0, 8, 8] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            fit(bad, g, lights)
+        r = fit(bad, g, lights, nan_policy="mask", steps=3)
+        assert bool(torch.isfinite(r.material.diffuse).all())
+        with pytest.raises(ValueError, match="no lit pixels"):
+            dark = tp.Lights.directional(torch.tensor([[[0.0, 0.0, -1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+            fit(image, g, dark)
+        with pytest.raises(ValueError, match=r"material id\(s\) \[1\]"):
+            ids = g.material_id.clone()
+            ids[:, :, :, 8:] = torch.where(g.mask[:, :, :, 8:], 1, -1)  # the right half, normals x > 0
+            one_side = tp.Lights.directional(torch.tensor([[[-1.0, 0.0, 0.0]]]), torch.ones(1, 1, 3),
+                                             torch.ones(1, 1, 3))
+            fit(image, g, one_side, groups=ids)
+        with pytest.raises(ValueError, match="unknowns"):
+            fit(image, g, lights, groups="pixel")
+        with pytest.raises(ValueError, match="loss"):
+            fit(image, g, lights, loss="l3")
+        with pytest.raises(ValueError, match="groups"):
+            fit(image, g, lights, groups="per-face")
+        with pytest.raises(TypeError, match="integer"):
+            fit(image, g, lights, groups=g.mask.float())
+        with pytest.raises(ValueError, match="shared"):
+            fit(image, g, lights, shared=("gloss",))
+        with pytest.raises(ValueError, match="fixed"):
+            fit(image, g, lights, fixed={"ambient": 0.1, "diffuse": 0.1, "specular": 0.1, "shininess": 1.0})
+        with pytest.raises(ValueError, match="resume"):
+            fit(image, g, lights, resume="/nonexistent/fit.pt")
+
+
+# ---------------------------------------------------------------------------------------------- normals
+def stereo_scene(size, noise=0.0, k=8, seed=0):
+    """The issue's normal-recovery case: k directional lights around the view axis, shiny (alpha 50, k_s 0.5)."""
+    g = sphere_gbuffer(size, size)
+    az = torch.arange(k) * 2 * math.pi / k
+    el = math.radians(50)
+    dirs = torch.stack([torch.cos(az) * math.cos(el), torch.sin(az) * math.cos(el),
+                        torch.full((k,), math.sin(el))], -1)[None]
+    material = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+    view = torch.tensor([[0.0, 0.0, 1.0]])
+    images = torch.stack([
+        tp.shade(g.normal, g.position, None, tp.Lights.directional(dirs[:, i:i + 1], torch.ones(1, 1, 3),
+                                                                   torch.ones(1, 1, 3)),
+                 material, view_direction=view, mask=g.mask) for i in range(k)], 1)
+    if noise:
+        images = images + noise * torch.randn(images.shape, generator=torch.Generator().manual_seed(seed))
+    lights = tp.Lights.directional(dirs, torch.ones(1, k, 3), torch.ones(1, k, 3))
+    return g, lights, view, images
+
+
+def angular_error(a, b, mask):
+    cos = (a * b).sum(1).clamp(-1, 1)
+    return float(torch.rad2deg(torch.acos(cos))[mask[:, 0]].mean())
+
+
+class TestRecoverNormals:
+    def test_noise_free_target(self):
+        g, lights, view, images = stereo_scene(48)
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, steps=300, lr=0.02)
+        assert isinstance(r, tp.fit.NormalFit)
+        assert r.normal.shape == (1, 3, 48, 48) and r.lambertian_normal.shape == (1, 3, 48, 48)
+        phong = angular_error(r.normal, g.normal, r.solved)
+        lambert = angular_error(r.lambertian_normal, g.normal, r.solved)
+        assert phong < 1.0 and phong < 0.5 * lambert
+        torch.testing.assert_close(r.normal.norm(dim=1)[r.solved[:, 0]], torch.ones(int(r.solved.sum())))
+        assert abs(float(r.material.shininess) - 50) < 1 and (r.material.specular - 0.5).abs().max() < 0.01
+
+    def test_noise_target(self):
+        g, lights, view, images = stereo_scene(48, noise=0.01, seed=2)
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, steps=300, lr=0.02)
+        assert angular_error(r.normal, g.normal, r.solved) < 3.0
+
+    def test_lambertian_exact_without_highlights(self):
+        g, lights, view, images = stereo_scene(32)
+        matte = dataclasses.replace(lights, specular=torch.zeros_like(lights.specular))
+        diffuse_only = torch.stack([
+            tp.shade(g.normal, g.position, None, tp.Lights.directional(lights.position[:, i:i + 1, :3],
+                                                                       torch.ones(1, 1, 3), torch.zeros(1, 1, 3)),
+                     tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.0, 1.0), view_direction=view, mask=g.mask)
+            for i in range(8)], 1)
+        r = tp.fit.recover_normals(diffuse_only, matte, view[0], mask=g.mask, steps=0, progress=False)
+        assert angular_error(r.lambertian_normal, g.normal, r.solved) < 1e-2
+        inside = r.solved.expand(1, 3, 32, 32)
+        assert float((r.lambertian_diffuse - torch.tensor([0.6, 0.5, 0.4]).view(1, 3, 1, 1))
+                     .abs()[inside].max()) < 1e-4
+
+    def test_exception(self):
+        g, lights, view, images = stereo_scene(16, k=3)
+        with pytest.raises(ValueError, match="at least 3"):
+            tp.fit.recover_normals(images[:, :2], tp.Lights.directional(
+                lights.position[:, :2, :3], torch.ones(1, 2, 3), torch.ones(1, 2, 3)), view, progress=False)
+        with pytest.raises(ValueError, match="M = K"):
+            tp.fit.recover_normals(torch.cat([images, images[:, :1]], 1), lights, view, progress=False)
+        point = tp.Lights.point(lights.position[..., :3], lights.diffuse, lights.specular)
+        with pytest.raises(ValueError, match="directional"):
+            tp.fit.recover_normals(images, point, view, progress=False)
+        bad = images.clone()
+        bad[0, 1, 0, 8, 8] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            tp.fit.recover_normals(bad, lights, view, mask=g.mask, progress=False)
+        with pytest.raises(ValueError, match="observed"):
+            tp.fit.recover_normals(images[0], lights, view, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class StandInScene:
+    """The fields of torchphong.scene.Scene that ``torchphong fit`` uses, built from analytic spheres."""
+
+    gbuffer: object
+    lights: tp.Lights
+    camera: object
+    camera_position: torch.Tensor
+    materials: list
+    ambient_light: torch.Tensor
+
+    def render(self, model="phong", **kw):
+        return self.gbuffer.shade(self.camera_position, self.lights, ambient_light=self.ambient_light, model=model,
+                                  **kw)
+
+
+def stand_in_scene(height, width):
+    g, lights, (ka, kd, ks, alpha), _ = three_spheres(height)
+    ids = g.material_id.clamp_min(0)[:, 0]
+    g.material = tp.Material(ka[ids].permute(0, 3, 1, 2), kd[ids].permute(0, 3, 1, 2), ks[ids].permute(0, 3, 1, 2),
+                             alpha[ids][:, None])
+    materials = [tp.Material(ka[i], kd[i], ks[i], float(alpha[i])) for i in range(3)]
+    return StandInScene(g, lights, None, torch.zeros(1, 3), materials, AMBIENT)
+
+
+class TestCommandLine:
+    def test_fit_command(self, monkeypatch, tmp_path, capsys):
+        from torchphong.cli import fit as fit_cli
+        from torchphong.cli import main
+
+        monkeypatch.setattr(fit_cli, "_load_scene", stand_in_scene)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rc = main(["fit", "--size", "48", "48", "--out", str(tmp_path / "out"), "--no-progress"])
+        out = capsys.readouterr().out
+        assert rc == 0
+        assert "true" in out and "fitted" in out and "least-squares" in out
+        rows = [line.split() for line in out.splitlines() if line.split()[:2] == ["1", "diffuse"]]
+        assert len(rows) == 3 and abs(float(rows[2][3]) - 0.8) < 1e-3 and abs(float(rows[2][4]) - 0.8) < 1e-3
+        assert (tmp_path / "out" / "loss.png").stat().st_size > 0
+        assert (tmp_path / "out" / "images.png").stat().st_size > 0
+
+    def test_fit_command_noise(self, monkeypatch, tmp_path, capsys):
+        from torchphong.cli import fit as fit_cli
+        from torchphong.cli import main
+
+        monkeypatch.setattr(fit_cli, "_load_scene", stand_in_scene)
+        rc = main(["fit", "--size", "32", "32", "--noise", "0.01", "--out", str(tmp_path), "--no-progress",
+                   "--steps", "5"])
+        assert rc == 0 and "noise 0.01" in capsys.readouterr().out
+
+    def test_bad_input(self, monkeypatch, tmp_path, capsys):
+        from torchphong.cli import fit as fit_cli
+        from torchphong.cli import main
+
+        monkeypatch.setattr(fit_cli, "_load_scene", stand_in_scene)
+        assert main(["fit", "--noise", "-1", "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--noise" in err[0]

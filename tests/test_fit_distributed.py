@@ -1,0 +1,63 @@
+"""tp.fit under torch.distributed: DDP with the gloo backend, 2 processes on one machine, each with half of
+the images, must reach the result of one process with all of them."""
+
+from __future__ import annotations
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from test_fit import AMBIENT, CAMERA, four_lights
+
+import torchphong as tp
+from torchphong.synthetic import sphere_gbuffer
+
+CONFIGS = {
+    "least-squares+lbfgs": {},
+    "constant+adam": {"init": "constant", "optimizer": "adam", "steps": 15},
+    "pixel-shared": {"groups": "pixel", "shared": ("ambient", "specular", "shininess"), "steps": 5},
+}
+
+
+def data():
+    """One view under 4 single-light images (float64), a per-pixel texture."""
+    g = sphere_gbuffer(20, 20, dtype=torch.float64)
+    lights = four_lights(torch.float64, per_image=True)
+    texture = 0.3 + 0.4 * torch.rand(1, 3, 20, 20, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    material = tp.Material(0.1, texture, 0.4, 25.0)
+    images = tp.shade(g.normal, g.position, CAMERA.double(), lights, material, ambient_light=AMBIENT.double(),
+                      mask=g.mask)
+    images = images + 0.01 * torch.randn(images.shape, generator=torch.Generator().manual_seed(1),
+                                         dtype=torch.float64)
+    return g, lights, images
+
+
+def run_fit(images, g, lights, process_group=None, **kw):
+    r = tp.fit.fit_material(images, g.normal, g.position, CAMERA.double(), lights,
+                            ambient_light=AMBIENT.double(), mask=g.mask, progress=False,
+                            process_group=process_group, **kw)
+    return {q: t.clone() for q, t in r.tables.items()} | {"loss": torch.tensor(r.final_loss)}
+
+
+def worker(rank: int, world: int, init_file: str, out: str) -> None:
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        g, lights, images = data()
+        half = slice(2 * rank, 2 * rank + 2)
+        mine = lights.apply(lambda t: t[half])
+        results = {name: run_fit(images[half], g, mine, dist.group.WORLD, **kw) for name, kw in CONFIGS.items()}
+        if rank == 0:
+            torch.save(results, out)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_matches_one_process(tmp_path):
+    out = tmp_path / "ddp.pt"
+    mp.spawn(worker, args=(2, str(tmp_path / "init"), str(out)), nprocs=2, join=True)
+    ddp = torch.load(out, weights_only=True)
+    g, lights, images = data()
+    for name, kw in CONFIGS.items():
+        single = run_fit(images, g, lights, **kw)
+        for q, value in single.items():
+            torch.testing.assert_close(ddp[name][q], value, rtol=1e-7, atol=1e-9, msg=f"{name}: {q}")
