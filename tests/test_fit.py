@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 import warnings
 
 import pytest
@@ -275,7 +276,9 @@ class TestFitMaterial:
 
     def test_progress_bar(self, capsys):
         g, lights, _, image = sphere_scene(16)
-        fit(image, g, lights, init="constant", optimizer="adam", steps=3, progress=True)
+        # tqdm redraws at most every 0.1 s: a slow callback lets it show the loss.
+        fit(image, g, lights, init="constant", optimizer="adam", steps=3, progress=True,
+            callback=lambda *_: time.sleep(0.15))
         err = capsys.readouterr().err
         assert "fit_material" in err and "loss=" in err
 

@@ -45,7 +45,8 @@ def check_observed(observed: object, normal: object, position: object) -> tuple[
             f"{tuple(observed.shape)}, normal is {tuple(normal.shape)} (expected ({b} or 1, 3, {h}, {w}))"
         )
     if tuple(position.shape) != tuple(normal.shape):
-        raise ValueError(f"position: expected shape {tuple(normal.shape)} (that of normal), got {tuple(position.shape)}")
+        raise ValueError(f"position: expected shape {tuple(normal.shape)} (that of normal), "
+                         f"got {tuple(position.shape)}")
     if observed.dtype != normal.dtype or observed.device != normal.device:
         raise TypeError(f"observed: expected dtype {normal.dtype} on {normal.device} (those of normal), got "
                         f"{observed.dtype} on {observed.device}")

@@ -85,7 +85,7 @@ def recover_normals(
     shadow_threshold: float = 0.02,
     nan_policy: str = "raise",
     progress: bool = True,
-    callback: Callable[[int, float], bool | None] | None = None,
+    callback: Callable[[int, float, Tensor], bool | None] | None = None,
     checkpoint: str | Path | None = None,
     checkpoint_every: int = 25,
     resume: str | Path | None = None,
@@ -105,7 +105,9 @@ def recover_normals(
             (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (the Lambertian normals).
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
             and left out of the Lambertian solve.
-        nan_policy, progress, callback, checkpoint, resume, process_group: as in
+        callback: ``callback(iteration, loss, normal)`` after every iteration (``normal`` ``(B, 3, H, W)``, unit);
+            returning True stops.
+        nan_policy, progress, checkpoint, resume, process_group: as in
             :func:`~torchphong.fit.fit_material` (with a process group each process holds some of the ``K``
             images and the lights that lit them).
 
@@ -260,10 +262,16 @@ def recover_normals(
 
     objective = Objective(theta, loss_fn)
     setup_seconds = time.perf_counter() - t_start
+    user_callback = None
+    if callback is not None:
+        def user_callback(iteration: int, value: float) -> bool | None:
+            current = torch.where(valid_px, safe_normalize(objective.theta["normal"].detach(), dim=1), 0.0)
+            return callback(iteration, value, current)
+
     outcome = run_optimizer(
         objective, optimizer=optimizer, steps=steps, lr=lr, tol=tol,
         floor=rounding_floor(target, weight, count, sync), progress=progress, desc="recover_normals",
-        callback=callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+        callback=user_callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
         checkpoint_info=("normals", signature, {}), resume_state=resume_state, process_group=process_group,
         rank=rank)
     final = objective.values()

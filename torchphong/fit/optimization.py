@@ -61,7 +61,9 @@ class Objective(nn.Module):
 
     def __init__(self, theta: dict[str, Tensor], loss_fn: Callable[[nn.ParameterDict], tuple[Tensor, Tensor]]):
         super().__init__()
-        self.theta = nn.ParameterDict({k: nn.Parameter(v.detach().clone(memory_format=torch.contiguous_format)) for k, v in theta.items()})
+        # Contiguous copies: L-BFGS flattens gradients with .view(-1).
+        self.theta = nn.ParameterDict({k: nn.Parameter(v.detach().clone(memory_format=torch.contiguous_format))
+                                       for k, v in theta.items()})
         self._loss_fn = loss_fn
 
     def forward(self) -> tuple[Tensor, Tensor]:
@@ -158,7 +160,8 @@ def run_optimizer(
 ) -> Outcome:
     """Refine ``objective.theta`` for up to ``steps`` iterations (counted from the start of the fit).
 
-    Stops early when the loss is at most ``floor`` (what rounding alone leaves), when the loss changed by at most ``tol`` (relative) in 3 iterations in a row, when
+    Stops early when the loss is at most ``floor`` (what rounding alone leaves), when the loss changed by at
+    most ``tol`` (relative) in 3 iterations in a row, when
     ``callback(iteration, loss)`` returns True, or when the loss is not finite: then the last parameters whose
     loss was finite are kept and the outcome says so.
     """
@@ -202,7 +205,7 @@ def run_optimizer(
             outcome.loss_history.append(loss)
             outcome.iterations += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{loss:.3e}", refresh=True)
+            bar.set_postfix(loss=f"{loss:.3e}", refresh=False)
             if checkpoint is not None and checkpoint_info is not None and rank == 0 and \
                     outcome.iterations % max(checkpoint_every, 1) == 0:
                 outcome.seconds = time.perf_counter() - start

@@ -1,0 +1,211 @@
+"""Accuracy table of tp.fit: the issue's targets against what the fits achieve, with iterations and seconds.
+
+Synthetic data rendered by torchphong itself (128x128, 4 lights for materials, 8 for normals). For each case:
+the parameter errors, the iterations and seconds until the target was first met (measured in a run with a
+callback that checks the errors every iteration; iteration 0 is the closed-form start), and the median
+wall-clock seconds of the whole fit over ``--repeats`` runs without callback, after one warm-up run.
+
+    python benchmarks/bench_fit.py [--size 128] [--repeats 3] [--out benchmarks/results]
+
+Writes ``fit.md`` and ``fit.json`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import torchphong as tp
+from torchphong.synthetic import sphere_gbuffer
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_fit import (  # noqa: E402  (the tests' scene builders: one definition of the synthetic data)
+    AMBIENT,
+    CAMERA,
+    angular_error,
+    four_lights,
+    sphere_scene,
+    stereo_scene,
+    three_spheres,
+)
+
+
+def k_errors(material, truth) -> tuple[float, float]:
+    """(max |k| error over k_a, k_d, k_s and channels, relative alpha error) of a global material."""
+    def flat(v):
+        t = torch.as_tensor(v, dtype=torch.float64).flatten()
+        return t.expand(3) if t.numel() == 1 else t
+
+    k = max(float((flat(getattr(material, q)) - flat(getattr(truth, q))).abs().max())
+            for q in ("ambient", "diffuse", "specular"))
+    a_fit = float(torch.as_tensor(material.shininess).flatten()[0])
+    a_true = float(torch.as_tensor(truth.shininess).flatten()[0])
+    return k, abs(a_fit - a_true) / a_true
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def until(run, check):
+    """Run a fit with a callback; return (result, first iteration meeting ``check``, seconds to it)."""
+    state = {"hit": None, "t": None, "t0": time.perf_counter()}
+
+    def callback(iteration, loss, current):
+        if state["hit"] is None and check(current):
+            state["hit"], state["t"] = iteration, time.perf_counter() - state["t0"]
+
+    result = run(callback)
+    return result, state["hit"], state["t"]
+
+
+def material_cases(size: int, repeats: int) -> list[dict]:
+    rows = []
+    for name, noise, kw, k_target, a_target in (
+        ("global, noise-free", 0.0, {}, 1e-3, 0.01),
+        ("global, sigma 0.01", 0.01, {}, 2e-2, 0.05),
+        ("global, noise-free, plain Adam from a guess (no closed form), 300 steps", 0.0,
+         {"init": "constant", "optimizer": "adam", "steps": 300}, 1e-3, 0.01),
+    ):
+        g, lights, truth, image = sphere_scene(size, noise=noise, seed=3)
+
+        def run(callback=None, g=g, lights=lights, image=image, kw=kw):
+            return tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, ambient_light=AMBIENT,
+                                       mask=g.mask, progress=False, callback=callback, **kw)
+
+        def ok(material, truth=truth, k_target=k_target, a_target=a_target):
+            k, a = k_errors(material, truth)
+            return k <= k_target and a <= a_target
+
+        start_ok = ok(run(None).init_material) if kw.get("init") != "constant" else False
+        result, hit, t_hit = until(run, ok)
+        hit, t_hit = (0, result.init_seconds) if start_ok else (hit, t_hit)
+        k, a = k_errors(result.materials[0], truth)
+        rows.append({"case": name, "target": f"k <= {k_target:g}, alpha <= {a_target:.0%}",
+                     "achieved": f"k {k:.2e}, alpha {a:.3%}", "met": k <= k_target and a <= a_target,
+                     "init": result.init, "optimizer": result.optimizer, "iterations": result.iterations,
+                     "iterations_to_target": hit, "seconds_to_target": t_hit,
+                     "seconds": timed(run, repeats), "status": result.status})
+
+    # Per-pixel k_d: one view, 4 images each lit by one of the 4 lights, k_a, k_s, alpha shared.
+    gen = torch.Generator().manual_seed(0)
+    texture = 0.2 + 0.6 * torch.rand(1, 3, size, size, generator=gen)
+    g = sphere_gbuffer(size, size)
+    lights = four_lights(per_image=True)
+    images = tp.shade(g.normal, g.position, CAMERA, lights, tp.Material(0.1, texture, 0.4, 30.0),
+                      ambient_light=AMBIENT, mask=g.mask)
+
+    def run_pixel(callback=None):
+        return tp.fit.fit_material(images, g.normal, g.position, CAMERA, lights, ambient_light=AMBIENT,
+                                   mask=g.mask, groups="pixel", shared=("ambient", "specular", "shininess"),
+                                   progress=False, callback=callback)
+
+    result = run_pixel()
+    lit = result.lit.any(0, keepdim=True).expand(1, 3, size, size)
+
+    def kd_err(material):
+        return float((material.diffuse - texture).abs()[lit].max())
+
+    result, hit, t_hit = until(run_pixel, lambda m: kd_err(m) <= 1e-3)
+    if kd_err(result.init_material) <= 1e-3:
+        hit, t_hit = 0, result.init_seconds
+    e = kd_err(result.material)
+    rows.append({"case": "per-pixel k_d (4 single-light images of one view), noise-free",
+                 "target": "k_d <= 1e-3 on lit pixels", "achieved": f"k_d {e:.2e} (max over lit pixels)",
+                 "met": e <= 1e-3, "init": result.init, "optimizer": result.optimizer,
+                 "iterations": result.iterations, "iterations_to_target": hit, "seconds_to_target": t_hit,
+                 "seconds": timed(run_pixel, repeats), "status": result.status})
+
+    # Per material id: three spheres.
+    g, lights, (ka, kd, ks, alpha), image = three_spheres(size)
+
+    def run_ids(callback=None):
+        return tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, ambient_light=AMBIENT, mask=g.mask,
+                                   groups=g.material_id, progress=False, callback=callback)
+
+    result = run_ids()
+    errs = [max(float((torch.as_tensor(getattr(m, q)) - t[i]).abs().max())
+                for q, t in (("ambient", ka), ("diffuse", kd), ("specular", ks)))
+            for i, m in enumerate(result.materials)]
+    a_errs = [abs(m.shininess - float(alpha[i])) / float(alpha[i]) for i, m in enumerate(result.materials)]
+    rows.append({"case": "per material id (3 spheres), noise-free", "target": "k <= 1e-3 per id",
+                 "achieved": f"k {max(errs):.2e}, alpha {max(a_errs):.3%} (worst id)", "met": max(errs) <= 1e-3,
+                 "init": result.init, "optimizer": result.optimizer, "iterations": result.iterations,
+                 "iterations_to_target": 0 if result.iterations <= 1 else None,
+                 "seconds_to_target": result.init_seconds if result.iterations <= 1 else None,
+                 "seconds": timed(run_ids, repeats), "status": result.status})
+    return rows
+
+
+def normal_cases(size: int, repeats: int) -> list[dict]:
+    rows = []
+    for noise, target in ((0.0, 1.0), (0.01, 3.0)):
+        g, lights, view, images = stereo_scene(size, noise=noise, seed=2)
+
+        def run(callback=None, images=images, lights=lights, view=view, g=g):
+            return tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, callback=callback)
+
+        result, hit, t_hit = until(run, lambda n, g=g, target=target: angular_error(n, g.normal, g.mask) < target)
+        lam = angular_error(result.lambertian_normal, g.normal, result.solved)
+        pho = angular_error(result.normal, g.normal, result.solved)
+        rows.append({"case": f"normals, 8 lights, alpha 50, k_s 0.5, {'noise-free' if not noise else 'sigma 0.01'}",
+                     "target": f"mean angle < {target:g} deg",
+                     "achieved": f"Phong {pho:.3f} deg (Lambertian start {lam:.3f} deg)", "met": pho < target,
+                     "init": "lambertian least squares", "optimizer": result.optimizer,
+                     "iterations": result.iterations, "iterations_to_target": hit, "seconds_to_target": t_hit,
+                     "seconds": timed(run, repeats), "status": result.status})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = parser.parse_args()
+    load_before = os.getloadavg()
+    rows = material_cases(args.size, args.repeats) + normal_cases(args.size, args.repeats)
+    machine = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+               "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "size": args.size,
+               "repeats": args.repeats, "load_average_before": load_before, "load_average_after": os.getloadavg()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "fit.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+
+    def fmt(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    lines = [f"# tp.fit accuracy ({args.size}x{args.size}, synthetic data from torchphong)", "",
+             f"Machine: {machine['platform']}, {machine['cpus']} CPUs, torch {machine['torch']} "
+             f"({machine['torch_threads']} threads), Python {machine['python']}; load average "
+             f"{load_before[0]:.1f} before, {machine['load_average_after'][0]:.1f} after (other jobs share the "
+             "machine: seconds are upper bounds).", "",
+             "| case | target | achieved | met | start / optimizer | iterations | iterations to target | "
+             "s to target | s (median) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['target']} | {r['achieved']} | {'yes' if r['met'] else 'NO'} | "
+                     f"{r['init']} / {r['optimizer']} | {r['iterations']} ({r['status']}) | "
+                     f"{fmt(r['iterations_to_target'], 'd')} | {fmt(r['seconds_to_target'], '.2f')} | "
+                     f"{r['seconds']:.2f} |")
+    lines += ["", "Iteration 0 is the closed-form start (least squares + alpha search, or the Lambertian solve); "
+              "'s to target' then is the time of the start."]
+    (out / "fit.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
