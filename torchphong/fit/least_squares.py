@@ -45,8 +45,9 @@ def nnls_small(gram: Tensor, rhs: Tensor) -> Tensor:
 
     Example:
         >>> g = torch.tensor([[2.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
-        >>> nnls_small(g, torch.tensor([2.0, -1.0], dtype=torch.float64))
-        tensor([1., 0.], dtype=torch.float64)
+        >>> x = nnls_small(g, torch.tensor([2.0, -1.0], dtype=torch.float64))  # unconstrained: (1, -1)
+        >>> [round(v, 9) for v in x.tolist()]
+        [1.0, 0.0]
     """
     k = rhs.shape[-1]
     if k > 4:
