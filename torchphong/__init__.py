@@ -7,6 +7,7 @@ Images are NCHW, ``(B, C, H, W)``, as in kornia. The maths lives in stateless fu
 from . import camera as camera
 from . import color as color
 from . import compiled as compiled
+from . import fit as fit
 from . import gbuffer as gbuffer
 from . import scene as scene
 from .compiled import shade_compiled
@@ -31,5 +32,6 @@ __all__ = [
     "MODELS",
     "LAMBDA_FORMS",
     "onnx",
+    "fit",
     "__version__",
 ]
