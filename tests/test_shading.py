@@ -207,6 +207,20 @@ class TestShade:
             ref = reference_shade(n, p, None, lights, mat, batch=3, **kw)
             torch.testing.assert_close(out.cpu(), torch.from_numpy(ref))
 
+    @pytest.mark.parametrize("b_n,b_p,b_v", [(1, 1, 3), (3, 1, 1), (1, 3, 1)])
+    def test_reference_batch_broadcast(self, b_n, b_p, b_v, device):
+        # Normal, position and view each with their own batch size of 1 or B (photometric-stereo layouts).
+        n, _ = random_gbuffer(b_n, 3, 4, device=device, seed=30)
+        _, p = random_gbuffer(b_p, 3, 4, device=device, seed=31)
+        vd = torch.randn(b_v, 3, device=device, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], device=device,
+                                                                                   dtype=torch.float64)
+        lights = random_lights(1, 3, device=device, seed=32)
+        mat = random_material(1, 3, 4, device=device, seed=33)
+        for model in tp.MODELS:
+            out = tp.shade(n, p, None, lights, mat, view_direction=vd, model=model)
+            ref = reference_shade(n, p, None, lights, mat, view_direction=vd, model=model, batch=3)
+            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref))
+
     def test_terms_sum_to_image(self, device, dtype):
         n, p = random_gbuffer(2, 3, 4, device=device, dtype=dtype)
         lights = random_lights(2, 3, device=device, dtype=dtype)

@@ -384,9 +384,12 @@ def _shade_tile(
         n, ndv = n * flip, ndv * flip
     vsq = (v * v).sum(1, keepdim=True)
     # Per-pixel columns for the per-light matmuls in _light_sums.
-    n_aug = torch.cat([n, (p * n).sum(1, keepdim=True)], dim=1)
-    v_aug = torch.cat([v.expand_as(p), (p * v).sum(1, keepdim=True)], dim=1)
-    p_aug = torch.cat([p, torch.ones_like(p[:, :1])], dim=1) if lights[5] is not None else p
+    # Normal, position and view may each have batch size 1 against the others.
+    cols = (max(n.shape[0], p.shape[0], v.shape[0]), 3, n.shape[2])
+    n_aug = torch.cat([n.expand(cols), (p * n).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+    v_aug = torch.cat([v.expand(cols), (p * v).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+    p_aug = torch.cat([p.expand(cols), p.new_ones(1, 1, 1).expand(cols[0], 1, cols[2])], dim=1) \
+        if lights[5] is not None else p
 
     if light_chunk is None:  # all lights at once (compiled and exported graphs; M may be 0)
         amb, dif, spec = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *lights, model, squarings,
