@@ -442,6 +442,19 @@ class TestCommandLine:
         assert (tmp_path / "out" / "loss.png").stat().st_size > 0
         assert (tmp_path / "out" / "images.png").stat().st_size > 0
 
+    def test_fit_command_default_scene(self, tmp_path, capsys):
+        # The real built-in mesh scene (trimesh primitives, four material ids), noise-free.
+        pytest.importorskip("trimesh")
+        from torchphong.cli import main
+
+        rc = main(["fit", "--size", "48", "64", "--out", str(tmp_path), "--no-progress"])
+        out = capsys.readouterr().out
+        assert rc == 0
+        rows = [line.split() for line in out.splitlines() if len(line.split()) == 6 and line.split()[1] == "diffuse"]
+        assert len(rows) == 3 * len(tp.scene.default_scene(8, 8).materials)
+        for row in rows:  # id, field, channel, true, fitted, |error|
+            assert abs(float(row[3]) - float(row[4])) < 1e-3, row
+
     def test_fit_command_noise(self, monkeypatch, tmp_path, capsys):
         from torchphong.cli import fit as fit_cli
         from torchphong.cli import main
