@@ -179,7 +179,7 @@ def copy_floor(x, device):
 
 # ------------------------------------------------------------------------------------------------ memory
 MEMORY_CHILD = r"""
-import json, resource, sys, torch
+import json, sys, torch
 sys.path.insert(0, {bench!r})
 import run as bench
 cfg = json.loads(sys.argv[1])
@@ -195,17 +195,24 @@ if method.endswith("compiled"):  # compile on a small input first: only the run 
 else:
     fn = (lambda x: bench.tp_call(x, cfg["model"])) if method == "tp" else (
         lambda x: bench.naive_call(x, cfg["model"]))
+def status_kib(key):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(key))
 if device.startswith("cuda"):
     torch.cuda.synchronize(); torch.cuda.reset_peak_memory_stats(); base = torch.cuda.memory_allocated()
 else:
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # ru_maxrss survives fork and exec (it would start at the parent's peak): use this address space's own
+    # high-water mark, reset to the current resident set first.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    base = status_kib("VmRSS") * 1024
 out = fn(x)
 if cfg["backward"]:
     out.sum().backward()
 if device.startswith("cuda"):
     torch.cuda.synchronize(); peak = torch.cuda.max_memory_allocated() - base
 else:
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
+    peak = status_kib("VmHWM") * 1024 - base
 print(json.dumps({{"peak_bytes": peak}}))
 """
 

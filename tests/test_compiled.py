@@ -58,19 +58,28 @@ class TestCompiled:
                                                                 mat.emission))
             assert out.shape == (b, 3, h, w)
 
-        call(2, 4, 4, 2, 1.0)  # compiled once per layout (B == M == H == W on purpose)
-        call(2, 4, 4, 2, -8.0)
+        # Compiled once per layout. The first sizes all differ (and differ from 3 and 4, the channel and light
+        # component sizes): torch's duck sizing would otherwise tie equal sizes together and recompile later.
+        call(2, 5, 7, 6, 1.0)
+        call(2, 5, 7, 6, -8.0)
         before = counters["stats"]["unique_graphs"]
-        for b, h, w, m in ((2, 5, 3, 4), (3, 8, 9, 2), (4, 6, 6, 5)):
+        for b, h, w, m in ((2, 5, 3, 4), (3, 8, 9, 2), (4, 6, 6, 5), (2, 12, 10, 2)):
             call(b, h, w, m, float(b))
             call(b, h, w, m, -float(b))
         assert counters["stats"]["unique_graphs"] == before
 
-    def test_gradcheck(self):
+    def test_gradcheck(self, monkeypatch):
+        # gradcheck differentiates with retain_graph=True, which compiled graphs allow without donated buffers.
+        import torch._functorch.config as functorch_config
+
+        monkeypatch.setattr(functorch_config, "donated_buffer", False)
         f64 = torch.float64
         n, p, cam, lights, mat = scene(1, 2, 3, 2, dtype=f64)
 
         def fn(n, kd, shininess, light_diffuse):
+            # gradcheck perturbs its inputs in place between calls; fresh tensors keep the compiled graph's
+            # view of them current.
+            n, kd, shininess, light_diffuse = (t + 0 for t in (n, kd, shininess, light_diffuse))
             lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
                            lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
             return shade_compiled(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess), model="phong")

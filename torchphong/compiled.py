@@ -1,10 +1,12 @@
 """The compiled path: :func:`shade` with its arithmetic fused by ``torch.compile`` (inductor).
 
-Validation and flattening run eagerly, exactly as in :func:`torchphong.shade`; only the arithmetic on the
-flat tensors is compiled, once per combination of model options and of which optional inputs are given, with
-dynamic shapes: changing B, H, W, M, shininess values or any other tensor value does not recompile (torch
-specialises sizes 0 and 1, so B = 1 or M = 1 compile once more). The first call pays the compilation
-(seconds on CPU); the compiled code is cached by torch for the process.
+Validation, flattening and the split into pixel tiles (about 1M elements per per-light plane, so that
+intermediates stay cache-sized and memory stays bounded) run eagerly, exactly as in
+:func:`torchphong.shade`; the arithmetic of one tile, all lights at once, is compiled once per combination of
+model options and of which optional inputs are given, with dynamic shapes: changing B, H, W, M, shininess
+values or any other tensor value does not recompile (torch specialises sizes 0 and 1, so B = 1 or M = 1
+compile once more, and so may sizes that happen to be equal on the first call, which torch's duck sizing ties
+together). The first call pays the compilation (seconds on CPU); torch caches it for the process.
 """
 
 from __future__ import annotations
@@ -14,31 +16,39 @@ from torch import Tensor
 
 from .lights import Lights
 from .material import Material
-from .shading import ShadingTerms, _prepare, _shade_flat, _to_image, check_options
+from .shading import ShadingTerms, _prepare, _shade_flat, _shade_tile, _to_image, check_options
 
 __all__ = ["shade_compiled", "shade_terms_compiled"]
 
-_compiled_flat = None
-
-
-def _flat_kernel():
-    global _compiled_flat
-    if _compiled_flat is None:
-        _compiled_flat = torch.compile(_shade_flat, dynamic=True, fullgraph=True)
-    return _compiled_flat
-
+_compiled_tile = None
 
 # Each combination of model options, of optional inputs given or not, of grad mode and of sizes 1 (which
 # torch specialises) is a graph of its own: far more than dynamo's default limit of 8 per function.
 _RECOMPILE_LIMIT = 256
 
 
+def _config():
+    return torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT,
+                                      accumulated_recompile_limit=4 * _RECOMPILE_LIMIT)
+
+
+def _tile_kernel():
+    global _compiled_tile
+    if _compiled_tile is None:
+        # Patched at creation and around each call: checkpointing also traces the tile in the backward pass.
+        with _config():
+            _compiled_tile = torch.compile(_shade_tile, dynamic=True, fullgraph=True)
+    return _compiled_tile
+
+
+def _compiled_tile_call(*args, **options):
+    kernel = _tile_kernel()
+    with _config():
+        return kernel(*args, **options)
+
+
 def _run(x, *options):
-    # Duck sizing would tie any two sizes that happen to be equal on the first call (say B == M == 2, or a
-    # size 3 to the RGB channels) and recompile when they part; without it the first graph is general.
-    with torch.fx.experimental._config.patch(use_duck_shape=False), torch._dynamo.config.patch(
-            recompile_limit=_RECOMPILE_LIMIT, accumulated_recompile_limit=4 * _RECOMPILE_LIMIT):
-        return _flat_kernel()(x, *options)
+    return _shade_flat(x, *options, tile_fn=_compiled_tile_call)
 
 
 def shade_compiled(
@@ -58,6 +68,10 @@ def shade_compiled(
     background: Tensor | None = None,
 ) -> Tensor:
     """:func:`torchphong.shade` through ``torch.compile``: same arguments, same result, same gradients.
+
+    A backward pass with ``retain_graph=True`` (as ``torch.autograd.gradcheck`` makes) needs torch's
+    ``torch._functorch.config.donated_buffer = False`` before the first call: compiled backward graphs
+    otherwise reuse their saved buffers.
 
     Example:
         >>> n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)

@@ -52,6 +52,8 @@ MAX_SQUARINGS = 16
 _TILE_ELEMENTS = 1 << 17
 # On a GPU the cost is kernel launches, not cache misses: tiles there only bound memory (64 MiB per plane).
 _TILE_ELEMENTS_GPU = 1 << 24
+# The compiled path fuses a tile's per-light work into a few loops: its tiles can hold all lights at once.
+_TILE_ELEMENTS_COMPILED = 1 << 20
 _LIGHT_CHUNK = 8
 _MIN_TILE_PIXELS = 512
 
@@ -441,32 +443,44 @@ def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False) -> t
 
 
 def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_sided: bool,
-                split_terms: bool) -> tuple[Tensor, ...]:
-    """Shade the flat inputs tile by tile; returns flat ``(B, 3, P)`` outputs (one, or four terms)."""
+                split_terms: bool, tile_fn=None) -> tuple[Tensor, ...]:
+    """Shade the flat inputs tile by tile; returns flat ``(B, 3, P)`` outputs (one, or four terms).
+
+    ``tile_fn`` replaces :func:`_shade_tile` (the compiled path passes its compiled version, which takes all
+    lights of a larger tile at once).
+    """
     pixels = x.height * x.width
     per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
-    tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu")
+    if tile_fn is None:
+        tile_fn = _shade_tile
+        tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu")
+    else:
+        tile = _TILE_ELEMENTS_COMPILED // max(x.batch * x.lights[0].shape[1], 1)
+        tile, chunk = (None if tile >= pixels else tile), None
     options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
                    lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
                    batch=x.batch)
     tensors = [t for t in (*per_pixel, *x.lights) if t is not None]
     grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-    recompute = grads and not torch.compiler.is_exporting()
+    # The compiled path's tiles are differentiated by AOTAutograd, whose partitioner already recomputes the
+    # cheap per-light values instead of saving them.
+    recompute = grads and not torch.compiler.is_exporting() and tile_fn is _shade_tile
 
     def run(args: tuple[Tensor | None, ...]) -> tuple[Tensor, ...]:
         if recompute:
             # Recompute the tile in backward: autograd keeps only the tile's inputs (views of the user's
             # tensors), not its per-light intermediates, so memory does not grow with M or with B*H*W.
-            return checkpoint(_shade_tile, *args, *x.lights, use_reentrant=False, **options)
-        return _shade_tile(*args, *x.lights, **options)
+            return checkpoint(tile_fn, *args, *x.lights, use_reentrant=False, **options)
+        return tile_fn(*args, *x.lights, **options)
 
     if tile is None:
         return run(per_pixel)
 
-    def cut(t: Tensor | None, s: int) -> Tensor | None:
-        return t if t is None or t.shape[-1] == 1 else t[..., s:s + tile]
-
-    parts = [run(tuple(cut(t, s) for t in per_pixel)) for s in range(0, pixels, tile)]
+    # torch.split rather than one slice per tile: autograd then gathers the tiles' input gradients with one
+    # concatenation, where each slice's backward would allocate and fill a full-size zero gradient.
+    count = -(-pixels // tile)
+    pieces = [[t] * count if t is None or t.shape[-1] == 1 else t.split(tile, dim=-1) for t in per_pixel]
+    parts = [run(args) for args in zip(*pieces)]
     if recompute:
         return tuple(torch.cat([part[i] for part in parts], dim=-1) for i in range(len(parts[0])))
     # No autograd: write the tiles into preallocated outputs instead of concatenating copies.
