@@ -410,7 +410,7 @@ def plot(res, path):
             ax1.loglog([p for p, _ in pts], [1e3 * t for _, t in pts], style, label=key)
     pts = sorted((r["pixels"] * r["m"], r["floor_s"]) for r in res["sweep"])
     if pts:
-        ax1.loglog([p for p, _ in pts], [1e3 * t for _, t in pts], "k:", label="copy floor")
+        ax1.loglog([p for p, _ in pts], [1e3 * t for _, t in pts], "k.", label="copy floor (depends on pixels only)")
     ax1.set_xlabel("pixels x lights")
     ax1.set_ylabel("forward ms")
     ax1.legend()
