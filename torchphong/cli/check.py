@@ -41,13 +41,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        from .. import onnx as tponnx
+def onnx_tools():
+    """``torchphong.onnx`` once onnx and onnxruntime are known to import (else a one-line ``OSError``)."""
+    from .. import onnx as tponnx
 
+    try:
         tponnx._require()
     except ImportError as exc:
         raise OSError(str(exc)) from None
+    return tponnx
+
+
+def run(args: argparse.Namespace) -> int:
+    tponnx = onnx_tools()
     report = tponnx.validate(args.file, shapes=args.shapes, rtol=args.rtol, atol=args.atol, seed=args.seed,
                              model=args.model, squarings=args.squarings, lambda_form=args.lambda_form,
                              threads=args.threads)

@@ -7,6 +7,7 @@ import argparse
 import torch
 
 from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
+from .check import onnx_tools
 
 _DTYPES = {"float32": torch.float32, "float16": torch.float16}
 
@@ -28,12 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from .. import onnx as tponnx
-
-        tponnx._require()
-    except ImportError as exc:
-        raise OSError(str(exc)) from None
+    tponnx = onnx_tools()
     path = tponnx.export(args.out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
                          opset=args.opset, dtype=_DTYPES[args.dtype])
     extra = f", squarings={args.squarings}, lambda_form={args.lambda_form}" if args.model == "phong-fast" else ""
