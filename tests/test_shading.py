@@ -495,7 +495,8 @@ class TestException:
             tp.Lights(torch.ones(1, 2, 4), torch.ones(1, 3, 3), one)
         with pytest.raises(ValueError, match=r"lights.specular: .*B=2 \(or 1\)"):
             tp.Lights(torch.ones(2, 2, 4), one, torch.ones(3, 2, 3))
-        with pytest.raises(TypeError, match="lights.ambient: expected dtype torch.float32"):
+        with pytest.raises(TypeError,
+                           match=r"lights.ambient: expected dtype torch.float32 \(the dtype of lights.position\)"):
             tp.Lights(torch.ones(1, 2, 4), one, one, ambient=one.double())
         with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected shape \(B, M\)"):
             tp.Lights(torch.ones(1, 2, 4), one, one, spot_cos_cutoff=torch.ones(1, 3))

@@ -90,13 +90,14 @@ def common_batch(batches: dict[str, int]) -> int:
     return size
 
 
-def check_same_dtype_device(tensors: Iterable[tuple[str, Tensor]], dtype: torch.dtype, device: torch.device) -> None:
-    """All tensors must share ``dtype`` and ``device`` (those of the reference tensor, usually ``normal``)."""
+def check_same_dtype_device(tensors: Iterable[tuple[str, Tensor]], reference: str, dtype: torch.dtype,
+                            device: torch.device) -> None:
+    """All tensors must share ``dtype`` and ``device``, those of the tensor named ``reference``."""
     for name, t in tensors:
         if t.dtype != dtype:
-            raise TypeError(f"{name}: expected dtype {dtype} (the dtype of normal), got {t.dtype}")
+            raise TypeError(f"{name}: expected dtype {dtype} (the dtype of {reference}), got {t.dtype}")
         if t.device != device:
-            raise ValueError(f"{name}: expected device {device} (the device of normal), got {t.device}")
+            raise ValueError(f"{name}: expected device {device} (the device of {reference}), got {t.device}")
 
 
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["length_floor", "log_floor", "safe_length", "safe_normalize", "safe_pow"]
+__all__ = ["length_floor", "log_floor", "safe_normalize", "safe_pow"]
 
 
 def length_floor(dtype: torch.dtype) -> float:
@@ -24,21 +24,14 @@ def length_floor(dtype: torch.dtype) -> float:
     return float(torch.finfo(dtype).eps)
 
 
-def safe_length(v: Tensor, dim: int) -> tuple[Tensor, Tensor]:
-    """Return ``(length, squared_length)`` of ``v`` along ``dim``, with the length floored at ``eps``.
+def safe_normalize(v: Tensor, dim: int) -> Tensor:
+    """``v / |v|`` along ``dim``; a zero vector maps to a zero vector (finite value and gradient).
 
-    ``sqrt`` has an infinite derivative at 0; flooring its argument makes the derivative finite, and the
-    clamp itself passes zero gradient below the floor.
+    ``sqrt`` has an infinite derivative at 0; flooring its argument at ``eps**2`` makes the derivative finite,
+    and the clamp itself passes zero gradient below the floor.
     """
     eps = length_floor(v.dtype)
-    sq = (v * v).sum(dim, keepdim=True)
-    return torch.sqrt(sq.clamp_min(eps * eps)), sq
-
-
-def safe_normalize(v: Tensor, dim: int) -> Tensor:
-    """``v / |v|`` along ``dim``; a zero vector maps to a zero vector (finite value and gradient)."""
-    length, _ = safe_length(v, dim)
-    return v / length
+    return v / torch.sqrt((v * v).sum(dim, keepdim=True).clamp_min(eps * eps))
 
 
 def log_floor(dtype: torch.dtype) -> float:

@@ -85,13 +85,13 @@ class Lights:
             check_tensor(value, f"lights.{name}")
             check_shape(value, f"lights.{name}", ["B", "M", *tail], dict(sizes))
             given.append((f"lights.{name}", value))
-        check_same_dtype_device(given, pos.dtype, pos.device)
+        check_same_dtype_device(given, "lights.position", pos.dtype, pos.device)
 
     # ------------------------------------------------------------------ properties
     @property
     def batch_size(self) -> int:
         """The largest batch size among the fields (the others are 1)."""
-        return max(t.shape[0] for t in self._tensors())
+        return max(t.shape[0] for _, t in self.tensors())
 
     @property
     def num_lights(self) -> int:
@@ -106,8 +106,9 @@ class Lights:
     def device(self) -> torch.device:
         return self.position.device
 
-    def _tensors(self) -> list[Tensor]:
-        return [v for v in (getattr(self, f.name) for f in dataclasses.fields(self)) if v is not None]
+    def tensors(self) -> list[tuple[str, Tensor]]:
+        """``(name, tensor)`` for the fields that are set."""
+        return [(f"lights.{f.name}", v) for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None]
 
     # ------------------------------------------------------------------ transforms
     def apply(self, fn: Callable[[Tensor], Tensor]) -> Lights:

@@ -275,7 +275,7 @@ def _prepare(
             + ("both" if camera_position is not None else "neither")
         )
     batches = {"normal": normal.shape[0], "position": position.shape[0], "lights": lights.batch_size}
-    others: list[tuple[str, Tensor]] = [("position", position), *lights_named(lights), *material.tensors()]
+    others: list[tuple[str, Tensor]] = [("position", position), *lights.tensors(), *material.tensors()]
     if camera_position is not None:
         check_tensor(camera_position, "camera_position")
         if camera_position.dim() == 1:
@@ -313,7 +313,7 @@ def _prepare(
     for name, t in material.tensors():
         if t.dim() == 4:
             batches[name] = t.shape[0]
-    check_same_dtype_device(others, normal.dtype, normal.device)
+    check_same_dtype_device(others, "normal", normal.dtype, normal.device)
     batch = common_batch(batches)
 
     cdt = compute_dtype(normal.dtype)
@@ -345,10 +345,6 @@ def _prepare(
     m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
     return _Flat(n, flat(position), view, view_is_direction, light_tensors, ka, kd, ks, ke, alpha.clamp_min(0.0),
                  ia, m, bg, batch, height, width, normal.dtype)
-
-
-def lights_named(lights: Lights) -> list[tuple[str, Tensor]]:
-    return [(f"lights.{k}", v) for k, v in vars(lights).items() if isinstance(v, Tensor)]
 
 
 def _shade_tile(
@@ -431,12 +427,19 @@ def _shade_tile(
     return (total,)
 
 
-def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False) -> tuple[int | None, int | None]:
-    """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go."""
+def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False,
+            compiled: bool = False) -> tuple[int | None, int | None]:
+    """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go.
+
+    ``compiled``: tiles for the compiled path, which takes all lights of a larger tile at once.
+    """
     if torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing():
         # One tile and one chunk: a compiled or exported graph then keeps B, H, W and M dynamic, with no
         # loop unrolled into it (and the compiler fuses the ops itself).
         return None, None
+    if compiled:
+        tile = _TILE_ELEMENTS_COMPILED // max(batch * num_lights, 1)
+        return (None if tile >= pixels else tile), None
     chunk = max(1, min(num_lights, _LIGHT_CHUNK))
     tile = max(_MIN_TILE_PIXELS, (_TILE_ELEMENTS_GPU if on_gpu else _TILE_ELEMENTS) // (batch * chunk))
     return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
@@ -451,12 +454,9 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
     """
     pixels = x.height * x.width
     per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
-    if tile_fn is None:
-        tile_fn = _shade_tile
-        tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu")
-    else:
-        tile = _TILE_ELEMENTS_COMPILED // max(x.batch * x.lights[0].shape[1], 1)
-        tile, chunk = (None if tile >= pixels else tile), None
+    tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu",
+                          compiled=tile_fn is not None)
+    tile_fn = tile_fn or _shade_tile
     options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
                    lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
                    batch=x.batch)
