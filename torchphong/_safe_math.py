@@ -31,7 +31,7 @@ def safe_normalize(v: Tensor, dim: int) -> Tensor:
     and the clamp itself passes zero gradient below the floor.
     """
     eps = length_floor(v.dtype)
-    return v / torch.sqrt((v * v).sum(dim, keepdim=True).clamp_min(eps * eps))
+    return v / torch.sqrt(v.square().sum(dim, keepdim=True).clamp_min(eps * eps))
 
 
 def log_floor(dtype: torch.dtype) -> float:

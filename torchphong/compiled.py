@@ -1,9 +1,9 @@
 """The compiled path: :func:`shade` with its arithmetic fused by ``torch.compile`` (inductor).
 
-Validation, flattening and the split into pixel tiles (about 1M elements per per-light plane, so that
-intermediates stay cache-sized and memory stays bounded) run eagerly, exactly as in
-:func:`torchphong.shade`; the arithmetic of one tile, all lights at once, is compiled once per combination of
-model options and of which optional inputs are given, with dynamic shapes: changing B, H, W, M, shininess
+Validation and flattening run eagerly, exactly as in :func:`torchphong.shade`; the arithmetic, all lights at
+once, is compiled into one loop over pixels that keeps every per-light value in registers (the image is split
+into tiles only beyond 16M elements per per-light plane, to bound memory). It is compiled once per combination
+of model options and of which optional inputs are given, with dynamic shapes: changing B, H, W, M, shininess
 values or any other tensor value does not recompile (torch specialises sizes 0 and 1, so B = 1 or M = 1
 compile once more, and so may sizes that happen to be equal on the first call, which torch's duck sizing ties
 together). The first call pays the compilation (seconds on CPU); torch caches it for the process.
@@ -22,6 +22,14 @@ __all__ = ["shade_compiled", "shade_terms_compiled"]
 
 _compiled_tile = None
 
+# Inductor copies a pointwise value into its own buffer when several consumers read it and it costs more than
+# about 30 ops: the per-light factors would then make a round trip through memory for each channel's sum.
+# Raised, every per-light value stays in registers within the one loop over pixels that writes the output
+# (the tile writes squares as square(): with everything inlined, x * x would evaluate x twice, 2^n times
+# after n squarings, and compilation would take minutes).
+_INDUCTOR_OPTIONS = {"realize_opcount_threshold": 10_000, "realize_reads_threshold": 100,
+                     "realize_acc_reads_threshold": 100}
+
 # Each combination of model options, of optional inputs given or not, of grad mode and of sizes 1 (which
 # torch specialises) is a graph of its own: far more than dynamo's default limit of 8 per function.
 _RECOMPILE_LIMIT = 256
@@ -37,7 +45,7 @@ def _tile_kernel():
     if _compiled_tile is None:
         # Patched at creation and around each call: checkpointing also traces the tile in the backward pass.
         with _config():
-            _compiled_tile = torch.compile(_shade_tile, dynamic=True, fullgraph=True)
+            _compiled_tile = torch.compile(_shade_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
     return _compiled_tile
 
 

@@ -52,8 +52,8 @@ MAX_SQUARINGS = 16
 _TILE_ELEMENTS = 1 << 17
 # On a GPU the cost is kernel launches, not cache misses: tiles there only bound memory (64 MiB per plane).
 _TILE_ELEMENTS_GPU = 1 << 24
-# The compiled path fuses a tile's per-light work into a few loops: its tiles can hold all lights at once.
-_TILE_ELEMENTS_COMPILED = 1 << 20
+# The compiled path fuses all per-light work into one loop over pixels: tiles there only bound memory.
+_TILE_ELEMENTS_COMPILED = 1 << 24
 _LIGHT_CHUNK = 8
 _MIN_TILE_PIXELS = 512
 
@@ -86,7 +86,7 @@ def check_options(model: str, squarings: int, lambda_form: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- the maths
-def _light_sums(
+def _light_factors(
     n_aug: Tensor,
     v_aug: Tensor,
     p_aug: Tensor,
@@ -95,9 +95,6 @@ def _light_sums(
     p: Tensor,
     alpha: Tensor,
     l_pos: Tensor,
-    l_dif: Tensor,
-    l_spec: Tensor,
-    l_amb: Tensor | None,
     l_att: Tensor | None,
     l_sdir: Tensor | None,
     l_scut: Tensor | None,
@@ -106,7 +103,7 @@ def _light_sums(
     squarings: int,
     lambda_form: str,
 ) -> tuple[Tensor | None, Tensor, Tensor]:
-    """Sum the contributions of one chunk of lights over one tile of pixels.
+    """The per-light factors of one chunk of lights over one tile of pixels.
 
     Args:
         n_aug: ``(B, 4, P)``: unit normal N (zero where the normal was zero) stacked on P.N.
@@ -119,8 +116,8 @@ def _light_sums(
             field left at its default, whose arithmetic is then skipped.
 
     Returns:
-        ``(ambient, diffuse, specular)`` sums over the chunk, each ``(B, 3, P)`` (ambient ``None`` when the
-        lights have no ambient intensity), without material constants.
+        ``(f, diffuse, specular)``, each ``(B, Mc, P)``: attenuation times spot factor (``None`` when both are
+        at their defaults), and the diffuse and specular factors with ``f`` applied.
     """
     xyz, w = l_pos[..., :3], l_pos[..., 3:4]  # (B, Mc, 3), (B, Mc, 1)
     is_point = w != 0
@@ -128,7 +125,7 @@ def _light_sums(
     # Its length is computed from L itself (no cancellation); its dot products with N, V and the spot axis
     # are batched matmuls of per-light rows with per-pixel columns: L.N = [xyz, -w] @ [N; P.N].
     to_light = xyz[..., None] - w[..., None] * p[:, None]  # (B, Mc, 3, P)
-    dist_sq = (to_light * to_light).sum(2)  # (B, Mc, P)
+    dist_sq = to_light.square().sum(2)  # (B, Mc, P)
     floor = length_floor(p.dtype)
     # Flooring the squared length keeps sqrt's derivative finite; the clamp passes zero gradient below it.
     dist = dist_sq.clamp_min(floor * floor).sqrt()
@@ -186,12 +183,12 @@ def _light_sums(
         elif lambda_form == "difference":
             lam = 0.5 * (lsq + vsq) - dot  # (R - V).(R - V) / 2 with |R| = |L|
         else:
-            lam = 0.5 * (lsq * vsq - dot * dot)  # |R x V|^2 / 2 by Lagrange's identity
+            lam = 0.5 * (lsq * vsq - dot.square())  # |R x V|^2 / 2 by Lagrange's identity
         base = 1.0 - alpha * (2.0 ** -squarings) * lam
         # max(0, .) then a floor so that the squarings end at exp(log_floor) rather than in subnormals.
         base = torch.where(base > 0, base.clamp_min(math.exp(log_floor(base.dtype) * 2.0 ** -squarings)), 0.0)
         for _ in range(squarings):
-            base = base * base
+            base = base.square()  # not base * base: see compiled.py on inlining
         spec_factor = torch.where(gate, base, 0.0)
     else:
         spec_factor = safe_pow(dot, alpha, gate)
@@ -199,20 +196,28 @@ def _light_sums(
     diffuse_factor = ndl.clamp_min(0.0)
     if f is not None:
         diffuse_factor, spec_factor = f * diffuse_factor, f * spec_factor
-    # Channel mixing over the chunk: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
-    mix = _mix_fused if fused else _mix
+    return f, diffuse_factor, spec_factor
+
+
+def _light_sums(n_aug: Tensor, v_aug: Tensor, p_aug: Tensor, ndv: Tensor, vsq: Tensor, p: Tensor, alpha: Tensor,
+                l_pos: Tensor, l_dif: Tensor, l_spec: Tensor, l_amb: Tensor | None, *spot_and_att: Tensor | None,
+                options: tuple[str, int, str]) -> tuple[Tensor | None, Tensor, Tensor]:
+    """Sum one chunk of lights over one tile: ``(ambient, diffuse, specular)``, each ``(B, 3, P)``.
+
+    Without material constants; ambient is ``None`` when the lights have no ambient intensity. ``spot_and_att``
+    is ``(attenuation, spot_direction, spot_cos_cutoff, spot_exponent)``; see :func:`_light_factors`.
+    """
+    f, diffuse_factor, spec_factor = _light_factors(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, l_pos, *spot_and_att,
+                                                    *options)
     amb = None
     if l_amb is not None:
-        amb = mix(l_amb, f) if f is not None else l_amb.sum(1)[..., None]
-    return amb, mix(l_dif, diffuse_factor), mix(l_spec, spec_factor)
+        # Channel mixing over the chunk: (B, 3, Mc) @ (B, Mc, P) -> (B, 3, P).
+        amb = _mix(l_amb, f) if f is not None else l_amb.sum(1)[..., None]
+    return amb, _mix(l_dif, diffuse_factor), _mix(l_spec, spec_factor)
 
 
 def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
     return _bmm(intensity.transpose(1, 2), factor)
-
-
-def _mix_fused(intensity: Tensor, factor: Tensor) -> Tensor:
-    return (intensity[..., None] * factor[:, :, None]).sum(1)
 
 
 def _bmm(a: Tensor, b: Tensor) -> Tensor:
@@ -380,41 +385,101 @@ def _shade_tile(
         # Flip normals facing away from the viewer; sign() would give 0 at N.V = 0 and kill the pixel.
         flip = torch.where(ndv < 0, -torch.ones_like(ndv), torch.ones_like(ndv))
         n, ndv = n * flip, ndv * flip
-    vsq = (v * v).sum(1, keepdim=True)
+    vsq = v.square().sum(1, keepdim=True)
     # Per-pixel columns for the per-light matmuls in _light_sums.
     # Normal, position and view may each have batch size 1 against the others.
-    cols = (max(n.shape[0], p.shape[0], v.shape[0]), 3, n.shape[2])
-    n_aug = torch.cat([n.expand(cols), (p * n).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
-    v_aug = torch.cat([v.expand(cols), (p * v).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
-    p_aug = torch.cat([p.expand(cols), p.new_ones(1, 1, 1).expand(cols[0], 1, cols[2])], dim=1) \
-        if lights[5] is not None else p
-
-    if light_chunk is None:  # all lights at once (compiled and exported graphs; M may be 0)
-        amb, dif, spec = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *lights, model, squarings,
-                                     lambda_form)
+    fused = torch.compiler.is_compiling()
+    if fused:
+        n_aug, v_aug, p_aug = n, v, p  # the fused form reads N, V and P directly
     else:
-        amb = dif = spec = None
-        for start in range(0, lights[0].shape[1], light_chunk):
-            part = tuple(None if t is None else t[:, start:start + light_chunk] for t in lights)
-            a, d, s = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *part, model, squarings, lambda_form)
-            if dif is None:
-                amb, dif, spec = a, d, s
-            else:
-                amb = None if a is None else amb + a
-                dif, spec = dif + d, spec + s
-        if dif is None:  # M = 0: ambient light and emission only
-            dif = spec = n.new_zeros(1, 3, 1)
+        cols = (max(n.shape[0], p.shape[0], v.shape[0]), 3, n.shape[2])
+        n_aug = torch.cat([n.expand(cols), (p * n).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+        v_aug = torch.cat([v.expand(cols), (p * v).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+        p_aug = torch.cat([p.expand(cols), p.new_ones(1, 1, 1).expand(cols[0], 1, cols[2])], dim=1) \
+            if lights[5] is not None else p
 
+    options = (model, squarings, lambda_form)
+    if fused:
+        return _finish_fused(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, lights, options, ka, kd, ks, ke, ia, mask,
+                             bg, batch, split_terms)
+    amb = dif = spec = None
+    if light_chunk is None:  # all lights at once, unsliced (exported graphs keep M dynamic; M may be 0)
+        parts: list[tuple[Tensor | None, ...]] = [lights]
+    else:
+        parts = [tuple(None if t is None else t[:, start:start + light_chunk] for t in lights)
+                 for start in range(0, lights[0].shape[1], light_chunk)]
+    for part in parts:
+        a, d, s = _light_sums(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, *part, options=options)
+        if dif is None:
+            amb, dif, spec = a, d, s
+        else:
+            amb = None if a is None else amb + a
+            dif, spec = dif + d, spec + s
+    if dif is None:  # M = 0: ambient light and emission only
+        dif = spec = n.new_zeros(1, 3, 1)
+    return _finish(ka, kd, ks, ke, ia, amb, dif, spec, mask, bg, (batch, 3, n.shape[2]), split_terms)
+
+
+def _finish_fused(n: Tensor, v: Tensor, p: Tensor, ndv: Tensor, vsq: Tensor, p_: Tensor, alpha: Tensor,
+                  lights: tuple[Tensor | None, ...], options: tuple[str, int, str], ka: Tensor, kd: Tensor,
+                  ks: Tensor, ke: Tensor | None, ia: Tensor | None, mask: Tensor | None, bg: Tensor | None,
+                  batch: int, split_terms: bool) -> tuple[Tensor, ...]:
+    """The compiled form of the light sums and :func:`_finish`: all lights at once, one channel at a time.
+
+    Each output channel is one sum over lights of ``kd_c i_d f_d + ks_c i_s f_s (+ ka_c i_a f)``, with the
+    material constants folded in: the compiler then emits one loop over pixels that computes each per-light
+    factor once, keeps it in registers for the three channel sums and writes the output, where a
+    ``(B, 3, Mc) @ (B, Mc, P)`` mix would make it store the factors or compute them once per channel.
+    """
+    l_pos, l_dif, l_spec, l_amb, *spot_and_att = lights
+    f, dif_f, spec_f = _light_factors(n, v, p, ndv, vsq, p_, alpha, l_pos, *spot_and_att, *options)
+
+    def channel(t: Tensor | None, c: int) -> Tensor | None:
+        return t if t is None or t.shape[1] == 1 else t[:, c:c + 1]  # grey constants are (b, 1, 1)
+
+    def light_sum(intensity: Tensor, c: int, factor: Tensor | None) -> Tensor:
+        i = intensity[:, :, c, None]  # (B, M, 1)
+        return (i if factor is None else i * factor).sum(1, keepdim=True)
+
+    shape = (batch, 1, n.shape[2])
+    parts = []
+    for c in range(3):
+        ka_c, kd_c, ks_c = channel(ka, c), channel(kd, c), channel(ks, c)
+        if split_terms:
+            amb = None if l_amb is None else light_sum(l_amb, c, f)
+            parts.append(_finish(ka_c, kd_c, ks_c, channel(ke, c), channel(ia, c), amb, light_sum(l_dif, c, dif_f),
+                                 light_sum(l_spec, c, spec_f), mask, None, shape, True))
+            continue
+        per_light = kd_c * (l_dif[:, :, c, None] * dif_f) + ks_c * (l_spec[:, :, c, None] * spec_f)
+        if l_amb is not None and f is not None:
+            per_light = per_light + ka_c * (l_amb[:, :, c, None] * f)
+        total = per_light.sum(1, keepdim=True)
+        amb = channel(ia, c)
+        if l_amb is not None and f is None:
+            amb = l_amb[:, :, c, None].sum(1, keepdim=True) + (0 if amb is None else amb)
+        if amb is not None:
+            total = total + ka_c * amb
+        parts.append(_finish(ka_c, kd_c, ks_c, channel(ke, c), None, None, total, 1.0, mask, channel(bg, c), shape,
+                             False, mixed=True))
+    return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(len(parts[0])))
+
+
+def _finish(ka: Tensor, kd: Tensor, ks: Tensor, ke: Tensor | None, ia: Tensor | None, amb: Tensor | None,
+            dif: Tensor, spec: Tensor | float, mask: Tensor | None, bg: Tensor | None, shape: tuple[int, int, int],
+            split_terms: bool, mixed: bool = False) -> tuple[Tensor, ...]:
+    """Apply the material constants and the mask to the light sums (all channels, or one).
+
+    ``mixed``: ``dif`` already holds the sum of all terms but emission, material constants applied.
+    """
     if ia is not None and amb is not None:
         amb = ia + amb
     elif ia is not None:
         amb = ia
-    shape = (batch, 3, n.shape[2])
     if split_terms:
-        terms = (n.new_zeros(shape) if amb is None else (ka * amb).expand(shape), (kd * dif).expand(shape),
-                 (ks * spec).expand(shape), n.new_zeros(shape) if ke is None else ke.expand(shape))
+        terms = (kd.new_zeros(shape) if amb is None else (ka * amb).expand(shape), (kd * dif).expand(shape),
+                 (ks * spec).expand(shape), kd.new_zeros(shape) if ke is None else ke.expand(shape))
         return tuple(t if mask is None else torch.where(mask, t, 0.0) for t in terms)
-    total = kd * dif + ks * spec
+    total = dif if mixed else kd * dif + ks * spec
     if amb is not None:
         total = total + ka * amb
     if ke is not None:
