@@ -244,14 +244,22 @@ class TestShade:
         mask = torch.rand(2, 1, 8, 9, device=device) > 0.3
         fn = tp.shade_terms if split else tp.shade
 
+        ks = torch.tensor([0.3, 0.5, 0.7], device=device, dtype=torch.float64)  # constant across pixels
+
         def run():
-            leaves = [t.clone().requires_grad_() for t in (n, p, mat.diffuse)]
-            m = tp.Material(mat.ambient, leaves[2], mat.specular, mat.shininess, mat.emission)
-            out = fn(leaves[0], leaves[1], cam, lights, m, mask=mask)
+            # Per-pixel inputs (position with batch 1), a pixel-constant one, the camera and light tensors:
+            # tiles write the first kind of gradient slice by slice and sum the others.
+            leaves = [t.clone().requires_grad_() for t in (n, p[:1], mat.diffuse, ks, cam, lights.position,
+                                                          lights.diffuse, lights.spot_exponent)]
+            m = tp.Material(mat.ambient, leaves[2], leaves[3], mat.shininess, mat.emission)
+            lt = tp.Lights(leaves[5], leaves[6], lights.specular, lights.ambient, lights.attenuation,
+                           lights.spot_direction, lights.spot_cos_cutoff, leaves[7])
+            out = fn(leaves[0], leaves[1], leaves[4], lt, m, mask=mask)
             out = torch.stack(list(out)) if split else out
             out.square().sum().backward()
             with torch.no_grad():
-                plain = fn(n, p, cam, lights, mat, mask=mask)
+                plain = fn(n, p[:1], cam, lights, tp.Material(mat.ambient, mat.diffuse, ks, mat.shininess,
+                                                             mat.emission), mask=mask)
             return out.detach(), torch.stack(list(plain)) if split else plain, [t.grad for t in leaves]
 
         whole = run()
@@ -266,7 +274,28 @@ class TestShade:
         torch.testing.assert_close(tiled[1], whole[1])
         torch.testing.assert_close(tiled[0], tiled[1])
         for a, b in zip(tiled[2], whole[2]):
+            assert a is not None and a.abs().sum() > 0
             torch.testing.assert_close(a, b)
+
+    def test_gradcheck_through_tiles(self, monkeypatch):
+        # The eager backward recomputes tile by tile: gradcheck it with several tiles and light chunks.
+        import torchphong.shading as shading
+
+        monkeypatch.setattr(shading, "_LIGHT_CHUNK", 2)
+        monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", 4)
+        monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
+        n, p = random_gbuffer(1, 3, 4)
+        lights = random_lights(1, 3)
+        mat = random_material(1, 3, 4)
+        cam = torch.tensor([0.2, 0.1, 4.0], dtype=torch.float64)
+
+        def fn(n, kd, shininess, cam, light_diffuse):
+            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
+                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
+            return tp.shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess))
+
+        inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess, cam, lights.diffuse)]
+        assert torch.autograd.gradcheck(fn, inputs)
 
     # --------------------------------------------------------------------------------- dtypes
     @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])

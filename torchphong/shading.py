@@ -21,9 +21,10 @@ In every model :math:`S = 0` unless :math:`\hat L\cdot\hat N > 0` and its own do
 ``N.H``) is positive, for :math:`\alpha = 0` too.
 
 Layout: images are NCHW, ``(B, C, H, W)``. Internally pixels are flattened to ``(B, C, P)`` with
-``P = H * W`` and per-light quantities are ``(B, M, P)``; lights are processed in chunks so that memory does
-not grow with ``M``, and under autograd each chunk is recomputed in the backward pass
-(:func:`torch.utils.checkpoint.checkpoint`) instead of keeping its per-light intermediates alive.
+``P = H * W`` and per-light quantities are ``(B, M, P)``. The eager path works on pixel tiles and light chunks
+small enough to stay in cache, so that memory does not grow with ``M``; under autograd it keeps no graph in
+forward and recomputes each tile in backward (:class:`_TiledShading`), writing the tile's gradients into
+full-size gradients allocated once.
 """
 
 from __future__ import annotations
@@ -33,10 +34,10 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
+from torch.autograd.function import once_differentiable
 
 from ._checks import check_same_dtype_device, check_shape, check_tensor, common_batch, compute_dtype
-from ._safe_math import length_floor, log_floor, safe_normalize, safe_pow
+from ._safe_math import floor_at, length_floor, log_floor, safe_normalize, safe_pow, zero_below
 from .lights import Lights
 from .material import Material, material_to_pixels
 
@@ -128,7 +129,7 @@ def _light_factors(
     dist_sq = to_light.square().sum(2)  # (B, Mc, P)
     floor = length_floor(p.dtype)
     # Flooring the squared length keeps sqrt's derivative finite; the clamp passes zero gradient below it.
-    dist = dist_sq.clamp_min(floor * floor).sqrt()
+    dist = floor_at(dist_sq, floor * floor).sqrt()
     inv_dist = dist.reciprocal()
     fused = torch.compiler.is_compiling()
     if fused:
@@ -151,7 +152,7 @@ def _light_factors(
         lin = torch.where(is_point, l_att[..., 1:2], zero)
         quad = torch.where(is_point, l_att[..., 2:3], zero)
         denom = c + lin * dist + quad * dist_sq
-        f = denom.clamp_min(torch.finfo(dist.dtype).eps).reciprocal()
+        f = floor_at(denom, torch.finfo(dist.dtype).eps).reciprocal()
     if l_sdir is not None:
         s_hat = safe_normalize(l_sdir, dim=-1) * is_point
         if fused:
@@ -165,17 +166,17 @@ def _light_factors(
         cutoff = torch.where(is_point, cutoff, torch.full_like(w, -2.0))
         # max(0, cos)^e inside the cone (0^0 = 1), 0 outside it.
         in_cone = safe_pow(cos_spot, exponent, cos_spot > 0) + (cos_spot <= 0) * (exponent == 0)
-        spot = torch.where(cos_spot < cutoff, 0.0, in_cone)
+        spot = in_cone * (cos_spot >= cutoff)
         f = spot if f is None else f * spot
 
     if model == "blinn-phong" or lambda_form != "dot":
         lsq = dist_sq * inv_dist * inv_dist  # |L_hat|^2: 1, or ~0 when the light sits on the surface point
     if model == "blinn-phong":
         h_sq = lsq + vsq + 2.0 * ldv  # |L + V|^2
-        dot = (ndl + ndv) * torch.rsqrt(h_sq.clamp_min(torch.finfo(h_sq.dtype).eps ** 2))  # N.H, no H
+        dot = (ndl + ndv) * torch.rsqrt(floor_at(h_sq, torch.finfo(h_sq.dtype).eps ** 2))  # N.H, no H
     else:
         dot = ndl * (2.0 * ndv) - ldv  # R.V = 2 (L.N)(N.V) - L.V, no R
-    gate = (ndl > 0) & (dot > 0)
+    gate = ((ndl > 0) & (dot > 0)).to(dot.dtype)  # a 0/1 factor: see _safe_math on torch.where
 
     if model == "phong-fast":
         if lambda_form == "dot":
@@ -186,14 +187,15 @@ def _light_factors(
             lam = 0.5 * (lsq * vsq - dot.square())  # |R x V|^2 / 2 by Lagrange's identity
         base = 1.0 - alpha * (2.0 ** -squarings) * lam
         # max(0, .) then a floor so that the squarings end at exp(log_floor) rather than in subnormals.
-        base = torch.where(base > 0, base.clamp_min(math.exp(log_floor(base.dtype) * 2.0 ** -squarings)), 0.0)
+        # (Bases in (0, floor] become 0 rather than the floor: the same to well below any tolerance.)
+        base = zero_below(base, math.exp(log_floor(base.dtype) * 2.0 ** -squarings))
         for _ in range(squarings):
             base = base.square()  # not base * base: see compiled.py on inlining
-        spec_factor = torch.where(gate, base, 0.0)
+        spec_factor = base * gate
     else:
         spec_factor = safe_pow(dot, alpha, gate)
 
-    diffuse_factor = ndl.clamp_min(0.0)
+    diffuse_factor = torch.relu(ndl)
     if f is not None:
         diffuse_factor, spec_factor = f * diffuse_factor, f * spec_factor
     return f, diffuse_factor, spec_factor
@@ -348,7 +350,7 @@ def _prepare(
     ia = None if ambient_light is None else ambient_light.to(cdt).reshape(-1, 3, 1)
     bg = None if background is None else background.to(cdt).reshape(-1, 3, 1)
     m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
-    return _Flat(n, flat(position), view, view_is_direction, light_tensors, ka, kd, ks, ke, alpha.clamp_min(0.0),
+    return _Flat(n, flat(position), view, view_is_direction, light_tensors, ka, kd, ks, ke, torch.relu(alpha),
                  ia, m, bg, batch, height, width, normal.dtype)
 
 
@@ -383,7 +385,7 @@ def _shade_tile(
     ndv = (n * v).sum(1, keepdim=True)
     if two_sided:
         # Flip normals facing away from the viewer; sign() would give 0 at N.V = 0 and kill the pixel.
-        flip = torch.where(ndv < 0, -torch.ones_like(ndv), torch.ones_like(ndv))
+        flip = 1.0 - 2.0 * (ndv < 0).to(ndv.dtype)
         n, ndv = n * flip, ndv * flip
     vsq = v.square().sum(1, keepdim=True)
     # Per-pixel columns for the per-light matmuls in _light_sums.
@@ -521,39 +523,101 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
     per_pixel = (x.n, x.p, x.view, x.ka, x.kd, x.ks, x.ke, x.alpha, x.ambient_light, x.mask, x.background)
     tile, chunk = _tiling(x.batch, pixels, x.lights[0].shape[1], x.n.device.type != "cpu",
                           compiled=tile_fn is not None)
-    tile_fn = tile_fn or _shade_tile
     options = dict(view_is_direction=x.view_is_direction, model=model, squarings=squarings,
                    lambda_form=lambda_form, two_sided=two_sided, light_chunk=chunk, split_terms=split_terms,
                    batch=x.batch)
-    tensors = [t for t in (*per_pixel, *x.lights) if t is not None]
+    inputs = (*per_pixel, *x.lights)
+    tensors = tuple(t for t in inputs if t is not None)
     grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-    # The compiled path's tiles are differentiated by AOTAutograd, whose partitioner already recomputes the
-    # cheap per-light values instead of saving them.
-    recompute = grads and not torch.compiler.is_exporting() and tile_fn is _shade_tile
+    # The compiled path's graph is differentiated by AOTAutograd, whose partitioner already recomputes the
+    # cheap per-light values instead of saving them; compiled and exported graphs see plain autograd.
+    if grads and tile_fn is None and not torch.compiler.is_compiling() and not torch.jit.is_tracing():
+        layout = (tuple(t is not None for t in inputs), tile, pixels, options)
+        return _TiledShading.apply(layout, *tensors)
+    return _shade_tiles(inputs, tile, pixels, tile_fn or _shade_tile, options)
 
-    def run(args: tuple[Tensor | None, ...]) -> tuple[Tensor, ...]:
-        if recompute:
-            # Recompute the tile in backward: autograd keeps only the tile's inputs (views of the user's
-            # tensors), not its per-light intermediates, so memory does not grow with M or with B*H*W.
-            return checkpoint(tile_fn, *args, *x.lights, use_reentrant=False, **options)
-        return tile_fn(*args, *x.lights, **options)
 
-    if tile is None:
-        return run(per_pixel)
+_PER_PIXEL_INPUTS = 11  # the leading entries of a tile's inputs, sliced along pixels (unless of size 1)
 
-    # torch.split rather than one slice per tile: autograd then gathers the tiles' input gradients with one
-    # concatenation, where each slice's backward would allocate and fill a full-size zero gradient.
-    count = -(-pixels // tile)
-    pieces = [[t] * count if t is None or t.shape[-1] == 1 else t.split(tile, dim=-1) for t in per_pixel]
-    parts = [run(args) for args in zip(*pieces)]
-    if recompute:
-        return tuple(torch.cat([part[i] for part in parts], dim=-1) for i in range(len(parts[0])))
-    # No autograd: write the tiles into preallocated outputs instead of concatenating copies.
-    outs = tuple(t.new_empty(t.shape[0], 3, pixels) for t in parts[0])
-    for s, part in zip(range(0, pixels, tile), parts):
+
+def _tile_inputs(inputs: tuple[Tensor | None, ...], start: int, stop: int) -> tuple[Tensor | None, ...]:
+    return tuple(t if i >= _PER_PIXEL_INPUTS or t is None or t.shape[-1] == 1 else t[..., start:stop]
+                 for i, t in enumerate(inputs))
+
+
+def _spans(pixels: int, tile: int | None) -> list[tuple[int, int]]:
+    return [(s, min(s + tile, pixels)) for s in range(0, pixels, tile)] if tile else [(0, pixels)]
+
+
+def _shade_tiles(inputs: tuple[Tensor | None, ...], tile: int | None, pixels: int, tile_fn,
+                 options: dict) -> tuple[Tensor, ...]:
+    """Run ``tile_fn`` over the tiles, writing each into preallocated outputs (a single tile is returned as is)."""
+    spans = _spans(pixels, tile)
+    if len(spans) == 1:
+        return tile_fn(*inputs, **options)
+    outs: tuple[Tensor, ...] = ()
+    for start, stop in spans:
+        part = tile_fn(*_tile_inputs(inputs, start, stop), **options)
+        if not outs:
+            outs = tuple(t.new_empty(t.shape[0], 3, pixels) for t in part)
         for out, t in zip(outs, part):
-            out[..., s:s + tile].copy_(t)
+            out[..., start:stop].copy_(t)
     return outs
+
+
+class _TiledShading(torch.autograd.Function):
+    """The eager path under autograd: tiles shaded without a graph, then differentiated one by one in backward.
+
+    Forward keeps only its inputs (the user's tensors, or views of them). Backward recomputes each tile with
+    autograd on, takes that tile's gradients and writes them into full-size gradients allocated once, so that
+    memory holds one tile's graph at a time and does not grow with the number of lights. First-order only.
+    """
+
+    @staticmethod
+    def forward(ctx, layout, *tensors: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
+        present, tile, pixels, options = layout
+        it = iter(tensors)
+        inputs = tuple(next(it) if given else None for given in present)
+        ctx.layout = layout
+        ctx.save_for_backward(*tensors)
+        with torch.no_grad():
+            return _shade_tiles(inputs, tile, pixels, _shade_tile, options)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, *grad_outputs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        present, tile, pixels, options = ctx.layout
+        tensors = ctx.saved_tensors
+        needs = ctx.needs_input_grad[1:]
+        slot = [i for i, given in enumerate(present) if given]  # input position of each saved tensor
+        sliced = [slot[k] < _PER_PIXEL_INPUTS and t.shape[-1] != 1 for k, t in enumerate(tensors)]
+        # Per-pixel gradients are written tile by tile; the others (lights, constants) summed over tiles.
+        grads = [None if not need else (torch.empty_like(t) if cut else torch.zeros_like(t))
+                 for t, need, cut in zip(tensors, needs, sliced)]
+        for start, stop in _spans(pixels, tile):
+            args: list[Tensor | None] = [None] * len(present)
+            leaves = []
+            for k, t in enumerate(tensors):
+                piece = t[..., start:stop] if sliced[k] else t
+                if needs[k]:
+                    piece = piece.detach().requires_grad_()
+                    leaves.append(k)
+                args[slot[k]] = piece
+            with torch.enable_grad():
+                outs = _shade_tile(*args, **options)
+            pairs = [(o, g[..., start:stop]) for o, g in zip(outs, grad_outputs) if o.requires_grad]
+            tile_grads = [None] * len(leaves)
+            if pairs:
+                tile_grads = torch.autograd.grad([o for o, _ in pairs], [args[slot[k]] for k in leaves],
+                                                 [g for _, g in pairs], allow_unused=True)
+            for k, g in zip(leaves, tile_grads):
+                if sliced[k] and g is not None:
+                    grads[k][..., start:stop].copy_(g)
+                elif sliced[k]:
+                    grads[k][..., start:stop].zero_()
+                elif g is not None:
+                    grads[k] += g
+        return (None, *grads)
 
 
 def _to_image(t: Tensor, x: _Flat) -> Tensor:
