@@ -297,6 +297,16 @@ class TestShade:
         inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess, cam, lights.diffuse)]
         assert torch.autograd.gradcheck(fn, inputs)
 
+    def test_backward_is_first_order(self):
+        # The eager backward is once-differentiable: asking for a second derivative fails loudly, not silently.
+        n, p = random_gbuffer(1, 2, 3)
+        n.requires_grad_()
+        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64), random_lights(1, 2),
+                       random_material(1, 2, 3))
+        (g,) = torch.autograd.grad(out.sum(), n, create_graph=True)
+        with pytest.raises(RuntimeError, match="does not require grad"):
+            g.sum().backward()
+
     # --------------------------------------------------------------------------------- dtypes
     @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
     def test_half_precision_computed_in_float32(self, half, device):

@@ -43,7 +43,7 @@ def _config():
 def _tile_kernel():
     global _compiled_tile
     if _compiled_tile is None:
-        # Patched at creation and around each call: checkpointing also traces the tile in the backward pass.
+        # Patched at creation and around each call (the limits are read when a call compiles).
         with _config():
             _compiled_tile = torch.compile(_shade_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
     return _compiled_tile

@@ -699,7 +699,8 @@ def shade(
 
     Returns:
         ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
-        computed in float32).
+        computed in float32). Differentiable once: the backward recomputes tile by tile and is not itself
+        differentiable (no double backward).
 
     Example:
         >>> normal = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(1, 3, 2, 2)
