@@ -238,6 +238,9 @@ def environment(device):
         "torch": torch.__version__,
         "device": device,
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        # PyTorch's CPU allocator asks for transparent huge pages when this is 1: fewer page faults on large
+        # fresh outputs, which matters at 1920x1080 (see the README's performance section).
+        "THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE", "unset"),
     }
     try:
         import onnxruntime
@@ -354,7 +357,8 @@ def report(res) -> str:
              f"{env['date']}; {env.get('cpu') or env['processor']} ({env['cpu_count']} cores, torch threads "
              f"{env['torch_threads']}), device {env['device']}{', ' + env['gpu'] if 'gpu' in env else ''}; "
              f"Python {env['python']}, torch {env['torch']}, onnxruntime {env.get('onnxruntime', '-')}; "
-             f"load average at start {env['load_average']}.", "",
+             f"load average at start {env['load_average']}; THP_MEM_ALLOC_ENABLE "
+             f"{env.get('THP_MEM_ALLOC_ENABLE', 'unset')}.", "",
              "Medians after warm-up; each method's time is paired with the copy floor measured right before it "
              "(copy of the bytes the shading must read and write once).", ""]
     if res["target"]:
