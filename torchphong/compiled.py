@@ -6,7 +6,8 @@ into tiles only beyond 16M elements per per-light plane, to bound memory). It is
 of model options and of which optional inputs are given, with dynamic shapes: changing B, H, W, M, shininess
 values or any other tensor value does not recompile (torch specialises sizes 0 and 1, so B = 1 or M = 1
 compile once more, and so may sizes that happen to be equal on the first call, which torch's duck sizing ties
-together). The first call pays the compilation (seconds on CPU); torch caches it for the process.
+together). The first call pays the compilation (10 to 20 s on 2 CPU cores); torch caches it for the
+process.
 """
 
 from __future__ import annotations

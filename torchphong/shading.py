@@ -388,22 +388,18 @@ def _shade_tile(
         flip = 1.0 - 2.0 * (ndv < 0).to(ndv.dtype)
         n, ndv = n * flip, ndv * flip
     vsq = v.square().sum(1, keepdim=True)
+    options = (model, squarings, lambda_form)
+    if torch.compiler.is_compiling():  # the fused form reads N, V and P directly
+        return _finish_fused(n, v, p, ndv, vsq, alpha, lights, options, ka, kd, ks, ke, ia, mask, bg, batch,
+                             split_terms)
     # Per-pixel columns for the per-light matmuls in _light_sums.
     # Normal, position and view may each have batch size 1 against the others.
-    fused = torch.compiler.is_compiling()
-    if fused:
-        n_aug, v_aug, p_aug = n, v, p  # the fused form reads N, V and P directly
-    else:
-        cols = (max(n.shape[0], p.shape[0], v.shape[0]), 3, n.shape[2])
-        n_aug = torch.cat([n.expand(cols), (p * n).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
-        v_aug = torch.cat([v.expand(cols), (p * v).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
-        p_aug = torch.cat([p.expand(cols), p.new_ones(1, 1, 1).expand(cols[0], 1, cols[2])], dim=1) \
-            if lights[5] is not None else p
+    cols = (max(n.shape[0], p.shape[0], v.shape[0]), 3, n.shape[2])
+    n_aug = torch.cat([n.expand(cols), (p * n).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+    v_aug = torch.cat([v.expand(cols), (p * v).sum(1, keepdim=True).expand(cols[0], 1, -1)], dim=1)
+    p_aug = torch.cat([p.expand(cols), p.new_ones(1, 1, 1).expand(cols[0], 1, cols[2])], dim=1) \
+        if lights[5] is not None else p
 
-    options = (model, squarings, lambda_form)
-    if fused:
-        return _finish_fused(n_aug, v_aug, p_aug, ndv, vsq, p, alpha, lights, options, ka, kd, ks, ke, ia, mask,
-                             bg, batch, split_terms)
     amb = dif = spec = None
     if light_chunk is None:  # all lights at once, unsliced (exported graphs keep M dynamic; M may be 0)
         parts: list[tuple[Tensor | None, ...]] = [lights]
@@ -422,7 +418,7 @@ def _shade_tile(
     return _finish(ka, kd, ks, ke, ia, amb, dif, spec, mask, bg, (batch, 3, n.shape[2]), split_terms)
 
 
-def _finish_fused(n: Tensor, v: Tensor, p: Tensor, ndv: Tensor, vsq: Tensor, p_: Tensor, alpha: Tensor,
+def _finish_fused(n: Tensor, v: Tensor, p: Tensor, ndv: Tensor, vsq: Tensor, alpha: Tensor,
                   lights: tuple[Tensor | None, ...], options: tuple[str, int, str], ka: Tensor, kd: Tensor,
                   ks: Tensor, ke: Tensor | None, ia: Tensor | None, mask: Tensor | None, bg: Tensor | None,
                   batch: int, split_terms: bool) -> tuple[Tensor, ...]:
@@ -434,7 +430,7 @@ def _finish_fused(n: Tensor, v: Tensor, p: Tensor, ndv: Tensor, vsq: Tensor, p_:
     ``(B, 3, Mc) @ (B, Mc, P)`` mix would make it store the factors or compute them once per channel.
     """
     l_pos, l_dif, l_spec, l_amb, *spot_and_att = lights
-    f, dif_f, spec_f = _light_factors(n, v, p, ndv, vsq, p_, alpha, l_pos, *spot_and_att, *options)
+    f, dif_f, spec_f = _light_factors(n, v, p, ndv, vsq, p, alpha, l_pos, *spot_and_att, *options)
 
     def channel(t: Tensor | None, c: int) -> Tensor | None:
         return t if t is None or t.shape[1] == 1 else t[:, c:c + 1]  # grey constants are (b, 1, 1)
@@ -461,18 +457,14 @@ def _finish_fused(n: Tensor, v: Tensor, p: Tensor, ndv: Tensor, vsq: Tensor, p_:
             amb = l_amb[:, :, c, None].sum(1, keepdim=True) + (0 if amb is None else amb)
         if amb is not None:
             total = total + ka_c * amb
-        parts.append(_finish(ka_c, kd_c, ks_c, channel(ke, c), None, None, total, 1.0, mask, channel(bg, c), shape,
-                             False, mixed=True))
+        parts.append(_output(total, channel(ke, c), mask, channel(bg, c), shape))
     return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(len(parts[0])))
 
 
 def _finish(ka: Tensor, kd: Tensor, ks: Tensor, ke: Tensor | None, ia: Tensor | None, amb: Tensor | None,
-            dif: Tensor, spec: Tensor | float, mask: Tensor | None, bg: Tensor | None, shape: tuple[int, int, int],
-            split_terms: bool, mixed: bool = False) -> tuple[Tensor, ...]:
-    """Apply the material constants and the mask to the light sums (all channels, or one).
-
-    ``mixed``: ``dif`` already holds the sum of all terms but emission, material constants applied.
-    """
+            dif: Tensor, spec: Tensor, mask: Tensor | None, bg: Tensor | None, shape: tuple[int, int, int],
+            split_terms: bool) -> tuple[Tensor, ...]:
+    """Apply the material constants and the mask to the light sums (all channels, or one)."""
     if ia is not None and amb is not None:
         amb = ia + amb
     elif ia is not None:
@@ -481,9 +473,15 @@ def _finish(ka: Tensor, kd: Tensor, ks: Tensor, ke: Tensor | None, ia: Tensor | 
         terms = (kd.new_zeros(shape) if amb is None else (ka * amb).expand(shape), (kd * dif).expand(shape),
                  (ks * spec).expand(shape), kd.new_zeros(shape) if ke is None else ke.expand(shape))
         return tuple(t if mask is None else torch.where(mask, t, 0.0) for t in terms)
-    total = dif if mixed else kd * dif + ks * spec
+    total = kd * dif + ks * spec
     if amb is not None:
         total = total + ka * amb
+    return _output(total, ke, mask, bg, shape)
+
+
+def _output(total: Tensor, ke: Tensor | None, mask: Tensor | None, bg: Tensor | None,
+            shape: tuple[int, int, int]) -> tuple[Tensor]:
+    """Add emission to the lit sum, broadcast it to ``shape`` and apply the mask and background."""
     if ke is not None:
         total = total + ke
     total = total.expand(shape)
@@ -540,9 +538,13 @@ def _shade_flat(x: _Flat, model: str, squarings: int, lambda_form: str, two_side
 _PER_PIXEL_INPUTS = 11  # the leading entries of a tile's inputs, sliced along pixels (unless of size 1)
 
 
+def _sliced(position: int, t: Tensor | None) -> bool:
+    """Whether the tile input at ``position`` is cut into tiles (per-pixel), rather than passed whole."""
+    return t is not None and position < _PER_PIXEL_INPUTS and t.shape[-1] != 1
+
+
 def _tile_inputs(inputs: tuple[Tensor | None, ...], start: int, stop: int) -> tuple[Tensor | None, ...]:
-    return tuple(t if i >= _PER_PIXEL_INPUTS or t is None or t.shape[-1] == 1 else t[..., start:stop]
-                 for i, t in enumerate(inputs))
+    return tuple(t[..., start:stop] if _sliced(i, t) else t for i, t in enumerate(inputs))
 
 
 def _spans(pixels: int, tile: int | None) -> list[tuple[int, int]]:
@@ -590,7 +592,7 @@ class _TiledShading(torch.autograd.Function):
         tensors = ctx.saved_tensors
         needs = ctx.needs_input_grad[1:]
         slot = [i for i, given in enumerate(present) if given]  # input position of each saved tensor
-        sliced = [slot[k] < _PER_PIXEL_INPUTS and t.shape[-1] != 1 for k, t in enumerate(tensors)]
+        sliced = [_sliced(slot[k], t) for k, t in enumerate(tensors)]
         # Per-pixel gradients are written tile by tile; the others (lights, constants) summed over tiles.
         grads = [None if not need else (torch.empty_like(t) if cut else torch.zeros_like(t))
                  for t, need, cut in zip(tensors, needs, sliced)]
