@@ -9,12 +9,19 @@ import torchphong as tp
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
-# Tolerances of torchphong against the float64 reference, by the dtype the shading ran in.
+# Tolerances of torchphong against the float64 reference, by the dtype the shading ran in: a few times the
+# largest error measured over the reference tests (3 seeds, every model and lambda form, shininess up to 64):
+# float64 7.4e-15 relative and 1.6e-15 absolute, float32 1.6e-6 relative and 7.1e-7 absolute.
+# float16 and bfloat16 are computed in float32 and compared bit-exactly with that path, so need no entry.
 TOLERANCES = {
-    torch.float64: {"rtol": 1e-9, "atol": 1e-10},
+    torch.float64: {"rtol": 3e-14, "atol": 1e-14},
+    torch.float32: {"rtol": 8e-6, "atol": 3e-6},
+}
+# Gradients of two float64 paths that sum the same terms in another order (the compiled path against the
+# eager one, tiles against one pass): 5.5e-12 relative measured, where a power amplifies rounding by alpha.
+GRAD_TOLERANCES = {
+    torch.float64: {"rtol": 5e-11, "atol": 1e-12},
     torch.float32: {"rtol": 1e-4, "atol": 1e-5},
-    torch.float16: {"rtol": 1e-2, "atol": 1e-2},
-    torch.bfloat16: {"rtol": 3e-2, "atol": 3e-2},
 }
 
 
@@ -30,6 +37,10 @@ def dtype(request) -> torch.dtype:
 
 def tol(dtype: torch.dtype) -> dict[str, float]:
     return TOLERANCES[dtype]
+
+
+def grad_tol(dtype: torch.dtype) -> dict[str, float]:
+    return GRAD_TOLERANCES[dtype]
 
 
 def random_gbuffer(b, h, w, *, device="cpu", dtype=torch.float64, seed=0, zero_normals=0):

@@ -1,17 +1,25 @@
-"""The compiled path (torch.compile / inductor) gives the default path's numbers and gradients."""
+"""The compiled path (torch.compile / inductor) gives the default path's numbers and gradients.
+
+Each combination of model options and of optional inputs given is one inductor compilation (10 to 40 s on
+2 cores), so the tests share a few of them: every test here uses one of the layouts below, and all of them run
+in one xdist worker (``xdist_group``), whose process keeps the compiled graphs.
+"""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from conftest import random_gbuffer, random_lights, random_material
+from conftest import grad_tol, random_gbuffer, random_lights, random_material
 
 import torchphong as tp
 from torchphong.compiled import shade_compiled, shade_terms_compiled
 
-# Powers amplify float32 rounding differences between inductor's and ATen's exp/log by up to alpha,
-# so shininess stays moderate here; both paths are compared with the float64 reference elsewhere.
-FWD = {"rtol": 1e-5, "atol": 1e-5}
+pytestmark = pytest.mark.xdist_group("compiled")
+
+# float32 against float32: inductor's and ATen's exp/log round differently, and a power amplifies that by up
+# to alpha (16 here): 8.5e-7 measured over 3 seeds. Both paths are compared with the float64 reference elsewhere.
+FWD = {"rtol": 5e-6, "atol": 5e-6}
+AMBIENT = torch.tensor([0.1, 0.1, 0.1])
 
 
 def scene(b, h, w, m, seed=0, dtype=torch.float32):
@@ -21,32 +29,29 @@ def scene(b, h, w, m, seed=0, dtype=torch.float32):
     return n, p, torch.rand(b, 3, dtype=dtype) + torch.tensor([0.0, 0.0, 2.0], dtype=dtype), lights, mat
 
 
+def masked(b, h, w, seed=0):
+    return torch.rand(b, 1, h, w, generator=torch.Generator().manual_seed(seed)) > 0.2
+
+
 class TestCompiled:
-    @pytest.mark.parametrize("model,form", [("phong", "dot"), ("blinn-phong", "dot"), ("phong-fast", "cross")])
+    # Layouts compiled: float32 image with a mask and ambient light (phong, phong-fast/cross), float32 terms
+    # with a mask (blinn-phong), float32 image with a float shininess, float64 image under autograd.
+    @pytest.mark.parametrize("model,form", [("phong", "dot"), ("phong-fast", "cross")])
     def test_forward_equals_default(self, model, form):
         n, p, cam, lights, mat = scene(2, 5, 7, 3)
-        mask = torch.rand(2, 1, 5, 7) > 0.2
-        kw = dict(model=model, lambda_form=form, mask=mask, ambient_light=torch.tensor([0.1, 0.1, 0.1]))
-        torch.testing.assert_close(shade_compiled(n, p, cam, lights, mat, **kw),
-                                   tp.shade(n, p, cam, lights, mat, **kw), **FWD)
+        kw = dict(model=model, lambda_form=form, mask=masked(2, 5, 7), ambient_light=AMBIENT)
+        out = shade_compiled(n, p, cam, lights, mat, **kw)
+        torch.testing.assert_close(out, tp.shade(n, p, cam, lights, mat, **kw), **FWD)
+        assert out.abs().sum() > 0
 
     def test_terms_equal_default(self):
-        n, p, cam, lights, mat = scene(1, 4, 4, 2)
-        for a, b in zip(shade_terms_compiled(n, p, cam, lights, mat), tp.shade_terms(n, p, cam, lights, mat)):
-            torch.testing.assert_close(a, b, **FWD)
-
-    def test_gradients_equal_default(self):
-        n, p, cam, lights, mat = scene(2, 4, 6, 3, dtype=torch.float64)
-        grads = []
-        for fn in (shade_compiled, tp.shade):
-            leaves = [t.clone().requires_grad_() for t in (n, p, lights.diffuse, mat.diffuse, mat.shininess)]
-            lt = tp.Lights(lights.position, leaves[2], lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            m = tp.Material(mat.ambient, leaves[3], mat.specular, leaves[4], mat.emission)
-            fn(leaves[0], leaves[1], cam, lt, m, model="phong").square().sum().backward()
-            grads.append([t.grad for t in leaves])
-        for a, b in zip(*grads):
-            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-8)
+        n, p, cam, lights, mat = scene(2, 4, 5, 2)
+        kw = dict(model="blinn-phong", mask=masked(2, 4, 5), ambient_light=AMBIENT)
+        compiled, eager = shade_terms_compiled(n, p, cam, lights, mat, **kw), tp.shade_terms(n, p, cam, lights, mat,
+                                                                                            **kw)
+        for name, a, b in zip(tp.ShadingTerms._fields, compiled, eager):
+            torch.testing.assert_close(a, b, **FWD, msg=name)
+            assert b.abs().sum() > 0, name
 
     def test_no_recompile_for_new_sizes_and_shininess(self):
         from torch._dynamo.utils import counters
@@ -54,12 +59,14 @@ class TestCompiled:
         def call(b, h, w, m, shininess):
             n, p, cam, lights, mat = scene(b, h, w, m, seed=b)
             shin = mat.shininess * shininess if shininess > 0 else -shininess  # a per-pixel map or a float
-            out = shade_compiled(n, p, cam, lights, tp.Material(mat.ambient, mat.diffuse, mat.specular, shin,
-                                                                mat.emission))
-            assert out.shape == (b, 3, h, w)
+            material = tp.Material(mat.ambient, mat.diffuse, mat.specular, shin, mat.emission)
+            kw = dict(mask=masked(b, h, w, seed=b), ambient_light=AMBIENT)
+            out = shade_compiled(n, p, cam, lights, material, **kw)
+            torch.testing.assert_close(out, tp.shade(n, p, cam, lights, material, **kw), **FWD)
 
-        # Compiled once per layout. The first sizes all differ (and differ from 3 and 4, the channel and light
-        # component sizes): torch's duck sizing would otherwise tie equal sizes together and recompile later.
+        # Compiled once per layout (the map shares test_forward_equals_default's). The first sizes all differ
+        # (and differ from 3 and 4, the channel and light component sizes): torch's duck sizing would otherwise
+        # tie equal sizes together and recompile later.
         call(2, 5, 7, 6, 1.0)
         call(2, 5, 7, 6, -8.0)
         before = counters["stats"]["unique_graphs"]
@@ -68,21 +75,33 @@ class TestCompiled:
             call(b, h, w, m, -float(b))
         assert counters["stats"]["unique_graphs"] == before
 
-    def test_gradcheck(self, monkeypatch):
+    def test_gradients_equal_default_and_gradcheck(self, monkeypatch):
         # gradcheck differentiates with retain_graph=True, which compiled graphs allow without donated buffers.
         import torch._functorch.config as functorch_config
 
         monkeypatch.setattr(functorch_config, "donated_buffer", False)
-        f64 = torch.float64
-        n, p, cam, lights, mat = scene(1, 2, 3, 2, dtype=f64)
+        n, p, cam, lights, mat = scene(2, 4, 6, 3, dtype=torch.float64)
 
-        def fn(n, kd, shininess, light_diffuse):
-            # gradcheck perturbs its inputs in place between calls; fresh tensors keep the compiled graph's
-            # view of them current.
-            n, kd, shininess, light_diffuse = (t + 0 for t in (n, kd, shininess, light_diffuse))
+        def fn(shade, n, p, light_diffuse, kd, shininess):
             lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
                            lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            return shade_compiled(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess), model="phong")
+            return shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess, mat.emission),
+                         model="phong")
 
-        inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess, lights.diffuse)]
-        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+        values = (n, p, lights.diffuse, mat.diffuse, mat.shininess)
+        grads = []
+        for shade in (shade_compiled, tp.shade):
+            leaves = [t.clone().requires_grad_() for t in values]
+            fn(shade, *leaves).square().sum().backward()
+            grads.append([t.grad for t in leaves])
+        for a, b in zip(*grads):
+            assert b.abs().sum() > 0
+            torch.testing.assert_close(a, b, **grad_tol(torch.float64))
+
+        def compiled(*tensors):
+            # gradcheck perturbs its inputs in place between calls; fresh tensors keep the compiled graph's
+            # view of them current.
+            return fn(shade_compiled, *(t + 0 for t in tensors))
+
+        inputs = [t.clone().requires_grad_() for t in values]
+        assert torch.autograd.gradcheck(compiled, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import random_gbuffer, random_lights, random_material, tol
+from conftest import grad_tol, random_gbuffer, random_lights, random_material, tol
 from reference import reference_shade
 
 import torchphong as tp
@@ -27,6 +27,47 @@ def flat_scene(device, dtype, light_dir=(0.0, 1.0, 1.0), view=(0.0, 0.0, 1.0)):
     )
     vd = torch.tensor([view], device=device, dtype=dtype)
     return n, p, lights, vd
+
+
+# Names of the differentiable inputs of tp.shade; the light's w (its kind) and spot cutoff are discrete.
+LIGHT_LEAVES = ("xyz", "diffuse", "specular", "ambient", "attenuation", "spot_direction", "spot_exponent")
+MATERIAL_LEAVES = ("ka", "kd", "ks", "shininess", "emission")
+
+
+def _leaf_values(normal, position, camera, lights, material, *, ks=None, ka=None, **kwargs):
+    """Every differentiable input of one shading call by name (light fields ``light_*``, material fields, kwargs)."""
+    fields = dict(vars(lights), xyz=lights.position[..., :3])
+    values = {"normal": normal, "position": position, "camera": camera}
+    values.update({f"light_{k}": fields[k] for k in LIGHT_LEAVES})
+    # Away from the kink of max(0, e) at e = 0 (lights that are not spots have e = 0), where finite
+    # differences see half the one-sided slope.
+    values["light_spot_exponent"] = values["light_spot_exponent"] + 0.5
+    values.update(ka=material.ambient if ka is None else ka, kd=material.diffuse,
+                  ks=material.specular if ks is None else ks, shininess=material.shininess,
+                  emission=material.emission)
+    return values | kwargs
+
+
+def _shade_args(v, lights):
+    """The positional arguments of tp.shade from named values; ``lights`` gives the discrete fields."""
+    lt = tp.Lights(torch.cat([v["light_xyz"], lights.position[..., 3:]], -1), v["light_diffuse"],
+                   v["light_specular"], v["light_ambient"], v["light_attenuation"], v["light_spot_direction"],
+                   lights.spot_cos_cutoff, v["light_spot_exponent"])
+    material = tp.Material(v["ka"], v["kd"], v["ks"], v["shininess"], v["emission"])
+    return v["normal"], v["position"], v["camera"], lt, material
+
+
+def _shade_kwargs(v):
+    return {k: v[k] for k in ("ambient_light", "background") if k in v}
+
+
+def _small_tiles(monkeypatch, tile, chunk):
+    """Make the eager path cut ``tile`` pixels per tile and ``chunk`` lights per chunk."""
+    import torchphong.shading as shading
+
+    monkeypatch.setattr(shading, "_LIGHT_CHUNK", chunk)
+    monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", tile)
+    monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
 
 
 class TestShade:
@@ -56,7 +97,8 @@ class TestShade:
     def test_unit_diffuse_45_degrees(self, device, dtype):
         n, p, lights, vd = flat_scene(device, dtype)
         out = tp.shade(n, p, None, lights, tp.Material(0.0, 1.0, 0.0, 1.0), view_direction=vd)
-        torch.testing.assert_close(out.flatten(), torch.full((3,), 1 / math.sqrt(2), device=device, dtype=dtype))
+        torch.testing.assert_close(out.flatten(), torch.full((3,), 1 / math.sqrt(2), device=device, dtype=dtype),
+                                   **tol(dtype))
 
     def test_unit_grazing_gives_zero(self, device, dtype):
         n, p, lights, vd = flat_scene(device, dtype, light_dir=(1.0, 0.0, 0.0), view=(-1.0, 0.0, 1e-3))
@@ -147,13 +189,42 @@ class TestShade:
         torch.testing.assert_close(out[0, :, 0, 1], torch.full((3,), 0.5 ** 1.5, device=device, dtype=dtype),
                                    **tol(dtype))
 
+    def test_unit_spot_cone_boundaries(self, device, dtype):
+        # The cone includes its boundary (cos >= cutoff). A 0-degree cone aimed straight down at the pixel
+        # below it: cos = cutoff = 1 exactly, so the pixel is lit. A spot aimed straight up with cutoff -1
+        # (no cone): the pixel below it is behind the spot, cos = cutoff = -1, and is lit at exponent 0.
+        kw = dict(device=device, dtype=dtype)
+        n = torch.tensor([0.0, 0.0, 1.0], **kw).view(1, 3, 1, 1)
+        p = torch.zeros(1, 3, 1, 1, **kw)
+        one = torch.ones(1, 1, 3, **kw)
+        above = torch.tensor([[[0.0, 0.0, 2.0]]], **kw)
+        mat = tp.Material(0.0, 1.0, 0.0, 1.0)
+        cam = torch.tensor([0.0, 0.0, 5.0], **kw)
+        cases = [
+            (torch.tensor([[[0.0, 0.0, -1.0]]], **kw), 0.0, 1.0),  # on the axis of a 0-degree cone
+            (torch.tensor([[[0.0, 0.0, 1.0]]], **kw), 180.0, 1.0),  # behind the spot, cutoff -1: lit
+            (torch.tensor([[[0.0, 0.0, 1.0]]], **kw), 179.0, 0.0),  # behind the spot, a 179-degree cone: dark
+        ]
+        for direction, angle, expected in cases:
+            lights = tp.Lights.spot(above, direction, angle, 0.0, one, 0 * one)
+            if angle in (0.0, 180.0):  # the boundary cases need the cutoff exactly at +-1
+                assert float(lights.spot_cos_cutoff) == math.cos(math.radians(angle)), angle
+            for model in tp.MODELS:
+                out = tp.shade(n, p, cam, lights, mat, model=model)
+                assert (out == expected).all(), (angle, model, out.flatten().tolist())
+        # The same through explicit cutoffs, as an exported graph receives them.
+        lights = tp.Lights(torch.tensor([[[0.0, 0.0, 2.0, 1.0]]], **kw), one, 0 * one,
+                           spot_direction=torch.tensor([[[0.0, 0.0, 1.0]]], **kw),
+                           spot_cos_cutoff=torch.tensor([[-1.0]], **kw))
+        assert (tp.shade(n, p, cam, lights, mat) == 1).all()
+
     def test_unit_two_sided(self, device, dtype):
         # The normal points away from the viewer; two_sided flips it and the light (on the viewer's side) lights it.
         n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 0.0, -1.0), view=(0.0, 0.0, -1.0))
         mat = tp.Material(0.0, 1.0, 0.0, 1.0)
         assert (tp.shade(n, p, None, lights, mat, view_direction=vd) == 0).all()
         out = tp.shade(n, p, None, lights, mat, view_direction=vd, two_sided=True)
-        torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype))
+        torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype), **tol(dtype))
 
     def test_unit_zero_intensity_light_is_padding(self, device):
         n, p = random_gbuffer(2, 3, 4, device=device)
@@ -164,7 +235,7 @@ class TestShade:
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64),
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64))
         torch.testing.assert_close(tp.shade(n, p, cam, tp.Lights.cat([lights, pad]), mat),
-                                   tp.shade(n, p, cam, lights, mat))
+                                   tp.shade(n, p, cam, lights, mat), **tol(torch.float64))
 
     # --------------------------------------------------------------------------------- the reference
     @pytest.mark.parametrize("model,form,sq", MODEL_CASES, ids=MODEL_IDS)
@@ -188,7 +259,8 @@ class TestShade:
         mat = random_material(1, 4, 4, device=device, seed=8)
         cam = torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64)
         out = tp.shade(n, p, cam, lights, mat, model=model)
-        torch.testing.assert_close(out.cpu(), torch.from_numpy(reference_shade(n, p, cam, lights, mat, model=model)))
+        torch.testing.assert_close(out.cpu(), torch.from_numpy(reference_shade(n, p, cam, lights, mat, model=model)),
+                                   **tol(torch.float64))
 
     def test_reference_broadcast_forms(self, device):
         # Material as float / (3,) tensor / (1,3,1,1) / (B,3,H,W); view_direction per pixel; mask and background.
@@ -205,7 +277,7 @@ class TestShade:
             kw = dict(view_direction=vd, model=model, mask=mask, background=bg, two_sided=True)
             out = tp.shade(n, p, None, lights, mat, **kw)
             ref = reference_shade(n, p, None, lights, mat, batch=3, **kw)
-            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref))
+            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref), **tol(torch.float64))
 
     @pytest.mark.parametrize("b_n,b_p,b_v", [(1, 1, 3), (3, 1, 1), (1, 3, 1)])
     def test_reference_batch_broadcast(self, b_n, b_p, b_v, device):
@@ -219,7 +291,7 @@ class TestShade:
         for model in tp.MODELS:
             out = tp.shade(n, p, None, lights, mat, view_direction=vd, model=model)
             ref = reference_shade(n, p, None, lights, mat, view_direction=vd, model=model, batch=3)
-            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref))
+            torch.testing.assert_close(out.cpu(), torch.from_numpy(ref), **tol(torch.float64))
 
     def test_terms_sum_to_image(self, device, dtype):
         n, p = random_gbuffer(2, 3, 4, device=device, dtype=dtype)
@@ -233,69 +305,108 @@ class TestShade:
         diffuse_only = tp.shade(n, p, cam, lights, tp.Material(0.0, mat.diffuse, 0.0, mat.shininess), mask=mask)
         torch.testing.assert_close(terms.diffuse, diffuse_only, **tol(dtype))
 
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_reference_terms_with_mask(self, model, device, dtype):
+        # Each term against the reference shading that material alone; background pixels are 0 in every term,
+        # and shade() gives them the background colour while the foreground equals the sum of the terms.
+        n, p = random_gbuffer(2, 3, 4, device=device, dtype=dtype, seed=50)
+        lights = random_lights(2, 3, device=device, dtype=dtype, seed=51)
+        mat = random_material(2, 3, 4, device=device, dtype=dtype, seed=52)
+        cam = torch.tensor([0.2, -0.1, 3.5], device=device, dtype=dtype)
+        ia = torch.tensor([0.05, 0.1, 0.02], device=device, dtype=dtype)
+        bg = torch.tensor([[0.7, 0.2, 0.9], [0.3, 0.8, 0.1]], device=device, dtype=dtype)
+        mask = torch.zeros(2, 1, 3, 4, dtype=torch.bool, device=device)
+        mask.view(-1)[torch.randperm(24, generator=torch.Generator().manual_seed(53))[:14]] = True
+        kw = dict(ambient_light=ia, model=model, mask=mask)
+        terms = tp.shade_terms(n, p, cam, lights, mat, **kw)
+        alone = {"ambient": tp.Material(mat.ambient, 0.0, 0.0, mat.shininess),
+                 "diffuse": tp.Material(0.0, mat.diffuse, 0.0, mat.shininess),
+                 "specular": tp.Material(0.0, 0.0, mat.specular, mat.shininess),
+                 "emission": tp.Material(0.0, 0.0, 0.0, mat.shininess, emission=mat.emission)}
+        for name, m in alone.items():
+            ref = torch.from_numpy(reference_shade(n, p, cam, lights, m, **kw))
+            term = getattr(terms, name)
+            torch.testing.assert_close(term.double().cpu(), ref, **tol(dtype), msg=name)
+            assert (term.expand(2, 3, 3, 4)[~mask.expand(2, 3, 3, 4)] == 0).all(), name
+            assert term[mask.expand(2, 3, 3, 4)].abs().sum() > 0, name
+        image = tp.shade(n, p, cam, lights, mat, background=bg, **kw)
+        ref = torch.from_numpy(reference_shade(n, p, cam, lights, mat, background=bg, **kw))
+        torch.testing.assert_close(image.double().cpu(), ref, **tol(dtype))
+        fg = mask.expand(2, 3, 3, 4)
+        torch.testing.assert_close(image[fg], sum(terms)[fg], **tol(dtype))
+        torch.testing.assert_close(image.permute(0, 2, 3, 1)[~mask[:, 0]],
+                                   bg[:, None, None].expand(2, 3, 4, 3)[~mask[:, 0].cpu()].to(device), rtol=0, atol=0)
+
     @pytest.mark.parametrize("split", [False, True], ids=["image", "terms"])
     def test_tiles_and_light_chunks_equal_one_pass(self, device, monkeypatch, split):
-        import torchphong.shading as shading
-
+        # Every differentiable input is a leaf: per-pixel ones (whose gradients tiles write slice by slice), a
+        # batch-1 position, pixel-constant materials, the camera and every light field (summed over tiles).
         n, p = random_gbuffer(2, 8, 9, device=device)
         lights = random_lights(2, 7, device=device)
         mat = random_material(2, 8, 9, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
         mask = torch.rand(2, 1, 8, 9, device=device) > 0.3
+        f64 = dict(device=device, dtype=torch.float64)
         fn = tp.shade_terms if split else tp.shade
-
-        ks = torch.tensor([0.3, 0.5, 0.7], device=device, dtype=torch.float64)  # constant across pixels
+        extra = {} if split else {"background": torch.tensor([0.1, 0.2, 0.3], **f64)}
+        values = _leaf_values(n, p[:1], cam, lights, mat, ks=torch.tensor([0.3, 0.5, 0.7], **f64),
+                              ka=torch.tensor([[[[0.2]], [[0.1]], [[0.3]]]], **f64),
+                              ambient_light=torch.tensor([0.05, 0.1, 0.02], **f64), **extra)
 
         def run():
-            # Per-pixel inputs (position with batch 1), a pixel-constant one, the camera and light tensors:
-            # tiles write the first kind of gradient slice by slice and sum the others.
-            leaves = [t.clone().requires_grad_() for t in (n, p[:1], mat.diffuse, ks, cam, lights.position,
-                                                          lights.diffuse, lights.spot_exponent)]
-            m = tp.Material(mat.ambient, leaves[2], leaves[3], mat.shininess, mat.emission)
-            lt = tp.Lights(leaves[5], leaves[6], lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, leaves[7])
-            out = fn(leaves[0], leaves[1], leaves[4], lt, m, mask=mask)
+            leaves = {k: v.clone().requires_grad_() for k, v in values.items()}
+            out = fn(*_shade_args(leaves, lights), mask=mask, **_shade_kwargs(leaves))
             out = torch.stack(list(out)) if split else out
-            out.square().sum().backward()
+            # A weight per output element, so that no gradient is a plain sum that hides a misplaced slice.
+            weight = torch.rand(out.shape, generator=torch.Generator().manual_seed(0), dtype=out.dtype).to(device)
+            (out * weight).sum().backward()
             with torch.no_grad():
-                plain = fn(n, p[:1], cam, lights, tp.Material(mat.ambient, mat.diffuse, ks, mat.shininess,
-                                                             mat.emission), mask=mask)
-            return out.detach(), torch.stack(list(plain)) if split else plain, [t.grad for t in leaves]
+                plain = fn(*_shade_args(values, lights), mask=mask, **_shade_kwargs(values))
+            return out.detach(), torch.stack(list(plain)) if split else plain, {k: t.grad for k, t in leaves.items()}
 
         whole = run()
         # 7 lights in chunks of 2 over tiles of 5 pixels: every boundary is crossed.
-        monkeypatch.setattr(shading, "_LIGHT_CHUNK", 2)
-        monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", 5)
-        monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
+        _small_tiles(monkeypatch, tile=5, chunk=2)
+        import torchphong.shading as shading
+
         assert shading._tiling(2, 72, 7) == (5, 2)
         assert shading._tiling(2, 4, 7) == (None, 2)
         tiled = run()
-        torch.testing.assert_close(tiled[0], whole[0])
-        torch.testing.assert_close(tiled[1], whole[1])
-        torch.testing.assert_close(tiled[0], tiled[1])
-        for a, b in zip(tiled[2], whole[2]):
-            assert a is not None and a.abs().sum() > 0
-            torch.testing.assert_close(a, b)
+        torch.testing.assert_close(tiled[0], whole[0], **tol(torch.float64))
+        torch.testing.assert_close(tiled[1], whole[1], **tol(torch.float64))
+        torch.testing.assert_close(tiled[0], tiled[1], **tol(torch.float64))
+        assert set(tiled[2]) == set(values)
+        for name, g in tiled[2].items():
+            assert g is not None and g.abs().sum() > 0, name
+            torch.testing.assert_close(g, whole[2][name], **grad_tol(torch.float64), msg=name)
 
-    def test_gradcheck_through_tiles(self, monkeypatch):
-        # The eager backward recomputes tile by tile: gradcheck it with several tiles and light chunks.
-        import torchphong.shading as shading
+    @pytest.mark.parametrize("model,form", [("phong", "dot"), ("blinn-phong", "dot"), ("phong-fast", "cross"),
+                                            ("phong-fast", "difference")])
+    @pytest.mark.parametrize("split", [False, True], ids=["image", "terms"])
+    def test_gradcheck_every_input_through_tiles(self, model, form, split, monkeypatch):
+        # The eager backward recomputes tile by tile and light chunk by chunk: gradcheck it with every
+        # differentiable input as a leaf, over 4 pixel tiles and 3 light chunks (fast mode keeps it cheap).
+        _small_tiles(monkeypatch, tile=4, chunk=2)
+        n, p = random_gbuffer(2, 3, 5, seed=40)
+        lights = random_lights(2, 5, seed=41)
+        mat = random_material(2, 3, 5, seed=42, max_shininess=8.0)
+        f64 = dict(dtype=torch.float64)
+        extra = {} if split else {"background": torch.tensor([[0.1, 0.2, 0.3]], **f64)}
+        values = _leaf_values(n, p[:1], torch.tensor([[0.2, 0.1, 4.0], [-0.3, 0.2, 3.5]], **f64), lights, mat,
+                              ks=torch.tensor([0.3, 0.5, 0.7], **f64),
+                              ambient_light=torch.tensor([0.05, 0.1, 0.02], **f64), **extra)
+        names = list(values)
+        mask = torch.ones(1, 1, 3, 5, dtype=torch.bool)
+        mask[0, 0, 1, 2] = mask[0, 0, 2, 4] = False
+        fn = tp.shade_terms if split else tp.shade
 
-        monkeypatch.setattr(shading, "_LIGHT_CHUNK", 2)
-        monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", 4)
-        monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
-        n, p = random_gbuffer(1, 3, 4)
-        lights = random_lights(1, 3)
-        mat = random_material(1, 3, 4)
-        cam = torch.tensor([0.2, 0.1, 4.0], dtype=torch.float64)
+        def run(*tensors):
+            leaves = dict(zip(names, tensors))
+            out = fn(*_shade_args(leaves, lights), mask=mask, model=model, lambda_form=form, **_shade_kwargs(leaves))
+            return tuple(out) if split else out
 
-        def fn(n, kd, shininess, cam, light_diffuse):
-            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            return tp.shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess))
-
-        inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess, cam, lights.diffuse)]
-        assert torch.autograd.gradcheck(fn, inputs)
+        inputs = [values[k].clone().requires_grad_() for k in names]
+        assert torch.autograd.gradcheck(run, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
     def test_backward_is_first_order(self):
         # The eager backward is once-differentiable: asking for a second derivative fails loudly, not silently.
@@ -319,7 +430,10 @@ class TestShade:
         f32 = torch.float32
         ref = tp.shade(n.to(half).float(), p.to(half).float(), cam.to(half).float(), lights.to(half).to(f32),
                        mat.to(half).to(f32))
-        torch.testing.assert_close(out.float(), ref.to(half).float(), **tol(half))
+        # Computed in float32 and rounded once at the end: bit-exact to the float32 path.
+        assert torch.equal(out, ref.to(half))
+        # Not a vacuous equality: computing in half gives other bits.
+        assert not torch.equal(ref, ref.to(half).float())
 
 
 class TestModule:
@@ -463,10 +577,19 @@ class TestDegenerate:
         # The light sits exactly on pixel 0, the camera exactly on pixel 1.
         lights = tp.Lights.spot(torch.zeros(1, 1, 3, **kw), torch.tensor([[[0.0, 0.0, -1.0]]], **kw), 80.0, 0.0,
                                 ones, ones, attenuation=torch.tensor([[[1.0, 1.0, 1.0]]], **kw))
-        out = self._check_finite(model, form, normal, position, torch.tensor([1.0, 0.0, 0.0], **kw), lights,
-                                 tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.5, **kw)))
-        # Camera at a surface point: no view direction, so no highlight, but the ambient term remains.
-        assert torch.isfinite(out).all()
+        # A second light straight above lights pixel 1 (where the camera is) with its diffuse term.
+        lights = tp.Lights.cat([lights, tp.Lights.directional(torch.tensor([[[0.0, 0.0, 1.0]]], **kw), ones, ones)])
+        mat = tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.5, **kw))
+        cam = torch.tensor([1.0, 0.0, 0.0], **kw)
+        ia = torch.tensor([0.2, 0.3, 0.4], **kw)
+        out = self._check_finite(model, form, normal, position, cam, lights, mat, ambient_light=ia)
+        # Pixel 0 has the spot light on it (no direction to it: only the overhead light, ambient and diffuse
+        # hit it); pixel 1 has the camera on it (no view direction, so no Phong highlight), and both keep the
+        # ambient term. The reference says exactly what each model gives there.
+        ref = reference_shade(normal, position, cam, lights, mat, ambient_light=ia, model=model, lambda_form=form)
+        torch.testing.assert_close(out.detach().double().cpu(), torch.from_numpy(ref), **tol(dtype))
+        if model == "phong":
+            torch.testing.assert_close(out[0, :, 0, 1].detach(), 0.1 * ia + 0.5, **tol(dtype))
 
     def test_masked_background_with_garbage_free_zeros(self, device, dtype):
         # G-buffers usually hold zeros on the background; masking them must not produce NaN gradients.
@@ -589,14 +712,15 @@ class TestLights:
         emissionless = tp.Material(mat.ambient, mat.diffuse, mat.specular, mat.shininess)
         torch.testing.assert_close(
             tp.shade(n, p, cam, tp.Lights.cat([a, b]), emissionless),
-            tp.shade(n, p, cam, a, emissionless) + tp.shade(n, p, cam, b, emissionless))
+            tp.shade(n, p, cam, a, emissionless) + tp.shade(n, p, cam, b, emissionless), **tol(torch.float64))
 
     def test_to_and_gradients(self):
         pos = torch.randn(1, 2, 3, requires_grad=True)
         lights = tp.Lights.point(pos, torch.ones(1, 2, 3), torch.ones(1, 2, 3)).to(torch.float64)
         assert lights.dtype == torch.float64
-        lights.position.sum().backward()
-        assert pos.grad is not None
+        (lights.position * torch.arange(8.0, dtype=torch.float64).view(1, 2, 4)).sum().backward()
+        # d/d xyz of sum(weight * [xyz, 1]) is the weight of xyz: the gradient reaches pos through .to().
+        assert torch.equal(pos.grad, torch.tensor([[[0.0, 1.0, 2.0], [4.0, 5.0, 6.0]]]))
 
 
 class TestCompile:
