@@ -13,8 +13,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 import trimesh
+from conftest import random_lights
 from kornia.geometry.camera import PinholeCamera
 from PIL import Image
+from reference import reference_shade
 
 import torchphong as tp
 from torchphong.camera import camera_position, check_camera, from_pose, look_at
@@ -93,16 +95,31 @@ class TestFromMesh:
             assert t.device.type == device.type
         lights = tp.Lights.point(torch.tensor([[[1.0, 2.0, 3.0]]], device=device), torch.ones(1, 1, 3, device=device),
                                  torch.ones(1, 1, 3, device=device))
-        assert g.shade(camera_position(cam).float().to(device), lights).device.type == device.type
+        eye = camera_position(cam).float().to(device)
+        image = g.shade(eye, lights)
+        assert image.device.type == device.type
+        # and the values on the device are the shading of this G-buffer (float32 against the float64 reference)
+        ref = reference_shade(g.normal.cpu(), g.position.cpu(), eye.cpu(), lights.to(device="cpu"),
+                              g.material.to(device="cpu"), mask=g.mask.cpu())
+        assert bool(g.mask.any())
+        np.testing.assert_allclose(image.cpu().numpy(), ref, rtol=0, atol=5e-7)  # measured on CPU: 1.0e-7
 
     @pytest.mark.parametrize("b,h,w", [(1, 7, 9), (3, 10, 6)])
     def test_cardinality(self, b, h, w):
         eyes = torch.tensor([[0.0, 0.0, 4.0], [0.0, 3.0, 3.0], [3.0, 0.0, 3.0]])[:b]
         cam = look_at(eyes, height=h, width=w)
-        g = from_mesh([trimesh.creation.icosphere(1), trimesh.creation.box()], cam)
+        scene = [trimesh.creation.icosphere(1), trimesh.creation.box()]
+        g = from_mesh(scene, cam)
         assert g.shape == (b, h, w)
         assert g.position.shape == (b, 3, h, w) and g.mask.shape == (b, 1, h, w)
         assert g.material.specular.shape == (b, 3, h, w)
+        # batch element k is the G-buffer of camera k alone
+        for k in range(b):
+            one = from_mesh(scene, look_at(eyes[k:k + 1], height=h, width=w))
+            assert bool(one.mask.any())
+            for name in ("position", "normal", "mask", "depth", "face_index", "material_id"):
+                assert torch.equal(getattr(g, name)[k:k + 1], getattr(one, name)), (k, name)
+            assert torch.equal(g.material.specular[k:k + 1], one.material.specular)
 
     def test_backends_agree(self):
         if "embree" not in BACKENDS:
@@ -113,8 +130,9 @@ class TestFromMesh:
         a = from_mesh(scene, cam, backend="embree", dtype=torch.float64)
         b = from_mesh(scene, cam, backend="numpy", dtype=torch.float64)
         assert torch.equal(a.mask, b.mask) and torch.equal(a.face_index, b.face_index)
-        torch.testing.assert_close(a.position, b.position, rtol=0, atol=1e-9)
-        torch.testing.assert_close(a.normal, b.normal, rtol=0, atol=1e-9)
+        # measured: 1.3e-15 (position), 1.1e-15 (normal)
+        torch.testing.assert_close(a.position, b.position, rtol=0, atol=1e-14)
+        torch.testing.assert_close(a.normal, b.normal, rtol=0, atol=1e-14)
 
     def test_embree_missing(self, monkeypatch):
         monkeypatch.setattr(trimesh.ray, "has_embree", False)
@@ -220,6 +238,21 @@ class TestFromMesh:
         alpha = torch.tensor(10.0, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(fn, (kd, alpha))
 
+    @pytest.mark.parametrize("model", ["phong", "blinn-phong", "phong-fast"])
+    def test_shade_matches_reference(self, model):
+        """End to end: a mesh G-buffer shaded by the library against the independent float64 reference."""
+        cam, _ = sphere_camera(16, 20)
+        g = from_mesh(trimesh.creation.icosphere(2), cam, dtype=torch.float64)
+        eye = camera_position(cam)
+        lights = random_lights(1, 3)
+        ambient = torch.tensor([[0.05, 0.06, 0.07]], dtype=torch.float64)
+        image = g.shade(eye, lights, ambient_light=ambient, model=model)
+        ref = reference_shade(g.normal, g.position, eye, lights, g.material, ambient_light=ambient, mask=g.mask,
+                              model=model)
+        assert int(g.mask.sum()) > 50 and ref.max() > 1.0  # lit foreground, with highlights
+        # measured: 3.6e-15 (max abs) for each model
+        np.testing.assert_allclose(image.numpy(), ref, rtol=0, atol=2e-14)
+
     def test_shade_accepts_gbuffer(self):
         cam, _ = sphere_camera(12, 12, dtype=torch.float32)
         g = from_mesh(trimesh.creation.icosphere(2), cam)
@@ -242,7 +275,7 @@ class TestFromMesh:
         fi = g.face_index[0, 0]
         for face in (0, 1):
             got = g.material.diffuse[0].permute(1, 2, 0)[fi == face]
-            torch.testing.assert_close(got, ref[face].expand_as(got), rtol=1e-6, atol=1e-6)
+            torch.testing.assert_close(got, ref[face].expand_as(got), rtol=0, atol=1e-14)  # measured: 0
         # vertex colours: barycentric interpolation of the (linear) corner colours
         quad.visual = trimesh.visual.ColorVisuals(quad, vertex_colors=[[255, 0, 0, 255], [0, 255, 0, 255],
                                                                       [0, 0, 255, 255], [255, 255, 255, 255]])
@@ -272,7 +305,7 @@ class TestFromMesh:
             x, y = (-0.5, 0.5)[bx], (0.5, -0.5)[by]
             col, row = round(15.5 + f * x / 6.0), round(15.5 - f * y / 6.0)
             ref = torch.tensor(blocks[by, bx] / 255.0, dtype=torch.float64)  # 0 and 1 are sRGB fixed points
-            torch.testing.assert_close(kd[:, row, col], ref, rtol=0, atol=1e-6)
+            torch.testing.assert_close(kd[:, row, col], ref, rtol=0, atol=1e-12)
 
     def test_scenes_per_camera(self):
         cam = look_at(torch.tensor([[0.0, 0.0, 4.0], [0.0, 0.0, 4.0]]), height=12, width=12)
@@ -288,7 +321,7 @@ class TestFromMesh:
         ref = from_mesh(mesh, cam)
         g = from_mesh(str(path), cam)
         assert torch.equal(g.mask, ref.mask)
-        torch.testing.assert_close(g.position, ref.position, rtol=0, atol=1e-5)
+        torch.testing.assert_close(g.position, ref.position, rtol=0, atol=1e-6)  # measured: 2.1e-7 (stl)
         assert len(load_meshes(path)) == 1
 
     def test_empty_view_is_valid(self):
@@ -351,6 +384,17 @@ class TestFromDepth:
         assert g.position.shape == g.normal.shape == (1, 3, 6, 7) and g.mask.shape == (1, 1, 6, 7)
         assert g.position.dtype == g.normal.dtype == dtype and bool(g.mask.all())
         assert g.position.device.type == g.normal.device.type == g.mask.device.type == device.type
+        # a constant depth is the fronto-parallel plane z = 2: normals (0, 0, -1) (toward the camera) and
+        # positions (u - cx, v - cy) * z / f, z
+        v, u = torch.meshgrid(torch.arange(6, dtype=torch.float64), torch.arange(7, dtype=torch.float64),
+                              indexing="ij")
+        ref_p = torch.stack([(u - 3.0) * 2.0 / 5.0, (v - 2.5) * 2.0 / 5.0, torch.full_like(u, 2.0)])[None]
+        eps = torch.finfo(dtype).eps
+        torch.testing.assert_close(g.position.cpu().double(), ref_p, rtol=0, atol=4 * eps)
+        ref_n = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1).expand(1, 3, 6, 7)
+        torch.testing.assert_close(g.normal.cpu().double(), ref_n, rtol=0, atol=4 * eps)
+        torch.testing.assert_close(g.depth.cpu().double(), torch.full((1, 1, 6, 7), 2.0, dtype=torch.float64),
+                                   rtol=0, atol=0)
 
     @pytest.mark.parametrize("b", [1, 3])
     def test_cardinality(self, b):
@@ -358,7 +402,18 @@ class TestFromDepth:
         g = from_depth(depth, intrinsics(5, 9, 6.0))  # one camera for the whole batch
         assert g.shape == (b, 5, 9)
         g2 = from_depth(depth, intrinsics(5, 9, 6.0).expand(b, 3, 3))
-        torch.testing.assert_close(g.position, g2.position)
+        torch.testing.assert_close(g.position, g2.position, rtol=0, atol=0)
+        torch.testing.assert_close(g.normal, g2.normal, rtol=0, atol=0)
+        # batch element k is the G-buffer of depth map k alone, and its positions are the unprojected depths
+        v, u = torch.meshgrid(torch.arange(5, dtype=torch.float64), torch.arange(9, dtype=torch.float64),
+                              indexing="ij")
+        for k in range(b):
+            one = from_depth(depth[k:k + 1], intrinsics(5, 9, 6.0))
+            for name in ("position", "normal", "mask", "depth"):
+                assert torch.equal(getattr(g, name)[k:k + 1], getattr(one, name)), (k, name)
+            z = depth[k, 0]
+            ref_p = torch.stack([(u - 4.0) * z / 6.0, (v - 2.0) * z / 6.0, z])
+            torch.testing.assert_close(g.position[k], ref_p, rtol=0, atol=1e-15)
 
     @pytest.mark.parametrize("normal", [(0.0, 0.0, -1.0), (0.3, -0.2, -0.9), (-0.5, 0.4, -0.6)])
     def test_unit_plane(self, normal):
@@ -367,7 +422,8 @@ class TestFromDepth:
         depth, rays = plane_depth(h, w, f, n, -3.0)  # n faces the camera: n.X = -3 with n_z < 0
         g = from_depth(torch.from_numpy(depth)[None, None], intrinsics(h, w, f))
         ref_p = rays * depth[..., None]
-        torch.testing.assert_close(g.position[0].permute(1, 2, 0), torch.from_numpy(ref_p), rtol=1e-12, atol=1e-12)
+        # measured: 0 (exact)
+        torch.testing.assert_close(g.position[0].permute(1, 2, 0), torch.from_numpy(ref_p), rtol=0, atol=1e-14)
         got = g.normal[0, :, 1:-1, 1:-1].permute(1, 2, 0).reshape(-1, 3).numpy()
         angle = np.degrees(np.arccos(np.clip(got @ n, -1, 1)))
         assert angle.max() < 1.0
@@ -394,7 +450,7 @@ class TestFromDepth:
         g = from_mesh(mesh, cam, dtype=torch.float64)
         d = from_depth(g.depth, cam)
         assert torch.equal(d.mask, g.mask)
-        torch.testing.assert_close(d.position, g.position, rtol=0, atol=1e-9)
+        torch.testing.assert_close(d.position, g.position, rtol=0, atol=2e-14)  # measured: 2.4e-15
         inner = erode(g.mask, 2)[0, 0]
         cos = (d.normal * g.normal).sum(1)[0][inner]
         assert float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).mean()) < 1.0
@@ -551,7 +607,15 @@ class TestDefaultScene:
     def test_device_dtype(self):
         s = default_scene(8, 8, dtype=torch.float64)
         assert s.gbuffer.position.dtype == s.lights.position.dtype == s.camera_position.dtype == torch.float64
-        assert s.render().dtype == torch.float64
+        image = s.render()
+        assert image.dtype == torch.float64
+        # the values: the scene's G-buffer, lights and ambient light shaded by the independent reference
+        g = s.gbuffer
+        background = torch.tensor([0.02, 0.022, 0.03], dtype=torch.float64)
+        ref = reference_shade(g.normal, g.position, s.camera_position, s.lights, g.material,
+                              ambient_light=s.ambient_light, mask=g.mask, background=background)
+        assert bool(g.mask.any()) and not bool(g.mask.all())
+        np.testing.assert_allclose(image.numpy(), ref, rtol=0, atol=4e-15)  # measured: 5.6e-16
 
 
 def dataclasses_replace_position(lights: tp.Lights, index: int, position: torch.Tensor) -> tp.Lights:
