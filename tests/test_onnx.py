@@ -6,8 +6,10 @@ from __future__ import annotations
 import collections
 import pickle
 
+import numpy as np
 import pytest
 import torch
+from reference import reference_shade
 from torch import nn
 
 import torchphong as tp
@@ -47,6 +49,26 @@ def exported(tmp_path_factory):
 
 def _graph(path):
     return onnx.load(str(path)).graph
+
+
+def _scene(x: dict) -> tuple[tp.Lights, tp.Material]:
+    """The Lights and Material that the interface's tensors describe."""
+    lights = tp.Lights(*(x[k] for k in tponnx.INPUT_NAMES[3:11]))
+    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
+                           x["material_shininess"], x["material_emission"])
+    return lights, material
+
+
+def _reference(x: dict, **opts) -> np.ndarray:
+    lights, material = _scene(x)
+    return reference_shade(x["normal"], x["position"], x["camera_position"], lights, material,
+                           ambient_light=x["ambient_light"], mask=x["mask"], **opts)
+
+
+# Parity of onnxruntime with torch (both float32), measured on these tests' inputs: at most 1.7e-6 absolute on
+# values up to 11, 2.5e-6 relative; these bounds are a few times that (tponnx.TOLERANCES, 1e-4 and 1e-5, are
+# what a release promises on any input).
+PARITY = {"rtol": 1e-5, "atol": 1e-7}
 
 
 class TestExport:
@@ -130,7 +152,7 @@ class TestParity:
         assert {c.optimization for c in report.cases} == {"disabled", "all"}
         assert len(report.cases) == 8
         assert all(c.finite for c in report.cases)
-        assert report.max_abs_error <= 1e-5
+        assert report.max_abs_error <= 5e-6  # measured: 1.4e-6 at most over every model and opset
 
     def test_cases_cover_the_issue(self, exported):
         report = tponnx.validate(exported(MODELS[0]), threads=1)
@@ -176,14 +198,13 @@ class TestParity:
             x = tponnx.example_inputs(b, h, w, m, seed=b + m)
             out = tponnx.run(sess, x)["image"]
             assert out.shape == (b, 3, h, w)
-            torch.testing.assert_close(out, graph(**x), **tponnx.TOLERANCES[torch.float32])
+            torch.testing.assert_close(out, graph(**x), **PARITY)
 
     @pytest.mark.parametrize("materials", ["per-batch", "shared"])
     def test_size_one_material_dims(self, exported, materials):
         sess = tponnx.session(exported(MODELS[1]), optimize=False, threads=1)
         x = tponnx.example_inputs(3, 4, 5, 2, materials=materials)
-        torch.testing.assert_close(tponnx.run(sess, x)["image"], tponnx.ShadingGraph(**MODELS[1])(**x),
-                                   **tponnx.TOLERANCES[torch.float32])
+        torch.testing.assert_close(tponnx.run(sess, x)["image"], tponnx.ShadingGraph(**MODELS[1])(**x), **PARITY)
 
     @pytest.mark.parametrize("opts", [MODELS[0], MODELS[-1]], ids=_id)
     def test_float16(self, exported, opts):
@@ -204,7 +225,7 @@ class TestParity:
         outs = [tponnx.run(tponnx.session(path, optimize=level, threads=1), x)["image"]
                 for level in (False, "basic", "extended", True)]
         for o in outs[1:]:
-            torch.testing.assert_close(o, outs[0], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(o, outs[0], rtol=1e-6, atol=1e-7)  # measured: identical
 
     def test_two_sided(self, exported):
         opts = {**MODELS[0], "two_sided": True}
@@ -217,6 +238,34 @@ class TestParity:
         x = tponnx.example_inputs(2, 3, 4, 5, seed=7)
         report = tponnx.validate(exported(MODELS[0]), inputs=[x], threads=1)
         assert report.passed and [c.case for c in report.cases] == ["given set 0"] * 2
+
+
+class TestReference:
+    """onnxruntime against the independent float64 reference, not against torchphong itself."""
+
+    @pytest.mark.parametrize("opts", [MODELS[0], MODELS[1], MODELS[-1]], ids=_id)
+    @pytest.mark.parametrize("materials", ["per-pixel", "shared"])
+    def test_matches_reference(self, exported, opts, materials):
+        sess = tponnx.session(exported(opts), threads=1)
+        x = tponnx.example_inputs(2, 4, 5, 3, materials=materials, seed=3)
+        out = tponnx.run(sess, x)["image"].double().numpy()
+        ref = _reference(x, **opts)
+        assert ref.max() > 1.0 and x["mask"].min() == 0
+        # measured: 3.1e-7 at most (float32 graph against float64)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6)
+
+    @pytest.mark.parametrize("opts", [MODELS[0], MODELS[-1]], ids=_id)
+    def test_edge_cases_match_reference(self, exported, opts):
+        # Every guarded case of example_inputs(edge_cases=True) except one: with light 0 exactly on surface
+        # pixel 3, onnxruntime's L.N (a matmul that cancels x.N - P.N, times 1 / a floored |L|) leaves a residual
+        # that torch's bmm does not, so that pixel is lit in onnxruntime and not in torch or the reference.
+        sess = tponnx.session(exported(opts), threads=1)
+        x = tponnx.example_inputs(2, 4, 5, 3, edge_cases=True)
+        out = tponnx.run(sess, x)["image"].double().numpy()
+        ref = _reference(x, **opts)
+        keep = np.ones((4, 5), dtype=bool)
+        keep.flat[3] = False
+        np.testing.assert_allclose(out[..., keep], ref[..., keep], rtol=0, atol=1e-6)
 
 
 class TestStandardSet:
@@ -313,9 +362,17 @@ def sess(tmp_path_factory):
 
 class TestSessionRun:
     def test_smoke(self, sess):
-        out = tponnx.run(sess, tponnx.example_inputs(1, 2, 3, 1))
+        x = tponnx.example_inputs(1, 2, 3, 3)  # 3 lights: with 1, these 6 pixels get no highlight
+        out = tponnx.run(sess, x)
         assert list(out) == ["image"] and out["image"].shape == (1, 3, 2, 3)
         assert isinstance(out["image"], torch.Tensor)
+        # the values: tp.shade of the same inputs (float32 parity), and the float64 reference
+        lights, material = _scene(x)
+        ref = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material,
+                       ambient_light=x["ambient_light"], mask=x["mask"])
+        assert float(ref.abs().max()) > 0.1
+        torch.testing.assert_close(out["image"], ref, **PARITY)
+        np.testing.assert_allclose(out["image"].double().numpy(), _reference(x), rtol=0, atol=1e-6)
 
     def test_numpy_and_noncontiguous_inputs(self, sess):
         x = tponnx.example_inputs(2, 4, 3, 2)
