@@ -18,19 +18,26 @@ def srgb_reference(x: np.ndarray) -> np.ndarray:
 
 class TestToSrgb:
     def test_smoke(self, dtype):
-        out = to_srgb(torch.rand(2, 3, 4, 5, dtype=dtype))
+        x = torch.rand(2, 3, 4, 5, dtype=dtype, generator=torch.Generator().manual_seed(0))
+        out = to_srgb(x)
         assert out.shape == (2, 3, 4, 5) and out.dtype == dtype
+        # measured: 1.2e-7 (float32), 2.2e-16 (float64)
+        np.testing.assert_allclose(out.double().numpy(), srgb_reference(x.double().numpy()), rtol=0,
+                                   atol=4 * torch.finfo(dtype).eps)
 
     def test_unit(self):
         x = np.linspace(-0.5, 2.0, 61)
         image = torch.from_numpy(np.tile(x, (1, 3, 1, 1)))
-        torch.testing.assert_close(to_srgb(image)[0, 0, 0].numpy(), srgb_reference(x), rtol=1e-6, atol=1e-6)
+        # float64, measured: 1.1e-16
+        torch.testing.assert_close(to_srgb(image)[0, 0, 0].numpy(), srgb_reference(x), rtol=0, atol=1e-15)
         torch.testing.assert_close(to_srgb(image, exposure=0.5)[0, 0, 0].numpy(), srgb_reference(0.5 * x),
-                                   rtol=1e-6, atol=1e-6)
+                                   rtol=0, atol=1e-15)
 
     def test_inverse(self, dtype):
-        x = torch.rand(1, 3, 6, 6, dtype=dtype)
-        torch.testing.assert_close(from_srgb(to_srgb(x)), x, rtol=1e-4, atol=1e-5)
+        x = torch.rand(1, 3, 6, 6, dtype=dtype, generator=torch.Generator().manual_seed(0))
+        # measured: 1.2e-7 (float32), 3.3e-16 (float64) absolute on values in [0, 1)
+        eps = torch.finfo(dtype).eps
+        torch.testing.assert_close(from_srgb(to_srgb(x)), x, rtol=0, atol=8 * eps)
 
     def test_exception(self):
         with pytest.raises(ValueError, match="image"):
@@ -82,9 +89,17 @@ class TestPng:
         assert torch.equal(load_png(path, linear=False), stored_01)
 
     def test_batch_grid(self, tmp_path):
-        path = save_png(torch.ones(4, 3, 3, 5) * 0.5, tmp_path / "grid.png", columns=2)
+        levels = torch.tensor([0.5, 0.25, 0.1, 1.0], dtype=torch.float64)
+        path = save_png(levels.view(4, 1, 1, 1).expand(4, 3, 3, 5), tmp_path / "grid.png", columns=2)
         with Image.open(path) as im:
             assert im.size == (2 * 5 + 2, 2 * 3 + 2)
+            stored = np.asarray(im)
+        # image k at row k // 2, column k % 2 holds the 8-bit sRGB of its level; the 2-pixel padding is black
+        expected = np.round(srgb_reference(levels.numpy()) * 255)
+        for k in range(4):
+            r, c = divmod(k, 2)
+            assert (stored[r * 5:r * 5 + 3, c * 7:c * 7 + 5] == expected[k]).all(), k
+        assert (stored[3:5] == 0).all() and (stored[:, 5:7] == 0).all()
 
     def test_to_uint8(self):
         out = to_uint8(torch.tensor([0.0, 0.5, 1.0, 2.0]).view(1, 1, 4).expand(3, 1, 4))
