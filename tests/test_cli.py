@@ -7,9 +7,18 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
+from reference import reference_shade
 
 from torchphong.cli import main
+from torchphong.cli.demo import demo_inputs
+
+
+def srgb8(x: np.ndarray) -> np.ndarray:
+    """Linear values to 8-bit sRGB (IEC 61966-2-1), written plainly."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.round(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055))
 
 
 class TestDemo:
@@ -25,6 +34,17 @@ class TestDemo:
     def test_each_model_writes_an_image(self, tmp_path, model):
         out = tmp_path / f"{model}.png"
         assert main(["demo", "--out", str(out), "--size", "16", "24", "--model", model]) == 0
+        with Image.open(out) as im:
+            image = np.asarray(im).astype(int)
+        # the picture is the demo scene shaded by the float64 reference, encoded to 8-bit sRGB: float32 shading
+        # may round the other way at a level boundary, so a pixel may be one level off
+        g, lights, material = demo_inputs(16, 24)
+        ref = reference_shade(g.normal, g.position, torch.zeros(3), lights, material, model=model, mask=g.mask,
+                              ambient_light=torch.tensor([0.1, 0.1, 0.12]),
+                              background=torch.tensor([0.02, 0.02, 0.03]))
+        expected = srgb8(ref[0].transpose(1, 2, 0))
+        assert image.shape == expected.shape == (16, 24, 3) and expected.std() > 10
+        assert np.abs(image - expected).max() <= 1  # measured: 0 (every pixel exact)
 
     @pytest.mark.parametrize("argv,message", [
         (["demo", "--size", "0", "8"], "--size: expected positive"),

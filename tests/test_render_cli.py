@@ -8,10 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from PIL import Image
+from reference import reference_shade
 
+import torchphong as tp
+from torchphong.camera import camera_position, look_at
 from torchphong.cli import build_parser, main
+from torchphong.gbuffer import from_mesh, load_meshes
 
 SIZE = ["--size", "24", "32"]
 
@@ -19,6 +24,12 @@ SIZE = ["--size", "24", "32"]
 def png(path: Path) -> np.ndarray:
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
+
+
+def srgb8(x: np.ndarray) -> np.ndarray:
+    """Linear values to 8-bit sRGB (IEC 61966-2-1), written plainly."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.round(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055))
 
 
 def one_error_line(capsys) -> str:
@@ -82,6 +93,32 @@ class TestRender:
         image = png(out)
         assert (image.reshape(-1, 3) != image[0, 0]).any(axis=1).mean() > 0.1  # both meshes are framed
 
+    @pytest.mark.parametrize("model", ["phong", "blinn-phong"])
+    def test_values_match_reference(self, tmp_path, model):
+        """The PNG is the mesh's G-buffer shaded by the float64 reference with the options given, in sRGB."""
+        path = tmp_path / "ball.ply"
+        trimesh.creation.icosphere(2).export(path)
+        out = tmp_path / "ball.png"
+        h, w = 12, 16
+        assert main(["render", str(path), "--out", str(out), "--size", str(h), str(w), "--quiet", "--smooth",
+                     "--eye", "0.5", "0.8", "3", "--target", "0", "0", "0", "--fov", "50", "--model", model,
+                     "--light", "point:2,3,4:1,0.9,0.8", "--ambient-light", "0.05,0.05,0.1",
+                     "--ambient", "0.2", "--diffuse", "0.6,0.5,0.4", "--specular", "0.7", "--shininess", "20",
+                     "--background", "0.1,0.2,0.3"]) == 0
+        cam = look_at(torch.tensor([[0.5, 0.8, 3.0]], dtype=torch.float64), height=h, width=w, fov_degrees=50,
+                      dtype=torch.float64)
+        g = from_mesh(load_meshes([path]), cam, normals="smooth",
+                      materials=tp.Material(0.2, torch.tensor([0.6, 0.5, 0.4]), 0.7, 20.0))
+        lights = tp.Lights.point(torch.tensor([[[2.0, 3.0, 4.0]]]), torch.tensor([[[1.0, 0.9, 0.8]]]),
+                                 torch.tensor([[[1.0, 0.9, 0.8]]]))
+        ref = reference_shade(g.normal, g.position, camera_position(cam), lights, g.material, model=model,
+                              ambient_light=torch.tensor([0.05, 0.05, 0.1]), mask=g.mask, two_sided=True,
+                              background=torch.tensor([0.1, 0.2, 0.3]))
+        expected = srgb8(ref[0].transpose(1, 2, 0))
+        assert 0.2 < float(g.mask.float().mean()) < 0.9 and ref.max() > 0.8  # a lit ball with a highlight
+        # float32 shading may round the other way at an 8-bit level boundary: one level
+        assert np.abs(png(out).astype(int) - expected).max() <= 1  # measured: 0 (every pixel exact)
+
     def test_flipped_winding_is_lit_the_same(self, tmp_path):
         quad = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
         outs = []
@@ -99,6 +136,7 @@ class TestRender:
         assert "empty mask" in capsys.readouterr().err
         image = png(out)
         assert (image == image[0, 0]).all()
+        assert image[0, 0].tolist() == srgb8(np.array([0.02, 0.022, 0.03])).tolist()  # the default background
 
     @pytest.mark.parametrize("argv,match", [
         (["missing.obj"], "does not exist"),
