@@ -8,8 +8,11 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
+from reference import reference_shade
 
+import torchphong as tp
 from torchphong.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +41,20 @@ class TestExportCommand:
         assert meta["torchphong.model"] == "phong-fast" and meta["torchphong.squarings"] == 4
         assert meta["torchphong.lambda_form"] == "cross"
         assert {o.domain: o.version for o in onnx.load(str(fast_file)).opset_import}[""] == 17
+
+    def test_file_computes_the_reference(self, fast_file):
+        # The file the command wrote shades like phong-fast n=4 cross, by the float64 reference (not torchphong).
+        tponnx = tp.onnx
+        x = tponnx.example_inputs(2, 4, 5, 3, seed=5)
+        out = tponnx.run(tponnx.session(fast_file, threads=1), x)["image"].double().numpy()
+        lights = tp.Lights(*(x[k] for k in tponnx.INPUT_NAMES[3:11]))
+        material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
+                               x["material_shininess"], x["material_emission"])
+        ref = reference_shade(x["normal"], x["position"], x["camera_position"], lights, material,
+                              ambient_light=x["ambient_light"], mask=x["mask"], model="phong-fast", squarings=4,
+                              lambda_form="cross")
+        assert ref.max() > 1.0
+        np.testing.assert_allclose(out, ref, rtol=0, atol=2e-6)  # measured: 6.0e-7
 
     def test_check_flag_and_float16(self, tmp_path, capsys):
         _needs_onnx()
