@@ -1,18 +1,23 @@
 """Tests of tp.fit: the closed-form start, material fitting, normal recovery, results, checkpoints and the CLI.
 
-Data are rendered by torchphong itself from known materials; the accuracy targets of the issue are checked
-on small images (the benchmark reports them at 128x128 with iterations and seconds).
+Most data are rendered by torchphong itself from known materials; the accuracy targets of the issue are checked
+on small images (the benchmark reports them at 128x128 with iterations and seconds). The tests named
+``*_reference_*`` fit images rendered by the independent float64 reference of tests/reference.py instead, so that
+an error in the shading layer, shared by the data and the model fitted to them, cannot cancel out.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
+import types
 import warnings
 
+import numpy as np
 import pytest
 import torch
+from PIL import Image
+from reference import reference_shade
 from scipy.optimize import nnls as scipy_nnls
 
 import torchphong as tp
@@ -71,6 +76,12 @@ def fit(image, g, lights, **kw):
                                ambient_light=AMBIENT.to(image.dtype), mask=g.mask, **kw)
 
 
+def reference_image(g, lights, material, **kw) -> torch.Tensor:
+    """``tests/reference.py``'s float64 render of the sphere scene (camera at the origin, ambient), as float32."""
+    return torch.from_numpy(reference_shade(g.normal, g.position, CAMERA.double(), lights, material,
+                                            ambient_light=AMBIENT.double(), mask=g.mask, **kw)).float()
+
+
 def as3(v):
     return torch.as_tensor(v).flatten().expand(3) if torch.as_tensor(v).numel() == 1 else torch.as_tensor(v).flatten()
 
@@ -102,32 +113,66 @@ class TestLeastSquares:
 
 # ---------------------------------------------------------------------------------------------- fit_material
 class TestFitMaterial:
-    def test_smoke(self):
-        g, lights, _, image = sphere_scene(24)
-        r = fit(image, g, lights, steps=2)
+    def test_smoke(self, monkeypatch):
+        # A clock of the fit modules' own that only moves in the callback, 10 s per iteration: the reported
+        # seconds must be the differences of its readings over the whole fit, whatever the real clock does.
+        clock = {"now": 1000.0}
+        fake_time = types.SimpleNamespace(perf_counter=lambda: clock["now"])
+        monkeypatch.setattr(tp.fit.material_fit, "time", fake_time)
+        monkeypatch.setattr(tp.fit.optimization, "time", fake_time)
+
+        def tick(*_):
+            clock["now"] += 10.0
+
+        g, lights, true, image = sphere_scene(24, noise=0.01)
+        r = fit(image, g, lights, steps=2, tol=0.0, callback=tick)
         assert isinstance(r, tp.fit.MaterialFit)
         assert r.init == "least-squares" and r.optimizer == "lbfgs" and r.groups == "global"
         assert r.material.diffuse.shape == (1, 3, 1, 1) and r.material.shininess.shape == (1, 1, 1, 1)
-        assert len(r.materials) == 1 and r.seconds > 0 and r.iterations <= 2
-        assert "MaterialFit(" in repr(r)
+        assert len(r.materials) == 1 and r.iterations == 2 and r.status == "max_steps"
+        assert r.seconds == 20.0 and r.init_seconds == 0.0
+        assert repr(r) == ("MaterialFit(groups='global', init='least-squares', optimizer='lbfgs', iterations=2, "
+                           f"final_loss={r.final_loss:.3e}, seconds=20.00, status='max_steps')")
+        # The fit explains the noisy image down to the noise (sigma^2 = 1e-4) and the table is the material.
+        assert r.final_loss <= r.loss_history[0] and r.final_loss == pytest.approx(1e-4, rel=0.1)
+        torch.testing.assert_close(r.material.diffuse.flatten(), r.tables["diffuse"][0])
+        assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 0.01
 
     def test_global_noise_free_target(self):
-        # Issue target: every k within 1e-3 absolute, alpha within 1% (128x128, 4 lights).
+        # Issue target: every k within 1e-3 absolute, alpha within 1% (128x128, 4 lights). Checked far tighter:
+        # measured k within 1.3e-6, alpha within 6.3e-6 (relative), loss 3.9e-14.
         g, lights, true, image = sphere_scene(128)
         r = fit(image, g, lights)
         for q in ("ambient", "diffuse", "specular"):
-            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 1e-3, q
-        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 0.01
-        assert r.final_loss < 1e-10
+            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 1e-5, q
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 5e-5
+        assert r.final_loss < 1e-12
 
     def test_global_noise_target(self):
-        # sigma = 0.01 on [0, 1] images: k within 2e-2, alpha within 5%.
+        # sigma = 0.01 on [0, 1] images: the issue's target is k within 2e-2, alpha within 5%; measured (seed 3)
+        # k within 1.25e-3, alpha within 0.19%, loss 9.86e-5.
         g, lights, true, image = sphere_scene(128, noise=0.01, seed=3)
         r = fit(image, g, lights)
         for q in ("ambient", "diffuse", "specular"):
-            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 2e-2, q
-        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 0.05
-        assert r.final_loss == pytest.approx(1e-4, rel=0.1)  # the noise variance: no over- or under-fitting
+            assert (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max() < 5e-3, q
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 0.01
+        assert r.final_loss == pytest.approx(1e-4, rel=0.05)  # the noise variance: no over- or under-fitting
+
+    @pytest.mark.parametrize("model", ["phong", "blinn-phong"])
+    def test_reference_rendered_target(self, model):
+        # The image is the independent reference's (float64 per pixel, R and H formed explicitly), so a wrong
+        # reflection or half vector in tp.shade makes the fitted model differ from the data: no exact fit then.
+        g = sphere_gbuffer(24, 24)
+        lights = four_lights()
+        true = tp.Material(torch.tensor([0.15, 0.1, 0.05]), torch.tensor([0.7, 0.4, 0.2]),
+                           torch.tensor([0.3, 0.35, 0.4]), 35.0)
+        image = reference_image(g, lights, true, model=model)
+        r = fit(image, g, lights, model=model)
+        for q in ("ambient", "diffuse", "specular"):
+            err = (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max()
+            assert err < 1e-5, (q, float(err))  # measured <= 1.1e-6 (phong), 3.6e-6 (blinn-phong)
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 5e-5  # measured 6.3e-6
+        assert r.final_loss < 1e-11  # measured 1.5e-13
 
     def test_per_id_target(self):
         g, lights, (ka, kd, ks, alpha), image = three_spheres(64)
@@ -135,15 +180,16 @@ class TestFitMaterial:
         assert r.groups == "ids" and len(r.materials) == 3
         for i, m in enumerate(r.materials):
             for q, t in (("ambient", ka), ("diffuse", kd), ("specular", ks)):
-                assert (as3(getattr(m, q)) - t[i]).abs().max() < 1e-3, (i, q)
-            assert abs(m.shininess - float(alpha[i])) / float(alpha[i]) < 0.01
+                assert (as3(getattr(m, q)) - t[i]).abs().max() < 2e-5, (i, q)  # measured <= 4.6e-6
+            assert abs(m.shininess - float(alpha[i])) / float(alpha[i]) < 1e-4  # measured <= 2.1e-5
         # The maps put each id's values on its pixels and 0 outside every group.
         inside = g.material_id[0, 0] == 1
-        torch.testing.assert_close(r.material.diffuse[0, :, inside].mean(1), kd[1], atol=1e-3, rtol=0)
+        torch.testing.assert_close(r.material.diffuse[0, :, inside].mean(1), kd[1], atol=1e-5, rtol=0)
         assert float(r.material.diffuse[0, :, ~g.mask[0, 0]].abs().max()) == 0
 
     def test_per_pixel_diffuse_target(self):
-        # One view under 4 single-light images: per-pixel k_d, the rest shared; k_d within 1e-3 on lit pixels.
+        # One view under 4 single-light images: per-pixel k_d, the rest shared (measured: k_d within 2.7e-6 on lit
+        # pixels, k_s 2.7e-6, alpha 4.3e-4).
         gen = torch.Generator().manual_seed(0)
         texture = 0.2 + 0.6 * torch.rand(1, 3, 48, 48, generator=gen)
         g = sphere_gbuffer(48, 48)
@@ -153,9 +199,9 @@ class TestFitMaterial:
         r = fit(images, g, lights, groups="pixel", shared=("ambient", "specular", "shininess"))
         lit = r.lit.any(0, keepdim=True).expand(1, 3, 48, 48)
         assert lit.sum() > 0.5 * g.mask.sum() * 3
-        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-3
-        assert float((r.tables["specular"] - 0.4).abs().max()) < 1e-3
-        assert abs(float(r.tables["shininess"]) - 30.0) < 0.3
+        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-5
+        assert float((r.tables["specular"] - 0.4).abs().max()) < 1e-5
+        assert abs(float(r.tables["shininess"]) - 30.0) < 2e-3
 
     def test_per_pixel_single_image_with_fixed(self):
         gen = torch.Generator().manual_seed(1)
@@ -163,7 +209,7 @@ class TestFitMaterial:
         g, lights, _, image = sphere_scene(32, material=tp.Material(0.1, texture, 0.4, 30.0))
         r = fit(image, g, lights, groups="pixel", fixed={"ambient": 0.1, "specular": 0.4, "shininess": 30.0})
         lit = r.lit.expand(1, 3, 32, 32)
-        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-3
+        assert float((r.material.diffuse - texture).abs()[lit].max()) < 1e-6  # measured 1.2e-7
         assert float(r.material.specular.flatten()[0]) == pytest.approx(0.4)
 
     def test_models(self):
@@ -174,8 +220,9 @@ class TestFitMaterial:
             image = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask,
                              model=model)
             r = fit(image, g, lights, model=model)
-            assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 1e-3, model
-            assert abs(r.materials[0].shininess - 40.0) < 0.4, model
+            # measured: k_d within 1.8e-6, alpha within 3.5e-4 (both models)
+            assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 1e-5, model
+            assert abs(r.materials[0].shininess - 40.0) < 2e-3, model
 
     def test_closed_form_start_beats_a_guess(self):
         g, lights, true, image = sphere_scene(32)
@@ -184,7 +231,7 @@ class TestFitMaterial:
         assert closed.init == "least-squares" and guess.init == "constant"
         err = (as3(closed.materials[0].diffuse) - true.diffuse).abs().max()
         err_guess = (as3(guess.materials[0].diffuse) - true.diffuse).abs().max()
-        assert err < 1e-3 < err_guess
+        assert err < 1e-5 and err_guess > 1e-2  # measured 4.0e-7 and 0.125
 
     @pytest.mark.parametrize("loss, srgb", [("l1", False), ("huber", False), ("l2", True), ("huber", True)])
     def test_loss_value(self, loss, srgb):
@@ -236,7 +283,7 @@ class TestFitMaterial:
         r = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, mask=g.mask, progress=False)
         assert any("k_a is not observable" in n for n in r.notes)
         assert float(r.material.ambient.abs().max()) == 0
-        assert (as3(r.materials[0].diffuse) - 0.5).abs().max() < 1e-3
+        assert (as3(r.materials[0].diffuse) - 0.5).abs().max() < 1e-5  # measured 3.6e-7
 
     def test_nan_loss_stops_and_keeps_last_good(self):
         # The lights are corrupted in place after iteration 2: the next loss is NaN.
@@ -274,13 +321,23 @@ class TestFitMaterial:
         with pytest.raises(ValueError, match="different fit"):
             fit(image, g, lights, steps=8, resume=path, init="constant", optimizer="lbfgs")
 
-    def test_progress_bar(self, capsys):
+    def test_progress_bar(self, monkeypatch, capsys):
+        # tqdm redraws at most every 0.1 s (mininterval) and adapts how many updates it skips: a bar that draws
+        # on every update makes what is shown independent of the clock.
+        import tqdm.auto
+
+        class EveryUpdate(tqdm.auto.tqdm):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **{**kwargs, "mininterval": 0, "miniters": 1})
+
+        monkeypatch.setattr(tqdm.auto, "tqdm", EveryUpdate)
         g, lights, _, image = sphere_scene(16)
-        # tqdm redraws at most every 0.1 s: a slow callback lets it show the loss.
-        fit(image, g, lights, init="constant", optimizer="adam", steps=3, progress=True,
-            callback=lambda *_: time.sleep(0.15))
+        r = fit(image, g, lights, init="constant", optimizer="adam", steps=3, progress=True)
         err = capsys.readouterr().err
-        assert "fit_material" in err and "loss=" in err
+        assert "fit_material" in err and "3/3" in err
+        # Each iteration's loss is shown (set after that iteration's update, drawn with the next one).
+        for loss in r.loss_history[:2]:
+            assert f"loss={loss:.3e}" in err
 
     def test_float64(self):
         g, lights, true, image = sphere_scene(32, dtype=torch.float64)
@@ -300,6 +357,8 @@ class TestFitMaterial:
             fit(bad, g, lights)
         r = fit(bad, g, lights, nan_policy="mask", steps=3)
         assert bool(torch.isfinite(r.material.diffuse).all())
+        assert (as3(r.materials[0].diffuse) - torch.tensor([0.7, 0.4, 0.2])).abs().max() < 1e-5  # measured 4.5e-7
+        assert not bool(r.lit[0, 0, 8, 8]) and bool(r.lit[0, 0, 8, 7])  # the NaN pixel is left out, not its row
         with pytest.raises(ValueError, match="no lit pixels"):
             dark = tp.Lights.directional(torch.tensor([[[0.0, 0.0, -1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
             fit(image, g, dark)
@@ -358,14 +417,36 @@ class TestRecoverNormals:
         assert r.normal.shape == (1, 3, 48, 48) and r.lambertian_normal.shape == (1, 3, 48, 48)
         phong = angular_error(r.normal, g.normal, r.solved)
         lambert = angular_error(r.lambertian_normal, g.normal, r.solved)
-        assert phong < 1.0 and phong < 0.5 * lambert
+        assert phong < 0.05 and phong < 0.05 * lambert  # measured 0.011 and 2.08 degrees
         torch.testing.assert_close(r.normal.norm(dim=1)[r.solved[:, 0]], torch.ones(int(r.solved.sum())))
         assert abs(float(r.material.shininess) - 50) < 1 and (r.material.specular - 0.5).abs().max() < 0.01
 
     def test_noise_target(self):
         g, lights, view, images = stereo_scene(48, noise=0.01, seed=2)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, steps=300, lr=0.02)
-        assert angular_error(r.normal, g.normal, r.solved) < 3.0
+        assert angular_error(r.normal, g.normal, r.solved) < 1.5  # measured 0.56 degrees (Lambertian 2.49)
+
+    def test_reference_rendered_target(self):
+        # The 8 single-light images come from the independent float64 reference (tests/reference.py), not from
+        # tp.shade: a wrong reflection vector in the shading layer would turn the refined normals away.
+        g, lights, view, _ = stereo_scene(16)
+        k = lights.num_lights
+        one_each = tp.Lights.directional(lights.position[0, :, None, :3], torch.ones(k, 1, 3), torch.ones(k, 1, 3))
+        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+        images = torch.from_numpy(reference_shade(g.normal, g.position, None, one_each, true, view_direction=view,
+                                                  mask=g.mask)).float()[None]
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, steps=100, lr=0.05)
+        assert bool((r.solved == g.mask).all())
+        cos = (r.normal * g.normal).sum(1).clamp(-1, 1)
+        err = torch.rad2deg(torch.acos(cos))[r.solved[:, 0]]
+        lambert = angular_error(r.lambertian_normal, g.normal, r.solved)
+        assert float(err.mean()) < 0.05 and float(err.max()) < 0.2  # measured 0.017 and 0.063 degrees
+        assert lambert > 1.5  # the highlights the Lambertian start reads as diffuse light (measured 2.05)
+        # measured: alpha 49.51, k_s 0.495, k_d within 7.1e-4, loss 9.0e-8 (1.4e-4 with R.V mis-formed)
+        assert abs(float(r.material.shininess) - 50) < 1.5 and (r.material.specular - 0.5).abs().max() < 0.015
+        kd_err = (r.material.diffuse - true.diffuse.view(1, 3, 1, 1)).abs()[r.solved.expand(1, 3, 16, 16)]
+        assert float(kd_err.max()) < 3e-3
+        assert r.final_loss < 5e-7
 
     def test_lambertian_exact_without_highlights(self):
         g, lights, view, images = stereo_scene(32)
@@ -379,7 +460,7 @@ class TestRecoverNormals:
         assert angular_error(r.lambertian_normal, g.normal, r.solved) < 1e-2
         inside = r.solved.expand(1, 3, 32, 32)
         assert float((r.lambertian_diffuse - torch.tensor([0.6, 0.5, 0.4]).view(1, 3, 1, 1))
-                     .abs()[inside].max()) < 1e-4
+                     .abs()[inside].max()) < 1e-6  # measured 6e-8
 
     def test_exception(self):
         g, lights, view, images = stereo_scene(16, k=3)
@@ -439,8 +520,20 @@ class TestCommandLine:
         assert "true" in out and "fitted" in out and "least-squares" in out
         rows = [line.split() for line in out.splitlines() if line.split()[:2] == ["1", "diffuse"]]
         assert len(rows) == 3 and abs(float(rows[2][3]) - 0.8) < 1e-3 and abs(float(rows[2][4]) - 0.8) < 1e-3
-        assert (tmp_path / "out" / "loss.png").stat().st_size > 0
-        assert (tmp_path / "out" / "images.png").stat().st_size > 0
+        with Image.open(tmp_path / "out" / "loss.png") as im:
+            assert im.size == (500, 320)  # figsize (5, 3.2) at 100 dpi
+            loss_plot = np.asarray(im.convert("L"))
+        assert len(np.unique(loss_plot)) > 10  # axes, labels and a curve, not a blank canvas
+        with Image.open(tmp_path / "out" / "images.png") as im:
+            assert im.size == (3 * 48 + 2 * 2, 48)  # observed | fitted | 10 x error, 2-pixel gaps, for --size 48 48
+            panels = np.asarray(im.convert("RGB")).astype(int)
+        observed, fitted, error = panels[:, :48], panels[:, 50:98], panels[:, 100:148]
+        g = stand_in_scene(48, 48).gbuffer
+        inside, outside = g.mask[0, 0].numpy(), ~g.mask[0, 0].numpy()
+        assert observed[outside].max() == 0 and observed[inside].min() > 0  # the spheres on a black background
+        assert len(np.unique(observed[inside].reshape(-1, 3), axis=0)) > 100  # shaded, not flat
+        assert np.abs(fitted - observed).max() <= 1  # the noise-free fit reproduces the image (8-bit)
+        assert error.max() <= 3  # 10 x |fitted - observed| is black to within rounding
 
     def test_fit_command_default_scene(self, tmp_path, capsys):
         # The real built-in mesh scene (trimesh primitives, four material ids), noise-free.
@@ -460,9 +553,31 @@ class TestCommandLine:
         from torchphong.cli import main
 
         monkeypatch.setattr(fit_cli, "_load_scene", stand_in_scene)
+        results = []
+
+        def recording_fit(*args, **kwargs):
+            results.append(tp.fit.material_fit.fit_material(*args, **kwargs))
+            return results[-1]
+
+        monkeypatch.setattr(tp.fit, "fit_material", recording_fit)
         rc = main(["fit", "--size", "32", "32", "--noise", "0.01", "--out", str(tmp_path), "--no-progress",
                    "--steps", "5"])
-        assert rc == 0 and "noise 0.01" in capsys.readouterr().out
+        out = capsys.readouterr().out
+        assert rc == 0 and "noise 0.01" in out and len(results) == 1
+        r = results[0]
+        assert r.iterations <= 5 and r.groups == "ids"
+        # The loss is the noise variance (sigma^2 = 1e-4, measured 0.996e-4): the noise was added, and fitted.
+        assert f"final loss {r.final_loss:.3e}" in out and r.final_loss == pytest.approx(1e-4, rel=0.1)
+        truth = stand_in_scene(8, 8).materials
+        rows = [line.split() for line in out.splitlines() if len(line.split()) == 6 and line.split()[0].isdigit()]
+        assert len(rows) == 3 * 10  # 3 ids x (3 constants x RGB + alpha)
+        for row in rows:  # id, field, channel, true, fitted, error: the printed values are the returned ones
+            i, q, c = int(row[0]), row[1], "RGB".find(row[2])
+            fitted = r.materials[i].shininess if q == "shininess" else float(getattr(r.materials[i], q)[c])
+            true = float(truth[i].shininess) if q == "shininess" else float(getattr(truth[i], q)[c])
+            assert float(row[4]) == pytest.approx(fitted, abs=5e-5) and float(row[3]) == pytest.approx(true, abs=5e-5)
+            if q == "diffuse":
+                assert abs(fitted - true) < 0.02, row  # measured <= 6.6e-3 with 32x32 pixels and sigma 0.01
 
     def test_bad_input(self, monkeypatch, tmp_path, capsys):
         from torchphong.cli import fit as fit_cli
