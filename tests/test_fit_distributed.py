@@ -59,5 +59,11 @@ def test_ddp_matches_one_process(tmp_path):
     g, lights, images = data()
     for name, kw in CONFIGS.items():
         single = run_fit(images, g, lights, **kw)
+        # The losses of the processes' halves summed are the loss of all images to rounding, so Adam follows the
+        # same path (measured: within 6e-16 relative). L-BFGS's line search compares losses that differ in their
+        # last bits: it may take other steps near the minimum, where the loss resolves the parameters only to
+        # ~sqrt(eps) (measured: within 2.9e-7 relative, the loss identical).
+        rtol = 1e-12 if kw.get("optimizer") == "adam" else 1e-6
         for q, value in single.items():
-            torch.testing.assert_close(ddp[name][q], value, rtol=1e-7, atol=1e-9, msg=f"{name}: {q}")
+            torch.testing.assert_close(ddp[name][q], value, rtol=1e-12 if q == "loss" else rtol, atol=1e-14,
+                                       msg=f"{name}: {q}")

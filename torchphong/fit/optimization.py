@@ -97,8 +97,12 @@ def _finite(values: dict[str, Tensor]) -> bool:
 def _make_optimizer(name: str, params, lr: float | None) -> torch.optim.Optimizer:
     if name == "lbfgs":
         # Our own stopping rule decides; L-BFGS's absolute tolerances would stop at the tiny losses of
-        # noise-free fits before the parameters have converged.
-        return torch.optim.LBFGS(params, lr=1.0 if lr is None else lr, max_iter=1, history_size=20,
+        # noise-free fits before the parameters have converged. max_eval: with max_iter=1 torch's default
+        # (max_iter * 5 // 4 = 1 evaluation, spent on the closure) leaves the strong-Wolfe line search no
+        # evaluation of its own: it can only take the unit step or none, and once the unit step fails to lower
+        # the loss it returns t = 0 on every later iteration (the same direction again), a stall the stopping
+        # rule then reports as converged.
+        return torch.optim.LBFGS(params, lr=1.0 if lr is None else lr, max_iter=1, max_eval=25, history_size=20,
                                  line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0)
     return torch.optim.Adam(params, lr=0.02 if lr is None else lr)
 
