@@ -189,7 +189,12 @@ def fit_material(
             pixels and channels; ``srgb=True`` compares sRGB-encoded values.
         init: ``"least-squares"`` (the closed-form start: non-negative least squares for the constants and a
             1-D search over alpha in ``alpha_range``, always in L2 and linear radiance), ``"constant"`` (a
-            plain guess) or a :class:`~torchphong.Material` to start from.
+            plain guess) or a :class:`~torchphong.Material` to start from. The refinement is local: from a start
+            near the solution (e.g. the closed form with the constants 30% and alpha 40% off) L-BFGS returns to
+            it, but a constant started at or near 0 stays there, since it is fitted as ``softplus(theta)``,
+            floored at 1e-4, whose gradient is about the constant itself (from a 0 start L-BFGS leaves k_a and k_s
+            at the floor, and neither optimiser reaches the solution). Adam converges far more slowly than L-BFGS
+            from a poor start; the closed-form start is the one that reaches the accuracy of the data.
         optimizer: ``"lbfgs"``, ``"adam"`` or ``"auto"`` (L-BFGS, or Adam for the L1 loss).
         steps: refinement iterations at most; default 100 (L-BFGS) or 500 (Adam). 0 returns the start.
         lr: the optimiser's step size; default 1 (L-BFGS) or 0.02 (Adam, in parameter space).
