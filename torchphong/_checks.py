@@ -19,10 +19,17 @@ __all__ = [
     "common_batch",
     "check_same_dtype_device",
     "compute_dtype",
+    "format_shape",
 ]
 
 
-def _fmt(spec: Sequence[int | str]) -> str:
+def format_shape(spec: Sequence[object]) -> str:
+    """A shape or shape spec as every message shows it: ``(B, 3, H, W)``.
+
+    Example:
+        >>> format_shape(("B", 3, "H", "W"))
+        '(B, 3, H, W)'
+    """
     return "(" + ", ".join(str(s) for s in spec) + ")"
 
 
@@ -42,7 +49,7 @@ def check_shape(x: Tensor, name: str, spec: Sequence[int | str], sizes: dict[str
     it in ``sizes`` and later ones must agree. A name starting with ``B`` may also be ``1`` (it broadcasts).
     """
     if x.dim() != len(spec) or any(isinstance(s, int) and s != d for s, d in zip(spec, x.shape)):
-        raise ValueError(f"{name}: expected shape {_fmt(spec)}, got {tuple(x.shape)}")
+        raise ValueError(f"{name}: expected shape {format_shape(spec)}, got {tuple(x.shape)}")
     if sizes is None:
         return
     for s, d in zip(spec, x.shape):
@@ -70,7 +77,7 @@ def check_broadcast_dim(
         sizes[symbol] = size
         return
     raise ValueError(
-        f"{name}: expected shape {_fmt(spec)} with {symbol}={bound}"
+        f"{name}: expected shape {format_shape(spec)} with {symbol}={bound}"
         f"{' (or 1)' if allow_one else ''}, got {shape}"
     )
 
