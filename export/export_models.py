@@ -8,7 +8,8 @@ onnxruntime (CPU, graph optimizations off and on) against torchphong. The compos
     python export/export_models.py [--out export/models] [--opsets 17 18] [--dtypes float32 float16]
 
 Exit status 0 when every file passes its parity check, 1 otherwise. The work is done by
-``torchphong.onnx.export_standard_set``; this script only chooses the folder and prints progress.
+``export_standard_set`` of ``manifest.py`` beside this script; this script only chooses the folder and prints
+progress.
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ from pathlib import Path
 
 import torch
 
-import torchphong as tp
-
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from manifest import export_standard_set, manifest_entry  # noqa: E402  (a script beside this one, not a package)
+
 _DTYPES = {"float32": torch.float32, "float16": torch.float16}
 
 
@@ -36,14 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    manifest = tp.onnx.export_standard_set(args.out, opsets=args.opsets, dtypes=[_DTYPES[d] for d in args.dtypes],
-                                           progress=print)
+    manifest = export_standard_set(args.out, opsets=args.opsets, dtypes=[_DTYPES[d] for d in args.dtypes],
+                                   progress=print)
     if not args.no_composed:
-        sys.path.insert(0, str(HERE))
         from material_net import export_and_check
 
         path, report = export_and_check(args.out / "material-net.onnx", max(args.opsets))
-        manifest["models"].append(tp.onnx.manifest_entry(path, report, args.out))
+        manifest["models"].append(manifest_entry(path, report, args.out))
         manifest["passed"] = manifest["passed"] and report.passed
         with open(args.out / "parity_report.txt", "a") as f:
             f.write(f"\n== {path.name}\n{report.table()}\n")

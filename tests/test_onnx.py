@@ -4,7 +4,9 @@ the checker, a composed network, and the error cases. onnxruntime is the referen
 from __future__ import annotations
 
 import collections
+import importlib.util
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,18 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 tponnx = tp.onnx
+
+
+def _release_manifest():
+    """export/manifest.py, the release tooling (a script folder, not a package)."""
+    path = Path(__file__).resolve().parents[1] / "export" / "manifest.py"
+    spec = importlib.util.spec_from_file_location("torchphong_release_manifest", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+manifest_tools = _release_manifest()
 
 MODELS = [
     {"model": "phong", "squarings": 3, "lambda_form": "dot"},
@@ -272,8 +286,8 @@ class TestStandardSet:
     def test_manifest(self, tmp_path):
         import json
 
-        manifest = tponnx.export_standard_set(tmp_path, opsets=(17,), dtypes=(torch.float16,),
-                                              models=tponnx.STANDARD_MODELS[-1:], threads=1)
+        manifest = manifest_tools.export_standard_set(tmp_path, opsets=(17,), dtypes=(torch.float16,),
+                                                      models=manifest_tools.STANDARD_MODELS[-1:], threads=1)
         assert manifest == json.loads((tmp_path / "manifest.json").read_text())
         assert manifest["passed"] and len(manifest["models"]) == 1
         entry = manifest["models"][0]
@@ -291,9 +305,9 @@ class TestStandardSet:
 
     def test_exception(self, tmp_path):
         with pytest.raises(ValueError, match="opsets"):
-            tponnx.export_standard_set(tmp_path, opsets=(15,))
+            manifest_tools.export_standard_set(tmp_path, opsets=(15,))
         with pytest.raises(ValueError, match="dtype"):
-            tponnx.export_standard_set(tmp_path, dtypes=(torch.bfloat16,))
+            manifest_tools.export_standard_set(tmp_path, dtypes=(torch.bfloat16,))
 
 
 class MaterialNet(nn.Module):

@@ -44,9 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def onnx_tools():
     """``torchphong.onnx`` once onnx and onnxruntime are known to import (else a one-line ``OSError``)."""
     from .. import onnx as tponnx
+    from ..onnx._optional import require
 
     try:
-        tponnx._require()
+        require()
     except ImportError as exc:
         raise OSError(str(exc)) from None
     return tponnx

@@ -1,0 +1,310 @@
+"""Parity of an exported graph: onnxruntime against torch on the same inputs, as a report with a verdict.
+
+:func:`validate` checks a shading graph file (its interface, then onnxruntime against
+:class:`~torchphong.onnx.ShadingGraph` on random and edge-case inputs); :func:`compare` does the comparison for
+any module and file, such as a network that ends in the shading.
+
+Example:
+    >>> import os, tempfile, pytest
+    >>> _ = pytest.importorskip("onnxruntime")
+    >>> from torchphong.onnx import export
+    >>> report = validate(export(os.path.join(tempfile.mkdtemp(), "phong.onnx")), shapes=[(1, 2, 3, 1)])
+    >>> report.passed, len(report.cases), report.cases[0].shape
+    (True, 2, 'B=1 H=2 W=3 M=1')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..shading import MODELS, check_options
+from ..testing import example_inputs
+from .exporter import ShadingGraph
+from .interface import META_PREFIX, GraphInfo, check_inputs, check_interface
+from .runtime import check_path, load, run, session
+
+__all__ = ["TOLERANCES", "ParityCase", "ParityReport", "compare", "validate"]
+
+TOLERANCES: dict[torch.dtype, dict[str, float]] = {
+    torch.float32: {"rtol": 1e-4, "atol": 1e-5},
+    # Both sides compute in float32 and round to float16 once, so they differ by at most an ulp or two of the
+    # result (2^-10 relative); atol covers subnormal results.
+    torch.float16: {"rtol": 2e-3, "atol": 1e-4},
+}
+"""Parity tolerances of onnxruntime against torch, keyed by the exported dtype (``allclose`` semantics)."""
+
+
+@dataclass(frozen=True)
+class ParityCase:
+    """One comparison of onnxruntime against torch: one input set at one optimization level."""
+
+    case: str
+    shape: str
+    model: str
+    optimization: str
+    max_abs_error: float
+    max_rel_error: float
+    finite: bool
+    passed: bool
+
+
+@dataclass
+class ParityReport:
+    """The result of :func:`compare` / :func:`validate`; ``str(report)`` is the table ``torchphong check`` prints.
+
+    ``max_rel_error`` is ``max |ort - torch| / |torch|`` over elements with ``|torch| > atol`` (smaller ones
+    are judged by ``atol``); a case passes when every element satisfies ``|ort - torch| <= atol + rtol |torch|``
+    and onnxruntime's output has no NaN or Inf.
+    """
+
+    path: str
+    dtype: str
+    opset: int
+    rtol: float
+    atol: float
+    cases: list[ParityCase] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.cases) and all(c.passed for c in self.cases)
+
+    @property
+    def max_abs_error(self) -> float:
+        return max((c.max_abs_error for c in self.cases), default=0.0)
+
+    @property
+    def max_rel_error(self) -> float:
+        return max((c.max_rel_error for c in self.cases), default=0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary and every case."""
+        return {"path": self.path, "dtype": self.dtype, "opset": self.opset, "rtol": self.rtol, "atol": self.atol,
+                "passed": self.passed, "max_abs_error": self.max_abs_error, "max_rel_error": self.max_rel_error,
+                "cases": [dataclasses.asdict(c) for c in self.cases]}
+
+    def table(self) -> str:
+        head = ("case", "shape", "model", "ort opt", "max abs err", "max rel err", "result")
+        rows = [(c.case, c.shape, c.model, c.optimization, f"{c.max_abs_error:.2e}", f"{c.max_rel_error:.2e}",
+                 "pass" if c.passed else ("FAIL (non-finite)" if not c.finite else "FAIL")) for c in self.cases]
+        widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head))]
+        fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+        lines = [fmt.format(*r).rstrip() for r in (head, tuple("-" * w for w in widths), *rows)]
+        verdict = "PASS" if self.passed else "FAIL"
+        lines.append(f"{verdict}: {sum(c.passed for c in self.cases)}/{len(self.cases)} cases within rtol "
+                     f"{self.rtol:g}, atol {self.atol:g} ({self.dtype}, opset {self.opset}); max abs err "
+                     f"{self.max_abs_error:.2e}, max rel err {self.max_rel_error:.2e}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.table()
+
+
+def _describe_shape(inputs: Mapping[str, Tensor]) -> str:
+    b, _, h, w = inputs["normal"].shape if "normal" in inputs else next(iter(inputs.values())).shape
+    text = f"B={b} H={h} W={w}"
+    if "light_position" in inputs:
+        text += f" M={inputs['light_position'].shape[1]}"
+    return text
+
+
+def _errors(out: Tensor, ref: Tensor, rtol: float, atol: float) -> tuple[float, float, bool, bool]:
+    out64, ref64 = out.double(), ref.double()
+    finite = bool(torch.isfinite(out64).all()) and bool(torch.isfinite(ref64).all())
+    if out.shape != ref.shape:
+        return math.inf, math.inf, finite, False
+    diff = (out64 - ref64).abs()
+    diff = torch.where(torch.isfinite(diff), diff, torch.full_like(diff, math.inf))
+    big = ref64.abs() > atol
+    rel = float((diff[big] / ref64.abs()[big]).max()) if bool(big.any()) else 0.0
+    ok = finite and bool((diff <= atol + rtol * ref64.abs()).all())
+    return float(diff.max()) if diff.numel() else 0.0, rel, finite, ok
+
+
+def compare(
+    module: nn.Module | Callable[..., Tensor],
+    path: str | os.PathLike,
+    input_sets: Sequence[Mapping[str, Tensor]],
+    *,
+    rtol: float,
+    atol: float,
+    optimize: Sequence[bool | str] = (False, True),
+    case_names: Sequence[str] | None = None,
+    model_name: str = "",
+    threads: int | None = None,
+) -> ParityReport:
+    """Run an ONNX file in onnxruntime and ``module`` in torch on the same inputs, and compare every output.
+
+    Args:
+        module: the torch side, called as ``module(**inputs)``; returns a tensor or a tuple of tensors in the
+            graph's output order.
+        path: the ``.onnx`` file (checked with :func:`load`).
+        input_sets: input dicts (name -> tensor) to run, each once per optimization level.
+        rtol, atol: ``allclose`` tolerances.
+        optimize: onnxruntime optimization levels (see :func:`session`): by default none, then all.
+        case_names: a label per input set (default ``"set 0"``, ...).
+        model_name: the model column of the report.
+        threads: onnxruntime intra-op threads.
+
+    Returns:
+        :class:`ParityReport`, one case per input set and level.
+    """
+    proto = load(path)
+    opset = {o.domain: o.version for o in proto.opset_import}.get("", 0)
+    if case_names is None:
+        case_names = [f"set {i}" for i in range(len(input_sets))]
+    if len(case_names) != len(input_sets):
+        raise ValueError(f"case_names: expected {len(input_sets)} names, got {len(case_names)}")
+    refs = []
+    with torch.no_grad():
+        for x in input_sets:
+            out = module(**x)
+            refs.append(tuple(out) if isinstance(out, (tuple, list)) else (out,))
+    elem = proto.graph.output[0].type.tensor_type.elem_type if proto.graph.output else 0
+    report = ParityReport(str(path), "float16" if elem == 10 else "float32", opset, float(rtol), float(atol))
+    for level in optimize:
+        sess = session(path, optimize=level, threads=threads)
+        label = {True: "all", False: "disabled"}.get(level, str(level)) if isinstance(level, bool) else str(level)
+        for name, x, ref in zip(case_names, input_sets, refs):
+            outs = list(run(sess, x).values())
+            if len(outs) != len(ref):
+                raise ValueError(f"{path}: the graph has {len(outs)} outputs, the module returned {len(ref)}")
+            stats = [_errors(o, r, rtol, atol) for o, r in zip(outs, ref)]
+            report.cases.append(ParityCase(
+                case=name, shape=_describe_shape(x), model=model_name, optimization=label,
+                max_abs_error=max(s[0] for s in stats), max_rel_error=max(s[1] for s in stats),
+                finite=all(s[2] for s in stats), passed=all(s[3] for s in stats)))
+    return report
+
+
+# Default validation cases: (name, B, H, W, M, materials, edge_cases).
+_CASES = (
+    ("random, per-pixel materials", 1, 5, 7, 1, "per-pixel", False),
+    ("random, per-batch materials", 3, 6, 4, 8, "per-batch", False),
+    ("random, shared materials", 2, 3, 9, 3, "shared", False),
+    ("edge cases", 3, 4, 6, 8, "per-pixel", True),
+)
+
+
+def _model_label(opts: Mapping[str, Any]) -> str:
+    label = str(opts["model"])
+    if opts["model"] == "phong-fast":
+        label += f" n={opts['squarings']} {opts['lambda_form']}"
+    return label + (" two-sided" if opts.get("two_sided") else "")
+
+
+def _read_options(info: GraphInfo, where: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    opts: dict[str, Any] = {}
+    for key in ("model", "squarings", "lambda_form", "two_sided"):
+        raw = info.metadata.get(f"{META_PREFIX}{key}")
+        if raw is not None:
+            try:
+                opts[key] = json.loads(raw)
+            except ValueError:
+                raise ValueError(f"{where}: metadata {META_PREFIX}{key} is not valid JSON: {raw!r}") from None
+    opts.update({k: v for k, v in overrides.items() if v is not None})
+    opts.setdefault("two_sided", False)
+    if "model" not in opts:
+        raise ValueError(f"{where}: has no torchphong metadata naming its model; pass model= "
+                         f"(and squarings=, lambda_form= for 'phong-fast')")
+    if opts["model"] != "phong-fast":
+        opts.setdefault("squarings", 3)
+        opts.setdefault("lambda_form", "dot")
+    for key in ("squarings", "lambda_form"):
+        if key not in opts:
+            raise ValueError(f"{where}: has no torchphong metadata for {key}; pass {key}=")
+    if opts["model"] not in MODELS:
+        raise ValueError(f"{where}: model: expected one of {', '.join(MODELS)}, got {opts['model']!r}")
+    check_options(opts["model"], opts["squarings"], opts["lambda_form"])
+    return opts
+
+
+def validate(
+    path: str | os.PathLike,
+    *,
+    shapes: Sequence[Sequence[int]] | None = None,
+    inputs: Sequence[Mapping[str, Tensor]] | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    seed: int = 0,
+    optimize: Sequence[bool | str] = (False, True),
+    model: str | None = None,
+    squarings: int | None = None,
+    lambda_form: str | None = None,
+    two_sided: bool | None = None,
+    threads: int | None = None,
+) -> ParityReport:
+    """Check an exported shading graph against torchphong in onnxruntime, on random and edge-case inputs.
+
+    The file is loaded with onnx and must pass the checker and strict shape inference and have the shading
+    interface; its model options are read from its metadata (arguments override them, for files written by
+    other tools). Then onnxruntime (CPU, with graph optimizations off and all on) runs each input set and its
+    output is compared with :class:`ShadingGraph` in torch on the same inputs.
+
+    Args:
+        path: the ``.onnx`` file.
+        shapes: ``(B, H, W, M)`` tuples of random scenes to run (``M`` may be 0); default: four cases covering
+            B=1 and 3, H != W, M=1 and 8, per-pixel, per-batch and shared (batch-1) materials, shininess up to
+            256, masked pixels and the edge cases of :func:`example_inputs`.
+        inputs: your own input dicts instead (checked against the interface first).
+        rtol, atol: default from :data:`TOLERANCES` for the graph's dtype.
+        seed: seed of the random inputs.
+        optimize: onnxruntime optimization levels to check.
+        model, squarings, lambda_form, two_sided: override the file's metadata.
+        threads: onnxruntime intra-op threads.
+
+    Returns:
+        :class:`ParityReport`; ``report.passed`` and ``print(report)``.
+
+    Raises:
+        FileNotFoundError, ValueError: a missing, corrupt or truncated file, a graph that is not the shading
+            interface, an opset outside :data:`OPSETS`, or inputs of the wrong shape; the message names which.
+    """
+    path = check_path(path)
+    proto = load(path)
+    info = check_interface(proto, str(path))
+    opts = _read_options(info, str(path),
+                         {"model": model, "squarings": squarings, "lambda_form": lambda_form, "two_sided": two_sided})
+    dtype = info.dtype
+    tol = TOLERANCES[dtype]
+    rtol = tol["rtol"] if rtol is None else float(rtol)
+    atol = tol["atol"] if atol is None else float(atol)
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol, atol: expected >= 0, got {rtol}, {atol}")
+    if shapes is not None and inputs is not None:
+        raise ValueError("shapes, inputs: expected at most one of them, got both")
+    if inputs is not None:
+        if isinstance(inputs, Mapping):
+            inputs = [inputs]
+        sets = list(inputs)
+        if not sets:
+            raise ValueError("inputs: expected at least one input set, got none")
+        for i, x in enumerate(sets):
+            check_inputs(x, dtype, f"inputs[{i}]")
+        names = [f"given set {i}" for i in range(len(sets))]
+    elif shapes is not None:
+        sets, names = [], []
+        for i, s in enumerate(shapes):
+            if (not isinstance(s, Sequence) or len(s) != 4
+                    or any(isinstance(v, bool) or not isinstance(v, int) or v < (0 if j == 3 else 1)
+                           for j, v in enumerate(s))):
+                raise ValueError(f"shapes[{i}]: expected (B, H, W, M) with B, H, W >= 1 and M >= 0, got {s!r}")
+            sets.append(example_inputs(*s, dtype=dtype, seed=seed + i))
+            names.append("random, per-pixel materials")
+        if not sets:
+            raise ValueError("shapes: expected at least one (B, H, W, M), got none")
+    else:
+        sets = [example_inputs(b, h, w, m, materials=mat, edge_cases=edge, dtype=dtype, seed=seed + i)
+                for i, (_, b, h, w, m, mat, edge) in enumerate(_CASES)]
+        names = [c[0] for c in _CASES]
+    graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], bool(opts["two_sided"]))
+    return compare(graph, path, sets, rtol=rtol, atol=atol, optimize=optimize, case_names=names,
+                   model_name=_model_label(opts), threads=threads)
