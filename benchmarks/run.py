@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from naive import naive_shade  # noqa: E402
 
 import torchphong as tp  # noqa: E402
+from torchphong.testing import random_gbuffer, random_lights, random_material  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 FAILED: dict[str, str] = {}
@@ -38,22 +39,18 @@ FAILED: dict[str, str] = {}
 
 # ------------------------------------------------------------------------------------------------ inputs
 def make_inputs(b, h, w, m, device="cpu", seed=0, grad=False):
-    """A random G-buffer with per-pixel materials and M point/directional lights (attenuated)."""
-    g = torch.Generator().manual_seed(seed)
+    """A random G-buffer with per-pixel materials and M point/directional lights (attenuated), float32.
 
-    def r(*shape):
-        return torch.rand(*shape, generator=g)
-
-    normal = torch.randn(b, 3, h, w, generator=g)
-    normal[:, 2] = normal[:, 2].abs() + 0.3
-    position = r(b, 3, h, w) * 2 - 1
-    xyz = torch.randn(b, m, 3, generator=g) * 2
-    xyz[..., 2] = xyz[..., 2].abs() + 2
-    kind = (torch.arange(m) % 2).float().expand(b, m)[..., None]  # alternate point (1) and directional (0)
-    lights = dict(position=torch.cat([xyz, kind], -1), diffuse=r(b, m, 3), specular=r(b, m, 3),
-                  ambient=0.1 * r(b, m, 3), attenuation=torch.cat([1 + r(b, m, 1), 0.1 * r(b, m, 2)], -1))
-    material = dict(ambient=0.2 * r(b, 3, h, w), diffuse=r(b, 3, h, w), specular=r(b, 3, h, w),
-                    shininess=1 + 64 * r(b, 1, h, w), emission=None)
+    The scene is ``torchphong.testing``'s (the tests' builders); no spots and no emission, so that every method,
+    the naive baseline included, does the same work.
+    """
+    normal, position = random_gbuffer(b, h, w, dtype=torch.float32, seed=seed)
+    L = random_lights(b, m, kinds=("point", "directional"), dtype=torch.float32, seed=seed + 1)
+    mt = random_material(b, h, w, dtype=torch.float32, seed=seed + 2)
+    lights = dict(position=L.position, diffuse=L.diffuse, specular=L.specular, ambient=L.ambient,
+                  attenuation=L.attenuation)
+    material = dict(ambient=mt.ambient, diffuse=mt.diffuse, specular=mt.specular, shininess=mt.shininess,
+                    emission=None)
     camera = torch.tensor([0.0, 0.0, 4.0]).expand(b, 3).contiguous()
     ambient_light = torch.full((b, 3), 0.05)
     out = dict(normal=normal, position=position, camera=camera, lights=lights, material=material,
@@ -179,7 +176,7 @@ def copy_floor(x, device):
 
 # ------------------------------------------------------------------------------------------------ memory
 MEMORY_CHILD = r"""
-import json, sys, torch
+import ctypes, json, sys, torch
 sys.path.insert(0, {bench!r})
 import run as bench
 cfg = json.loads(sys.argv[1])
@@ -201,6 +198,12 @@ def status_kib(key):
 if device.startswith("cuda"):
     torch.cuda.synchronize(); torch.cuda.reset_peak_memory_stats(); base = torch.cuda.memory_allocated()
 else:
+    # Building the inputs freed float64 temporaries that glibc keeps resident; the shading would reuse them
+    # unseen, so hand them back before taking the baseline.
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:
+        pass
     # ru_maxrss survives fork and exec (it would start at the parent's peak): use this address space's own
     # high-water mark, reset to the current resident set first.
     with open("/proc/self/clear_refs", "w") as f:
