@@ -4,9 +4,10 @@
 (``0 * inf = nan`` in the backward of the discarded branch), so each risky op here is made safe on its own
 input before any gating happens.
 
-Floors are :func:`floor_at` rather than ``clamp_min``, and gates are products with a 0/1 mask rather than
-``torch.where``: on CPU, ``torch.where`` (which ``clamp_min``'s backward also uses) runs about 30x slower than a
-multiplication over the same elements, and these ops run once per pixel and light.
+Every guard is written with ops that are fast on CPU, differentiable twice and exported to ONNX as they are
+(``relu``, products with a 0/1 mask), so that the eager, compiled and exported paths run the same arithmetic:
+on CPU, ``torch.where`` (which ``clamp_min``'s backward also uses) runs about 30x slower than a multiplication
+over the same elements, and these ops run once per pixel and light.
 """
 
 from __future__ import annotations
@@ -14,29 +15,27 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["floor_at", "zero_below", "length_floor", "log_floor", "safe_normalize", "safe_pow"]
 
 
-def _exporting() -> bool:
-    # ONNX has no threshold with a non-zero threshold: exported graphs keep clamp/where, which it does have.
-    return torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
-
-
 def floor_at(x: Tensor, floor: float) -> Tensor:
-    """``max(x, floor)``, with zero gradient at and below ``floor``.
+    """``max(x, floor)``, with zero gradient below ``floor``.
 
-    The value of ``clamp_min``, through ``threshold``, whose backward is a mask (``clamp_min``'s is a
-    ``torch.where``, much slower on CPU).
+    Built from ``relu`` (a mask in the backward, rather than ``clamp_min``'s slower ``torch.where``, and an op
+    ONNX has), in whichever of its two forms is exact where it matters: for the tiny floors of lengths and
+    denominators, ``floor + relu(x - floor)`` returns exactly ``floor`` below it and exactly ``x`` well above
+    it; for the large negative floor of a log, ``x + relu(floor - x)`` returns exactly ``x`` above it.
     """
-    return x.clamp_min(floor) if _exporting() else F.threshold(x, floor, floor)
+    if abs(floor) < 1.0:
+        return floor + torch.relu(x - floor)
+    return x + torch.relu(floor - x)
 
 
 def zero_below(x: Tensor, floor: float) -> Tensor:
     """``x`` where ``x > floor``, else 0 (value and gradient)."""
-    return torch.where(x > floor, x, 0.0) if _exporting() else F.threshold(x, floor, 0.0)
+    return x * (x > floor).to(x.dtype)
 
 
 def length_floor(dtype: torch.dtype) -> float:
@@ -52,7 +51,7 @@ def safe_normalize(v: Tensor, dim: int) -> Tensor:
     """``v / |v|`` along ``dim``; a zero vector maps to a zero vector (finite value and gradient).
 
     ``sqrt`` has an infinite derivative at 0; flooring its argument at ``eps**2`` makes the derivative finite,
-    and the clamp itself passes zero gradient below the floor.
+    and the floor itself passes zero gradient below it.
     """
     eps = length_floor(v.dtype)
     return v / torch.sqrt(floor_at(v.square().sum(dim, keepdim=True), eps * eps))
@@ -71,8 +70,8 @@ def log_floor(dtype: torch.dtype) -> float:
 def safe_pow(base: Tensor, exponent: Tensor | float, gate: Tensor) -> Tensor:
     """``base ** exponent`` where ``gate`` is 1 and 0 where it is 0, finite in value and gradient for exponents >= 0.
 
-    ``gate`` is a 0/1 tensor in the dtype of ``base`` (or bool). The base is floored at ``sqrt(tiny)``
-    *before* the power, everywhere: the gated-off values are then finite powers with finite derivatives
+    ``gate`` is a 0/1 tensor in the dtype of ``base``. The base is floored at ``sqrt(tiny)`` *before* the
+    power, everywhere: the gated-off values are then finite powers with finite derivatives
     (``e * base ** (e - 1) <= e / sqrt(tiny)``, ``base ** e * log(base)``), so multiplying them by 0 gives 0 in
     value and gradient, and exponents below 1 cannot overflow the derivative inside the gate. The floor changes
     values only for bases below about ``1e-19`` (float32), and passes zero gradient to bases below it. Results
