@@ -270,16 +270,14 @@ class TestReference:
 
     @pytest.mark.parametrize("opts", [MODELS[0], MODELS[-1]], ids=_id)
     def test_edge_cases_match_reference(self, exported, opts):
-        # Every guarded case of example_inputs(edge_cases=True) except one: with light 0 exactly on surface
-        # pixel 3, onnxruntime's L.N (a matmul that cancels x.N - P.N, times 1 / a floored |L|) leaves a residual
-        # that torch's bmm does not, so that pixel is lit in onnxruntime and not in torch or the reference.
+        # Every guarded case of example_inputs(edge_cases=True), light 0 exactly on surface pixel 3 included: the
+        # vector to the light is formed explicitly, so it is exactly 0 there in both runtimes (a matmul form of
+        # L.N = x.N - P.N left a residual in onnxruntime that lit the pixel).
         sess = tponnx.session(exported(opts), threads=1)
         x = tponnx.example_inputs(2, 4, 5, 3, edge_cases=True)
         out = tponnx.run(sess, x)["image"].double().numpy()
         ref = _reference(x, **opts)
-        keep = np.ones((4, 5), dtype=bool)
-        keep.flat[3] = False
-        np.testing.assert_allclose(out[..., keep], ref[..., keep], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6)
 
 
 class TestStandardSet:

@@ -63,11 +63,11 @@ def _shade_kwargs(v):
 
 def _small_tiles(monkeypatch, tile, chunk):
     """Make the eager path cut ``tile`` pixels per tile and ``chunk`` lights per chunk."""
-    import torchphong.shading as shading
+    import torchphong._execution as execution
 
-    monkeypatch.setattr(shading, "_LIGHT_CHUNK", chunk)
-    monkeypatch.setattr(shading, "_MIN_TILE_PIXELS", tile)
-    monkeypatch.setattr(shading, "_TILE_ELEMENTS", 1)
+    monkeypatch.setattr(execution, "_LIGHT_CHUNK", chunk)
+    monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", tile)
+    monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1)
 
 
 class TestShade:
@@ -367,10 +367,10 @@ class TestShade:
         whole = run()
         # 7 lights in chunks of 2 over tiles of 5 pixels: every boundary is crossed.
         _small_tiles(monkeypatch, tile=5, chunk=2)
-        import torchphong.shading as shading
+        import torchphong._execution as execution
 
-        assert shading._tiling(2, 72, 7) == (5, 2)
-        assert shading._tiling(2, 4, 7) == (None, 2)
+        assert execution._tiling(2, 72, 7) == (5, 2)
+        assert execution._tiling(2, 4, 7) == (None, 2)
         tiled = run()
         torch.testing.assert_close(tiled[0], whole[0], **tol(torch.float64))
         torch.testing.assert_close(tiled[1], whole[1], **tol(torch.float64))
@@ -408,15 +408,30 @@ class TestShade:
         inputs = [values[k].clone().requires_grad_() for k in names]
         assert torch.autograd.gradcheck(run, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
-    def test_backward_is_first_order(self):
-        # The eager backward is once-differentiable: asking for a second derivative fails loudly, not silently.
-        n, p = random_gbuffer(1, 2, 3)
+    def test_gradient_penalty_with_one_input_requiring_grad(self, monkeypatch):
+        # create_graph=True with only the normals requiring grad: the gradient must itself carry a graph, and its
+        # own derivative must match finite differences of the first derivative.
+        _small_tiles(monkeypatch, tile=3, chunk=1)
+        n, p = random_gbuffer(1, 2, 3, seed=60)
+        lights, mat = random_lights(1, 2, seed=61), random_material(1, 2, 3, seed=62, max_shininess=8.0)
+        cam = torch.tensor([0.1, 0.0, 4.0], dtype=torch.float64)
+
+        def penalty(normal):
+            (g,) = torch.autograd.grad(tp.shade(normal, p, cam, lights, mat).square().sum(), normal,
+                                       create_graph=True)
+            return g.square().sum()
+
         n.requires_grad_()
-        out = tp.shade(n, p, torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64), random_lights(1, 2),
-                       random_material(1, 2, 3))
-        (g,) = torch.autograd.grad(out.sum(), n, create_graph=True)
-        with pytest.raises(RuntimeError, match="does not require grad"):
-            g.sum().backward()
+        value = penalty(n)
+        assert value.requires_grad
+        (second,) = torch.autograd.grad(value, n)
+        assert second.abs().sum() > 0
+        direction = torch.randn(n.shape, generator=torch.Generator().manual_seed(63), dtype=torch.float64)
+        h = 1e-6
+        with torch.enable_grad():
+            numeric = (penalty((n + h * direction).detach().requires_grad_())
+                       - penalty((n - h * direction).detach().requires_grad_())) / (2 * h)
+        torch.testing.assert_close((second * direction).sum(), numeric.detach(), rtol=1e-6, atol=1e-9)
 
     # --------------------------------------------------------------------------------- dtypes
     @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
@@ -492,6 +507,44 @@ class TestGradients:
                             model=model, lambda_form=form, squarings=sq)
 
         assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+    @pytest.mark.parametrize("model,form", [("phong", "dot"), ("blinn-phong", "dot"), ("phong-fast", "dot"),
+                                            ("phong-fast", "difference"), ("phong-fast", "cross")])
+    @pytest.mark.parametrize("kinds", [("point",), ("directional",), ("spot",)])
+    def test_gradgradcheck(self, model, form, kinds, monkeypatch):
+        # Second derivatives w.r.t. normals, materials, shininess, light intensities and the camera, through the
+        # eager path with tiles and light chunks (its recomputing backward must be differentiable itself).
+        _small_tiles(monkeypatch, tile=2, chunk=1)
+        n, p = random_gbuffer(1, 2, 2, seed=64)
+        lights = random_lights(1, 2, kinds=kinds, seed=65)
+        mat = random_material(1, 2, 2, seed=66, max_shininess=8.0)
+        cam = torch.tensor([[0.2, 0.1, 3.0]], dtype=torch.float64)
+
+        def fn(n, kd, ks, shininess, light_diffuse, light_specular, cam):
+            lt = tp.Lights(lights.position, light_diffuse, light_specular, lights.ambient, lights.attenuation,
+                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
+            return tp.shade(n, p, cam, lt, tp.Material(mat.ambient, kd, ks, shininess, mat.emission), model=model,
+                            lambda_form=form, squarings=2)
+
+        inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.specular, mat.shininess, lights.diffuse,
+                                                       lights.specular, cam)]
+        assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+    def test_gradgradcheck_terms_and_module(self):
+        n, p = random_gbuffer(1, 2, 2, seed=67)
+        lights, mat = random_lights(1, 2, seed=68), random_material(1, 2, 2, seed=69, max_shininess=8.0)
+        cam = torch.tensor([0.2, 0.1, 3.0], dtype=torch.float64)
+        layer = tp.PhongShading(model="blinn-phong", two_sided=True)
+
+        def terms(n, kd, shininess):
+            return tuple(tp.shade_terms(n, p, cam, lights, tp.Material(mat.ambient, kd, mat.specular, shininess)))
+
+        def module(n, kd, shininess):
+            return layer(n, p, cam, lights, tp.Material(mat.ambient, kd, mat.specular, shininess))
+
+        for fn in (terms, module):
+            inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess)]
+            assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
 
     def test_gradcheck_view_direction_and_mask(self, device):
         f64 = dict(device=device, dtype=torch.float64)
@@ -681,7 +734,7 @@ class TestException:
         import torchphong.shading as shading
 
         called = []
-        monkeypatch.setattr(shading, "_shade_flat", lambda *a, **k: called.append(1))
+        monkeypatch.setattr(shading, "_render", lambda *a, **k: called.append(1))
         n, p, cam, lights, mat = self._args()
         with pytest.raises(ValueError):
             tp.shade(n, p, cam, lights, mat, mask=torch.ones(1, 1, 9, 9))

@@ -15,9 +15,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._execution import shade_tile
 from .lights import Lights
 from .material import Material
-from .shading import ShadingTerms, _prepare, _shade_flat, _shade_tile, _to_image, check_options
+from .shading import ShadingTerms, _prepare, _render
 
 __all__ = ["shade_compiled", "shade_terms_compiled"]
 
@@ -46,18 +47,14 @@ def _tile_kernel():
     if _compiled_tile is None:
         # Patched at creation and around each call (the limits are read when a call compiles).
         with _config():
-            _compiled_tile = torch.compile(_shade_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
+            _compiled_tile = torch.compile(shade_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
     return _compiled_tile
 
 
-def _compiled_tile_call(*args, **options):
+def _compiled_tile_call(*args):
     kernel = _tile_kernel()
     with _config():
-        return kernel(*args, **options)
-
-
-def _run(x, *options):
-    return _shade_flat(x, *options, tile_fn=_compiled_tile_call)
+        return kernel(*args)
 
 
 def shade_compiled(
@@ -88,11 +85,10 @@ def shade_compiled(
         >>> image = shade_compiled(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 5.0]), lights,
         ...                        Material(0.0, 1.0, 0.0, 1.0))  # doctest: +SKIP
     """
-    check_options(model, squarings, lambda_form)
-    x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
-                 background)
-    (image,) = _run(x, model, squarings, lambda_form, two_sided, False)
-    return _to_image(image, x)
+    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
+                    background, model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    (image,) = _render(call, split_terms=False, compiled=True, kernel=_compiled_tile_call)
+    return image
 
 
 def shade_terms_compiled(
@@ -111,7 +107,6 @@ def shade_terms_compiled(
     mask: Tensor | None = None,
 ) -> ShadingTerms:
     """:func:`torchphong.shade_terms` through ``torch.compile``."""
-    check_options(model, squarings, lambda_form)
-    x = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None)
-    terms = _run(x, model, squarings, lambda_form, two_sided, True)
-    return ShadingTerms(*(_to_image(t, x) for t in terms))
+    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None,
+                    model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    return ShadingTerms(*_render(call, split_terms=True, compiled=True, kernel=_compiled_tile_call))

@@ -1,0 +1,452 @@
+"""How a shading call is executed: the per-tile kernel and the strategies that run it.
+
+The maths is in :mod:`torchphong.reflection`; this module only decides how pixels and lights are cut into
+pieces and how gradients are formed. :func:`choose_plan` is the one place that decides, from the entry
+point's explicit request (``compiled``) and from whether the call is being traced (compiled by
+``torch.compile``, exported to ONNX, traced by ``torch.jit``):
+
+- **one pass**: every pixel and every light at once under plain autograd. Traced and exported graphs get it,
+  so that they keep ``B``, ``H``, ``W`` and ``M`` dynamic with nothing unrolled; it is also what the
+  recomputing backward differentiates when a second derivative is asked for.
+- **tiles**: pixel tiles and light chunks small enough that every per-light intermediate stays in cache
+  (``_TILE_ELEMENTS``), so that memory does not grow with ``B * H * W * M``. Without autograd the tiles are
+  written into a preallocated output.
+- **tiles with a recomputing backward** (:class:`_TiledShading`): under autograd, forward keeps no graph;
+  backward recomputes one tile at a time and writes its gradients into full-size buffers, so memory stays
+  flat in ``M``. With ``create_graph=True`` it differentiates one pass instead, so second derivatives are
+  exact.
+- **compiled**: the kernel compiled by inductor in its fused form (``Plan.fused``): all lights of a large
+  tile at once, each output channel one sum over lights with the material constants folded in.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple, TypeVar
+
+import torch
+from torch import Tensor
+from torch.utils import _pytree as pytree
+
+from .reflection import Surface, attenuation, diffuse_factor, light_geometry, specular_factor, spot_factor, surface
+
+# Work is split into pixel tiles and light chunks so that each per-light intermediate holds at most this many
+# elements (512 KiB in float32). Small intermediates stay in cache and are recycled by the allocator, where
+# image-sized ones cost a fresh page-faulting allocation per op; memory then no longer grows with B*H*W*M.
+_TILE_ELEMENTS = 1 << 17
+# On a GPU the cost is kernel launches, not cache misses: tiles there only bound memory (64 MiB per plane).
+_TILE_ELEMENTS_GPU = 1 << 24
+# The compiled path fuses all per-light work into one loop over pixels: tiles there only bound memory.
+_TILE_ELEMENTS_COMPILED = 1 << 24
+_LIGHT_CHUNK = 8
+_MIN_TILE_PIXELS = 512
+
+
+class ShadingOptions(NamedTuple):
+    """Everything static about a call: the model, and which optional inputs were given.
+
+    ``attenuated``, ``spots`` and ``light_ambient`` say whether the lights have those fields; when they do
+    not, the fields hold their neutral defaults and their arithmetic is skipped.
+    """
+
+    model: str
+    squarings: int
+    lambda_form: str
+    two_sided: bool
+    view_is_direction: bool
+    attenuated: bool
+    spots: bool
+    light_ambient: bool
+
+
+class LightSet(NamedTuple):
+    """The lights with every default resolved: ``(b, M, 4)``, ``(b, M, 3)`` or ``(b, M)`` tensors."""
+
+    position: Tensor
+    diffuse: Tensor
+    specular: Tensor
+    ambient: Tensor
+    attenuation: Tensor
+    spot_direction: Tensor
+    spot_cos_cutoff: Tensor
+    spot_exponent: Tensor
+
+
+class PixelInputs(NamedTuple):
+    """Per-pixel inputs in the flat layout ``(b, C, P)``, or ``(b, C, 1)`` when constant over pixels.
+
+    Tiles cut every field along its last axis (unless it is 1). ``view`` is the camera position
+    ``(b, 3, 1)`` or the direction toward the viewer; ``mask`` is bool or ``None`` (every pixel shaded).
+    """
+
+    normal: Tensor
+    position: Tensor
+    view: Tensor
+    ambient: Tensor
+    diffuse: Tensor
+    specular: Tensor
+    emission: Tensor
+    shininess: Tensor
+    mask: Tensor | None
+
+
+class SceneInputs(NamedTuple):
+    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``."""
+
+    lights: LightSet
+    ambient_light: Tensor
+    background: Tensor
+
+
+class Plan(NamedTuple):
+    """How to cut one call: pixels per tile and lights per chunk (``None``: all at once), the kernel form."""
+
+    tile: int | None
+    light_chunk: int | None
+    fused: bool
+    split_terms: bool
+    batch: int
+
+
+# ---------------------------------------------------------------------------------------------- the kernel
+def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
+    """Channel mixing over lights: ``(b, M, 3)`` intensities and ``(B, M, P)`` factors to ``(B, 3, P)``."""
+    intensity = intensity.transpose(1, 2)
+    if intensity.shape[0] != factor.shape[0]:
+        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view).
+        batch = max(intensity.shape[0], factor.shape[0])
+        intensity, factor = intensity.expand(batch, -1, -1), factor.expand(batch, -1, -1)
+    return torch.bmm(intensity, factor)
+
+
+def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor,
+                   opts: ShadingOptions) -> tuple[Tensor | None, Tensor, Tensor]:
+    """``(falloff, diffuse, specular)`` per light and pixel, ``(B, M, P)``; the last two include the falloff.
+
+    ``falloff`` (attenuation times spot factor) is ``None`` when the lights have neither, i.e. it is 1.
+    """
+    geometry = light_geometry(lights.position, surf)
+    is_point = lights.position[..., 3:] != 0
+    falloff = None
+    if opts.attenuated:
+        falloff = attenuation(lights.attenuation, geometry.distance, is_point)
+    if opts.spots:
+        spot = spot_factor(geometry.to_light, lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent,
+                           is_point)
+        falloff = spot if falloff is None else falloff * spot
+    diffuse = diffuse_factor(geometry.n_dot_l)
+    specular = specular_factor(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess)
+    if falloff is not None:
+        diffuse, specular = falloff * diffuse, falloff * specular
+    return falloff, diffuse, specular
+
+
+def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
+                light_chunk: int | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk."""
+    num = lights.position.shape[1]
+    chunks = [lights] if light_chunk is None else [
+        LightSet(*(t[:, start:start + light_chunk] for t in lights)) for start in range(0, num, light_chunk)]
+    ambient = diffuse = specular = surf.normal.new_zeros(1, 3, 1)
+    for chunk in chunks:
+        falloff, dif, spec = _light_factors(chunk, surf, shininess, opts)
+        diffuse = diffuse + _mix(chunk.diffuse, dif)
+        specular = specular + _mix(chunk.specular, spec)
+        if opts.light_ambient:
+            # The lights' ambient intensities, attenuated as their direct light is.
+            ambient = ambient + (chunk.ambient.sum(1)[..., None] if falloff is None else _mix(chunk.ambient, falloff))
+    return ambient, diffuse, specular
+
+
+def _masked(t: Tensor, mask: Tensor | None, fill: Tensor | float) -> Tensor:
+    return t if mask is None else torch.where(mask, t, fill)
+
+
+def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan) -> tuple[Tensor, ...]:
+    """Shade one tile, flat ``(b, C, P_tile)`` inputs to ``(B, 3, P_tile)`` outputs.
+
+    Returns the image with the mask applied (one tensor), or with ``plan.split_terms`` the four masked terms.
+    """
+    surf = surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
+                   two_sided=opts.two_sided)
+    if plan.fused:
+        return _fused_output(pixels, scene, surf, opts, plan)
+    ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk)
+    shape = (plan.batch, 3, surf.normal.shape[2])
+    terms = (pixels.ambient * (scene.ambient_light + ambient), pixels.diffuse * diffuse,
+             pixels.specular * specular, pixels.emission)
+    if plan.split_terms:
+        return tuple(_masked(t.expand(shape), pixels.mask, 0.0) for t in terms)
+    image = (terms[3] + terms[0] + terms[1] + terms[2]).expand(shape)
+    return (_masked(image, pixels.mask, scene.background),)
+
+
+def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: ShadingOptions,
+                  plan: Plan) -> tuple[Tensor, ...]:
+    """The compiled form of the light sums and the material: all lights at once, one channel at a time.
+
+    Each output channel is one sum over lights of ``kd_c i_d f_d + ks_c i_s f_s (+ ka_c i_a f)``: the compiler
+    then emits one loop over pixels that computes each per-light factor once, keeps it in registers for the
+    three channel sums and writes the output, where a ``(B, 3, M) @ (B, M, P)`` mix would make it store the
+    factors or compute them once per channel.
+    """
+    lights = scene.lights
+    falloff, dif_f, spec_f = _light_factors(lights, surf, pixels.shininess, opts)
+    shape = (plan.batch, 1, surf.normal.shape[2])
+
+    def channel(t: Tensor, c: int) -> Tensor:
+        return t if t.shape[1] == 1 else t[:, c:c + 1]  # grey constants are (b, 1, 1)
+
+    def light_sum(intensity: Tensor, c: int, factor: Tensor | None) -> Tensor:
+        i = intensity[:, :, c, None]  # (b, M, 1)
+        return (i if factor is None else i * factor).sum(1, keepdim=True)
+
+    parts = []
+    for c in range(3):
+        ka, kd, ks, ke = (channel(t, c) for t in (pixels.ambient, pixels.diffuse, pixels.specular, pixels.emission))
+        ambient = channel(scene.ambient_light, c)
+        if opts.light_ambient:
+            ambient = ambient + light_sum(lights.ambient, c, falloff)
+        if plan.split_terms:
+            terms = (ka * ambient, kd * light_sum(lights.diffuse, c, dif_f), ks * light_sum(lights.specular, c, spec_f),
+                     ke)
+            parts.append(tuple(_masked(t.expand(shape), pixels.mask, 0.0) for t in terms))
+            continue
+        total = (kd * (lights.diffuse[:, :, c, None] * dif_f) + ks * (lights.specular[:, :, c, None] * spec_f)).sum(
+            1, keepdim=True)
+        image = (ke + ka * ambient + total).expand(shape)
+        parts.append((_masked(image, pixels.mask, channel(scene.background, c)),))
+    return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(len(parts[0])))
+
+
+# ---------------------------------------------------------------------------------------------- tile workers
+# On CPU, tiles run on a pool of worker threads, each with one intra-op thread, rather than one after another
+# with every op parallelised over torch's threads. A parallel op waits at its end for all of torch's threads;
+# when another process holds a core, each such wait can cost a scheduler time slice (milliseconds), and a
+# shading call runs thousands of ops: shared with a neighbour, the call became 75x to 146x slower. Workers
+# that each take whole tiles only wait once, at the end of the call, and tiles are as large as before (each op
+# covers ~1e5 elements, so the GIL is rarely contended).
+_T = TypeVar("_T")
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+_worker = threading.local()
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)  # per thread: the caller's own thread count is untouched
+    _worker.active = True
+
+
+def _tile_pool() -> tuple[ThreadPoolExecutor | None, int]:
+    """The shared worker pool, sized to the calling thread's intra-op thread count (``None`` for one thread)."""
+    global _pool, _pool_size
+    threads = torch.get_num_threads()
+    if threads <= 1 or getattr(_worker, "active", False):
+        return None, 1
+    with _pool_lock:
+        if _pool is None or _pool_size != threads:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool, _pool_size = ThreadPoolExecutor(threads, "torchphong-tile", _init_worker), threads
+        return _pool, threads
+
+
+def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], on_cpu: bool) -> list[_T]:
+    """``[fn(start, stop) for each span]``, in order; on CPU on the worker pool when there are several tiles."""
+    pool, _ = _tile_pool() if on_cpu and len(spans) > 1 else (None, 1)
+    if pool is None:
+        return [fn(start, stop) for start, stop in spans]
+    return list(pool.map(lambda span: fn(*span), spans))
+
+
+def _balanced(tile: int | None, pixels: int, on_cpu: bool) -> int | None:
+    """The tile size cut so that the tiles split evenly over the CPU workers (at most ``tile`` pixels each)."""
+    if tile is None or not on_cpu:
+        return tile
+    _, workers = _tile_pool()
+    count = -(-pixels // tile)
+    count = -(-count // workers) * workers
+    return -(-pixels // count)
+
+
+# ---------------------------------------------------------------------------------------------- strategies
+def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False,
+            compiled: bool = False) -> tuple[int | None, int | None]:
+    """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go.
+
+    ``compiled``: tiles for the compiled kernel, which takes all lights of a larger tile at once.
+    """
+    if compiled:
+        tile = _TILE_ELEMENTS_COMPILED // max(batch * num_lights, 1)
+        return (None if tile >= pixels else tile), None
+    chunk = max(1, min(num_lights, _LIGHT_CHUNK))
+    tile = max(_MIN_TILE_PIXELS, (_TILE_ELEMENTS_GPU if on_gpu else _TILE_ELEMENTS) // max(batch * chunk, 1))
+    return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
+
+
+def _traced() -> bool:
+    return torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
+
+
+def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms: bool, compiled: bool) -> Plan:
+    """The one place that decides how a call runs (see the module docstring)."""
+    if _traced():
+        # One tile and one chunk: the traced graph keeps B, H, W and M dynamic, with no loop unrolled into it.
+        # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
+        return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
+    num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
+    on_cpu = pixels.normal.device.type == "cpu"
+    tile, chunk = _tiling(batch, num_pixels, num_lights, not on_cpu, compiled=compiled)
+    if not compiled:
+        tile = _balanced(tile, num_pixels, on_cpu)
+    return Plan(tile, chunk, compiled, split_terms, batch)
+
+
+Kernel = Callable[[PixelInputs, SceneInputs, ShadingOptions, Plan], tuple[Tensor, ...]]
+
+
+def execute(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan,
+            kernel: Kernel = shade_tile) -> tuple[Tensor, ...]:
+    """Run ``kernel`` as ``plan`` says; returns flat ``(B, 3, P)`` outputs (one image, or four terms).
+
+    The eager kernel under autograd goes through the recomputing backward; a compiled kernel's graph is
+    differentiated by AOTAutograd, whose partitioner already recomputes the cheap per-light values.
+    """
+    leaves = pytree.tree_leaves((pixels, scene))  # tensors, and None for an absent mask
+    grads = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in leaves)
+    if grads and kernel is shade_tile and not _traced():
+        return _TiledShading.apply((pixels, scene), opts, plan, *leaves)
+    return _run_tiles(pixels, scene, opts, plan, kernel)
+
+
+def _pixel_slice(pixels: PixelInputs, start: int, stop: int) -> PixelInputs:
+    return PixelInputs(*(t if t is None or t.shape[-1] == 1 else t[..., start:stop] for t in pixels))
+
+
+def _spans(pixels: int, tile: int | None) -> list[tuple[int, int]]:
+    return [(s, min(s + tile, pixels)) for s in range(0, pixels, tile)] if tile else [(0, pixels)]
+
+
+def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan,
+               kernel: Kernel) -> tuple[Tensor, ...]:
+    """Run ``kernel`` over the tiles, writing each into preallocated outputs (a single tile is returned as is).
+
+    Without autograd (the caller is under ``no_grad``) the eager kernel's tiles run on the CPU workers; a
+    compiled kernel or a graph being built stays on the calling thread.
+    """
+    num_pixels = pixels.normal.shape[2]
+    spans = _spans(num_pixels, plan.tile)
+    if len(spans) == 1:
+        return kernel(pixels, scene, opts, plan)
+    parallel = kernel is shade_tile and not torch.is_grad_enabled()
+    outs: list[Tensor] = []
+    lock = threading.Lock()
+
+    def run(start: int, stop: int) -> None:
+        with torch.no_grad() if parallel else torch.enable_grad():
+            part = kernel(_pixel_slice(pixels, start, stop), scene, opts, plan)
+        with lock:
+            if not outs:
+                outs.extend(t.new_empty(t.shape[0], 3, num_pixels) for t in part)
+        for out, t in zip(outs, part):
+            out[..., start:stop].copy_(t)
+
+    if parallel:
+        _map_tiles(run, spans, pixels.normal.device.type == "cpu")
+    else:
+        for start, stop in spans:
+            run(start, stop)
+    return tuple(outs)
+
+
+class _TiledShading(torch.autograd.Function):
+    """The eager kernel under autograd: tiles shaded without a graph, then differentiated one by one in backward.
+
+    Forward keeps only its inputs (the user's tensors, or views of them). Backward recomputes each tile with
+    autograd on, takes that tile's gradients and writes them into full-size gradients allocated once, so that
+    memory holds one tile's graph at a time and does not grow with the number of lights. Under
+    ``create_graph=True`` it differentiates one pass with a graph instead, so that the gradients it returns are
+    themselves differentiable (gradient penalties, Hessian-vector products).
+    """
+
+    @staticmethod
+    def forward(ctx, tree, opts: ShadingOptions, plan: Plan, *leaves: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
+        ctx.spec = pytree.tree_structure(tree)
+        ctx.num_pixel_leaves = len(pytree.tree_leaves(tree[0]))
+        ctx.opts, ctx.plan = opts, plan
+        ctx.save_for_backward(*leaves)
+        with torch.no_grad():
+            return _run_tiles(*tree, opts, plan, shade_tile)
+
+    @staticmethod
+    def backward(ctx, *grad_outputs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        leaves = ctx.saved_tensors
+        needs = ctx.needs_input_grad[3:]
+        if torch.is_grad_enabled():
+            grads = _one_pass_grads(ctx, leaves, needs, grad_outputs)
+        else:
+            grads = _tiled_grads(ctx, leaves, needs, grad_outputs)
+        return (None, None, None, *grads)
+
+
+def _outputs_and_grads(outs: tuple[Tensor, ...], grad_outputs: tuple[Tensor, ...], inputs: list[Tensor],
+                       create_graph: bool) -> list[Tensor | None]:
+    pairs = [(o, g) for o, g in zip(outs, grad_outputs) if o.requires_grad]
+    if not pairs or not inputs:
+        return [None] * len(inputs)
+    return list(torch.autograd.grad([o for o, _ in pairs], inputs, [g for _, g in pairs], allow_unused=True,
+                                    create_graph=create_graph))
+
+
+def _one_pass_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
+                    grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+    """Gradients with a graph of their own, for a second derivative: one pass over the saved inputs."""
+    pixels, scene = pytree.tree_unflatten(list(leaves), ctx.spec)
+    plan = ctx.plan._replace(tile=None)
+    outs = shade_tile(pixels, scene, ctx.opts, plan)
+    wanted = [t for t, need in zip(leaves, needs) if need]
+    it = iter(_outputs_and_grads(outs, grad_outputs, wanted, create_graph=True))
+    return [next(it) if need else None for need in needs]
+
+
+def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
+                 grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+    """First-order gradients tile by tile: per-pixel ones written slice by slice, the others summed.
+
+    Tiles run on the CPU workers; the gradients of inputs shared by all tiles are summed afterwards in tile
+    order, so that the result does not depend on which worker finished first.
+    """
+    num_pixels = leaves[0].shape[2]
+    sliced = [k < ctx.num_pixel_leaves and t is not None and t.shape[-1] != 1 for k, t in enumerate(leaves)]
+    grads = [None if not need else (torch.empty_like(t) if cut else None)
+             for t, need, cut in zip(leaves, needs, sliced)]
+    wanted = [k for k, need in enumerate(needs) if need]
+
+    def run(start: int, stop: int) -> list[Tensor | None]:
+        pieces = [t[..., start:stop] if cut else t for t, cut in zip(leaves, sliced)]
+        pieces = [p.detach().requires_grad_() if need else p for p, need in zip(pieces, needs)]
+        with torch.enable_grad():
+            pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
+            outs = shade_tile(pixels, scene, ctx.opts, ctx.plan)
+        tile_grads = _outputs_and_grads(outs, tuple(g[..., start:stop] for g in grad_outputs),
+                                        [pieces[k] for k in wanted], create_graph=False)
+        shared = []
+        for k, g in zip(wanted, tile_grads):
+            if sliced[k] and g is not None:
+                grads[k][..., start:stop].copy_(g)
+            elif sliced[k]:
+                grads[k][..., start:stop].zero_()
+            else:
+                shared.append(g)
+        return shared
+
+    per_tile = _map_tiles(run, _spans(num_pixels, ctx.plan.tile), leaves[0].device.type == "cpu")
+    shared_keys = [k for k in wanted if not sliced[k]]
+    for i, k in enumerate(shared_keys):
+        parts = [tile[i] for tile in per_tile if tile[i] is not None]
+        grads[k] = torch.stack(parts).sum(0) if len(parts) > 1 else (parts[0] if parts else torch.zeros_like(
+            leaves[k]))
+    return grads

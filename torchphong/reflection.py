@@ -1,0 +1,261 @@
+r"""The Phong reflection model, one function per physical quantity (see ``docs/model.md``).
+
+Every execution path (eager tiles, the compiled kernel, the exported ONNX graph, the twice-differentiable
+pass) calls these same functions; only how the pixels and lights are cut into pieces differs
+(``torchphong/_execution.py``). Each function is branch-free on tensor values, so it traces, compiles and
+exports as written.
+
+Layout: pixels are flattened, ``P = H * W`` (or a tile of them). Per-pixel vectors are ``(B, 3, P)``,
+per-light rows ``(B, M, k)``, per-light per-pixel scalars ``(B, M, P)`` and vectors ``(B, M, 3, P)``. Any
+batch size may be 1 and broadcasts. All vectors are in the one world frame of the G-buffer.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from ._safe_math import floor_at, length_floor, log_floor, safe_normalize, safe_pow, zero_below
+
+__all__ = [
+    "Surface",
+    "LightGeometry",
+    "surface",
+    "light_geometry",
+    "attenuation",
+    "spot_factor",
+    "diffuse_factor",
+    "reflection_dot_view",
+    "normal_dot_half",
+    "specular_gate",
+    "phong_specular",
+    "blinn_phong_specular",
+    "fast_lambda",
+    "fast_specular",
+    "specular_factor",
+]
+
+
+class Surface(NamedTuple):
+    """What the model needs of each pixel: unit normal and view vectors, and the point itself.
+
+    ``normal`` and ``view`` are ``(B, 3, P)`` unit vectors (zero where the input was zero-length);
+    ``n_dot_v`` is ``(B, 1, P)``; ``view_sq`` ``(B, 1, P)`` is :math:`|\\hat V|^2`, 1 or 0.
+    """
+
+    normal: Tensor
+    view: Tensor
+    position: Tensor
+    n_dot_v: Tensor
+    view_sq: Tensor
+
+
+class LightGeometry(NamedTuple):
+    """Where each light is seen from each pixel, every field ``(B, M, P)`` except ``to_light``.
+
+    ``to_light`` ``(B, M, 3, P)`` is :math:`\\hat L` (zero when the light sits on the point); ``distance`` the
+    distance to a point light (floored at eps, meaningless for directional lights); ``n_dot_l`` and ``l_dot_v``
+    the dot products; ``l_sq`` is :math:`|\\hat L|^2`, 1 or 0.
+    """
+
+    to_light: Tensor
+    distance: Tensor
+    n_dot_l: Tensor
+    l_dot_v: Tensor
+    l_sq: Tensor
+
+
+def _dot(a: Tensor, b: Tensor, dim: int) -> Tensor:
+    return (a * b).sum(dim)
+
+
+def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction: bool, two_sided: bool) -> Surface:
+    """Unit normal and view vectors of each pixel.
+
+    Args:
+        normal: ``(B, 3, P)`` any length; zero-length normals stay zero (the pixel gets no direct light).
+        position: ``(B, 3, P)`` the surface points.
+        view: ``(B, 3, 1)`` the camera position, or with ``view_is_direction`` ``(B, 3, 1 or P)`` the
+            direction toward the viewer.
+        two_sided: flip normals that face away from the viewer, so that both sides of a surface are lit.
+
+    Returns:
+        :class:`Surface`.
+    """
+    n = safe_normalize(normal, dim=1)
+    v = safe_normalize(view if view_is_direction else view - position, dim=1)
+    n_dot_v = _dot(n, v, 1).unsqueeze(1)
+    if two_sided:
+        # A 0/1 flip rather than sign(): sign() would give 0 at N.V = 0 and kill the pixel.
+        flip = 1.0 - 2.0 * (n_dot_v < 0).to(n_dot_v.dtype)
+        n, n_dot_v = n * flip, n_dot_v * flip
+    return Surface(n, v, position, n_dot_v, v.square().sum(1, keepdim=True))
+
+
+def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
+    """The unit vector toward each light, its distance and its dot products with N and V.
+
+    Args:
+        light_position: ``(B, M, 4)`` homogeneous: ``w = 1`` a point at ``xyz``, ``w = 0`` a direction.
+        surf: the pixels.
+
+    Returns:
+        :class:`LightGeometry`. ``L = xyz - w P``: the vector to a point light, or the constant direction,
+        without a branch; its length is taken from ``L`` itself, so a light on the point gives ``L = 0``
+        exactly rather than a cancellation residue.
+    """
+    xyz, w = light_position[..., :3, None], light_position[..., 3:, None]  # (B, M, 3, 1), (B, M, 1, 1)
+    to_light = xyz - w * surf.position[:, None]  # (B, M, 3, P)
+    dist_sq = to_light.square().sum(2)
+    eps = length_floor(to_light.dtype)
+    # Flooring the squared length keeps sqrt's derivative finite; the floor passes zero gradient below it.
+    distance = floor_at(dist_sq, eps * eps).sqrt()
+    inv_distance = distance.reciprocal()
+    l_hat = to_light * inv_distance[:, :, None]
+    return LightGeometry(
+        to_light=l_hat,
+        distance=distance,
+        n_dot_l=_dot(l_hat, surf.normal[:, None], 2),
+        l_dot_v=_dot(l_hat, surf.view[:, None], 2),
+        l_sq=dist_sq * inv_distance.square(),
+    )
+
+
+def attenuation(coefficients: Tensor, distance: Tensor, is_point: Tensor) -> Tensor:
+    """:math:`1 / (c + l d + q d^2)` for point lights, 1 for directional ones.
+
+    Args:
+        coefficients: ``(B, M, 3)`` ``(c, l, q)``.
+        distance: ``(B, M, P)``.
+        is_point: ``(B, M, 1)`` bool, ``w != 0``.
+
+    Returns:
+        ``(B, M, P)``. Directional lights get neutral coefficients per light (not per pixel), so the same
+        formula gives exactly 1 for them. The denominator is floored at eps.
+    """
+    point = is_point.to(distance.dtype)
+    c = point * coefficients[..., 0:1] + (1.0 - point)
+    lin = point * coefficients[..., 1:2]
+    quad = point * coefficients[..., 2:3]
+    denominator = c + lin * distance + quad * distance.square()
+    return floor_at(denominator, torch.finfo(distance.dtype).eps).reciprocal()
+
+
+def spot_factor(to_light: Tensor, direction: Tensor, cos_cutoff: Tensor, exponent: Tensor,
+                is_point: Tensor) -> Tensor:
+    r"""The spot cone: :math:`\max(0, -\hat L\cdot\hat S)^e` inside the cone (boundary included), 0 outside.
+
+    Args:
+        to_light: ``(B, M, 3, P)`` :math:`\hat L`.
+        direction: ``(B, M, 3)`` the spot axis :math:`S`, any length.
+        cos_cutoff: ``(B, M)`` cosine of the half-angle; -1 for no cone.
+        exponent: ``(B, M)`` ``e >= 0`` (negative values count as 0); :math:`0^0 = 1`.
+        is_point: ``(B, M, 1)`` bool: directional lights are never spots (factor 1).
+
+    Returns:
+        ``(B, M, P)``.
+    """
+    point = is_point.to(to_light.dtype)
+    s_hat = safe_normalize(direction, dim=-1) * point
+    cos_angle = -_dot(to_light, s_hat[..., None], 2)
+    e = torch.relu(exponent[..., None]) * point
+    # Directional lights: cutoff -2, so that cos = 0 >= cutoff and 0^0 = 1 leave them unchanged.
+    cutoff = point * cos_cutoff[..., None] - 2.0 * (1.0 - point)
+    positive = (cos_angle > 0).to(cos_angle.dtype)
+    in_cone = safe_pow(cos_angle, e, positive) + (1.0 - positive) * (e == 0).to(e.dtype)
+    return in_cone * (cos_angle >= cutoff).to(in_cone.dtype)
+
+
+def diffuse_factor(n_dot_l: Tensor) -> Tensor:
+    r""":math:`\max(0, \hat L\cdot\hat N)`, ``(B, M, P)``."""
+    return torch.relu(n_dot_l)
+
+
+def reflection_dot_view(geometry: LightGeometry, surf: Surface) -> Tensor:
+    r""":math:`\hat R\cdot\hat V` with :math:`\hat R = 2(\hat L\cdot\hat N)\hat N - \hat L`, without forming R.
+
+    :math:`\hat R\cdot\hat V = 2(\hat L\cdot\hat N)(\hat N\cdot\hat V) - \hat L\cdot\hat V`; ``(B, M, P)``.
+    """
+    return geometry.n_dot_l * (2.0 * surf.n_dot_v) - geometry.l_dot_v
+
+
+def normal_dot_half(geometry: LightGeometry, surf: Surface) -> Tensor:
+    r""":math:`\hat N\cdot\hat H` with :math:`\hat H = (\hat L+\hat V)/|\hat L+\hat V|`, without forming H.
+
+    :math:`|\hat L+\hat V|^2 = |\hat L|^2 + |\hat V|^2 + 2\hat L\cdot\hat V`, floored at eps squared when L and V
+    are opposite; ``(B, M, P)``.
+    """
+    h_sq = geometry.l_sq + surf.view_sq + 2.0 * geometry.l_dot_v
+    eps = torch.finfo(h_sq.dtype).eps
+    return (geometry.n_dot_l + surf.n_dot_v) * torch.rsqrt(floor_at(h_sq, eps * eps))
+
+
+def specular_gate(n_dot_l: Tensor, dot: Tensor) -> Tensor:
+    """1 where the light is in front of the surface and the model's own dot product is positive, else 0.
+
+    The specular term counts only where :math:`\\hat L\\cdot\\hat N > 0` and ``dot`` (R.V, or N.H) ``> 0``, for
+    shininess 0 too. A 0/1 factor in the dtype of ``dot``.
+    """
+    return ((n_dot_l > 0) & (dot > 0)).to(dot.dtype)
+
+
+def phong_specular(r_dot_v: Tensor, shininess: Tensor, gate: Tensor) -> Tensor:
+    r""":math:`\max(0, \hat R\cdot\hat V)^\alpha` where ``gate`` is 1; ``shininess`` ``(B, 1, P)`` or ``(B, 1, 1)``."""
+    return safe_pow(r_dot_v, shininess, gate)
+
+
+def blinn_phong_specular(n_dot_h: Tensor, shininess: Tensor, gate: Tensor) -> Tensor:
+    r""":math:`\max(0, \hat N\cdot\hat H)^\alpha` where ``gate`` is 1."""
+    return safe_pow(n_dot_h, shininess, gate)
+
+
+def fast_lambda(form: str, r_dot_v: Tensor, geometry: LightGeometry, surf: Surface) -> Tensor:
+    r"""The :math:`\lambda` of the fast approximation, in one of three forms, ``(B, M, P)``.
+
+    - ``"dot"``: :math:`1 - \hat R\cdot\hat V`.
+    - ``"difference"``: :math:`(\hat R-\hat V)\cdot(\hat R-\hat V)/2 = (|\hat R|^2 + |\hat V|^2)/2 - \hat R\cdot\hat V`
+      with :math:`|\hat R| = |\hat L|`.
+    - ``"cross"``: :math:`(\hat R\times\hat V)\cdot(\hat R\times\hat V)/2
+      = (|\hat R|^2|\hat V|^2 - (\hat R\cdot\hat V)^2)/2` by Lagrange's identity.
+
+    All three agree for unit vectors; they differ in how they respond to vectors that are not quite unit.
+    """
+    if form == "dot":
+        return 1.0 - r_dot_v
+    if form == "difference":
+        return 0.5 * (geometry.l_sq + surf.view_sq) - r_dot_v
+    return 0.5 * (geometry.l_sq * surf.view_sq - r_dot_v.square())
+
+
+def fast_specular(lam: Tensor, shininess: Tensor, squarings: int, gate: Tensor) -> Tensor:
+    r""":math:`\max(0, 1 - \beta\lambda)^\gamma` with :math:`\gamma = 2^n`, :math:`\beta = \alpha/\gamma`, by squaring.
+
+    Args:
+        lam: ``(B, M, P)`` :math:`\lambda`.
+        shininess: :math:`\alpha`, ``(B, 1, P)`` or ``(B, 1, 1)``.
+        squarings: ``n``.
+        gate: see :func:`specular_gate`.
+    """
+    base = 1.0 - shininess * (2.0 ** -squarings) * lam
+    # max(0, .) then a floor, so that the squarings end at exp(log_floor) rather than in subnormals.
+    # (Bases in (0, floor] become 0 rather than the floor: the same to well below any tolerance.)
+    base = zero_below(base, math.exp(log_floor(base.dtype) * 2.0 ** -squarings))
+    for _ in range(squarings):
+        base = base.square()  # square(), not base * base: inlined by a compiler, x * x evaluates x twice
+    return base * gate
+
+
+def specular_factor(model: str, squarings: int, lambda_form: str, geometry: LightGeometry, surf: Surface,
+                    shininess: Tensor) -> Tensor:
+    """The specular factor of ``model`` (``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``), ``(B, M, P)``."""
+    if model == "blinn-phong":
+        n_dot_h = normal_dot_half(geometry, surf)
+        return blinn_phong_specular(n_dot_h, shininess, specular_gate(geometry.n_dot_l, n_dot_h))
+    r_dot_v = reflection_dot_view(geometry, surf)
+    gate = specular_gate(geometry.n_dot_l, r_dot_v)
+    if model == "phong":
+        return phong_specular(r_dot_v, shininess, gate)
+    return fast_specular(fast_lambda(lambda_form, r_dot_v, geometry, surf), shininess, squarings, gate)
