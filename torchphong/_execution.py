@@ -133,7 +133,7 @@ def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor,
     if opts.attenuated:
         falloff = attenuation(lights.attenuation, geometry.distance, is_point)
     if opts.spots:
-        spot = spot_factor(geometry.to_light, lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent,
+        spot = spot_factor(geometry, lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent,
                            is_point)
         falloff = spot if falloff is None else falloff * spot
     diffuse = diffuse_factor(geometry.n_dot_l)

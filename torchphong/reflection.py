@@ -54,18 +54,25 @@ class Surface(NamedTuple):
 
 
 class LightGeometry(NamedTuple):
-    """Where each light is seen from each pixel, every field ``(B, M, P)`` except ``to_light``.
+    r"""Where each light is seen from each pixel, every field ``(B, M, P)`` except ``to_light``.
 
-    ``to_light`` ``(B, M, 3, P)`` is :math:`\\hat L` (zero when the light sits on the point); ``distance`` the
-    distance to a point light (floored at eps, meaningless for directional lights); ``n_dot_l`` and ``l_dot_v``
-    the dot products; ``l_sq`` is :math:`|\\hat L|^2`, 1 or 0.
+    ``to_light`` ``(B, M, 3, P)`` is the vector L toward the light, not normalised (zero when the light sits on
+    the point); ``inv_distance`` is :math:`1/|L|` (with :math:`|L|` floored at eps); ``distance`` the distance
+    to a point light (meaningless for directional lights); ``n_dot_l`` and ``l_dot_v`` the dot products of the
+    unit vector :math:`\hat L`; ``dist_sq`` is :math:`|L|^2`.
     """
 
     to_light: Tensor
+    inv_distance: Tensor
     distance: Tensor
+    dist_sq: Tensor
     n_dot_l: Tensor
     l_dot_v: Tensor
-    l_sq: Tensor
+
+    @property
+    def l_sq(self) -> Tensor:
+        r""":math:`|\hat L|^2`: 1, or 0 when the light sits on the point."""
+        return self.dist_sq * self.inv_distance.square()
 
 
 def _dot(a: Tensor, b: Tensor, dim: int) -> Tensor:
@@ -114,13 +121,15 @@ def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
     # Flooring the squared length keeps sqrt's derivative finite; the floor passes zero gradient below it.
     distance = floor_at(dist_sq, eps * eps).sqrt()
     inv_distance = distance.reciprocal()
-    l_hat = to_light * inv_distance[:, :, None]
+    # Dot products of the unnormalised L, scaled after the sum: one (B, M, P) product instead of a (B, M, 3, P)
+    # one to normalise L.
     return LightGeometry(
-        to_light=l_hat,
+        to_light=to_light,
+        inv_distance=inv_distance,
         distance=distance,
-        n_dot_l=_dot(l_hat, surf.normal[:, None], 2),
-        l_dot_v=_dot(l_hat, surf.view[:, None], 2),
-        l_sq=dist_sq * inv_distance.square(),
+        dist_sq=dist_sq,
+        n_dot_l=_dot(to_light, surf.normal[:, None], 2) * inv_distance,
+        l_dot_v=_dot(to_light, surf.view[:, None], 2) * inv_distance,
     )
 
 
@@ -144,12 +153,12 @@ def attenuation(coefficients: Tensor, distance: Tensor, is_point: Tensor) -> Ten
     return floor_at(denominator, torch.finfo(distance.dtype).eps).reciprocal()
 
 
-def spot_factor(to_light: Tensor, direction: Tensor, cos_cutoff: Tensor, exponent: Tensor,
+def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, exponent: Tensor,
                 is_point: Tensor) -> Tensor:
     r"""The spot cone: :math:`\max(0, -\hat L\cdot\hat S)^e` inside the cone (boundary included), 0 outside.
 
     Args:
-        to_light: ``(B, M, 3, P)`` :math:`\hat L`.
+        geometry: the lights seen from the pixels.
         direction: ``(B, M, 3)`` the spot axis :math:`S`, any length.
         cos_cutoff: ``(B, M)`` cosine of the half-angle; -1 for no cone.
         exponent: ``(B, M)`` ``e >= 0`` (negative values count as 0); :math:`0^0 = 1`.
@@ -158,9 +167,9 @@ def spot_factor(to_light: Tensor, direction: Tensor, cos_cutoff: Tensor, exponen
     Returns:
         ``(B, M, P)``.
     """
-    point = is_point.to(to_light.dtype)
+    point = is_point.to(geometry.distance.dtype)
     s_hat = safe_normalize(direction, dim=-1) * point
-    cos_angle = -_dot(to_light, s_hat[..., None], 2)
+    cos_angle = -_dot(geometry.to_light, s_hat[..., None], 2) * geometry.inv_distance
     e = torch.relu(exponent[..., None]) * point
     # Directional lights: cutoff -2, so that cos = 0 >= cutoff and 0^0 = 1 leave them unchanged.
     cutoff = point * cos_cutoff[..., None] - 2.0 * (1.0 - point)
@@ -199,7 +208,7 @@ def specular_gate(n_dot_l: Tensor, dot: Tensor) -> Tensor:
     The specular term counts only where :math:`\\hat L\\cdot\\hat N > 0` and ``dot`` (R.V, or N.H) ``> 0``, for
     shininess 0 too. A 0/1 factor in the dtype of ``dot``.
     """
-    return ((n_dot_l > 0) & (dot > 0)).to(dot.dtype)
+    return (torch.minimum(n_dot_l, dot) > 0).to(dot.dtype)
 
 
 def phong_specular(r_dot_v: Tensor, shininess: Tensor, gate: Tensor) -> Tensor:
