@@ -18,7 +18,7 @@ from torch import Tensor
 from ._execution import shade_tile
 from .lights import Lights
 from .material import Material
-from .shading import ShadingTerms, _prepare, _render
+from .shading import ShadingTerms, _Arguments, _prepare, _render
 
 __all__ = ["shade_compiled", "shade_terms_compiled"]
 
@@ -85,8 +85,8 @@ def shade_compiled(
         >>> image = shade_compiled(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 5.0]), lights,
         ...                        Material(0.0, 1.0, 0.0, 1.0))  # doctest: +SKIP
     """
-    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
-                    background, model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
+                               mask, background, model, squarings, lambda_form, two_sided))
     (image,) = _render(call, split_terms=False, compiled=True, kernel=_compiled_tile_call)
     return image
 
@@ -107,6 +107,6 @@ def shade_terms_compiled(
     mask: Tensor | None = None,
 ) -> ShadingTerms:
     """:func:`torchphong.shade_terms` through ``torch.compile``."""
-    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None,
-                    model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
+                               mask, None, model, squarings, lambda_form, two_sided))
     return ShadingTerms(*_render(call, split_terms=True, compiled=True, kernel=_compiled_tile_call))

@@ -75,23 +75,28 @@ class _Call(NamedTuple):
     out_dtype: torch.dtype
 
 
-def _prepare(
-    normal: Tensor,
-    position: Tensor,
-    camera_position: Tensor | None,
-    lights: Lights,
-    material: Material,
-    view_direction: Tensor | None,
-    ambient_light: Tensor | None,
-    mask: Tensor | None,
-    background: Tensor | None,
-    *,
-    model: str,
-    squarings: int,
-    lambda_form: str,
-    two_sided: bool,
-) -> _Call:
+class _Arguments(NamedTuple):
+    """The arguments of one public call, as the user gave them."""
+
+    normal: Tensor
+    position: Tensor
+    camera_position: Tensor | None
+    lights: Lights
+    material: Material
+    view_direction: Tensor | None
+    ambient_light: Tensor | None
+    mask: Tensor | None
+    background: Tensor | None
+    model: str
+    squarings: int
+    lambda_form: str
+    two_sided: bool
+
+
+def _prepare(args: _Arguments) -> _Call:
     """Check every input (metadata only, before any arithmetic), flatten to ``(B, C, P)``, resolve defaults."""
+    (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
+     model, squarings, lambda_form, two_sided) = args
     check_options(model, squarings, lambda_form)
     if not isinstance(two_sided, bool):
         raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
@@ -223,8 +228,8 @@ def shade_terms(
         >>> round(float(terms.diffuse[0, 0, 0, 0]), 4)  # cos(45 deg)
         0.7071
     """
-    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask, None,
-                    model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
+                               mask, None, model, squarings, lambda_form, two_sided))
     return ShadingTerms(*_render(call, split_terms=True))
 
 
@@ -279,8 +284,8 @@ def shade(
         >>> image.shape, round(float(image[0, 0, 0, 0]), 4)
         (torch.Size([1, 3, 2, 2]), 1.0)
     """
-    call = _prepare(normal, position, camera_position, lights, material, view_direction, ambient_light, mask,
-                    background, model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
+                               mask, background, model, squarings, lambda_form, two_sided))
     (image,) = _render(call, split_terms=False)
     return image
 
