@@ -21,6 +21,7 @@ point's explicit request (``compiled``) and from whether the call is being trace
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -235,9 +236,10 @@ _pool_lock = threading.Lock()
 _worker = threading.local()
 
 
-def _init_worker() -> None:
-    torch.set_num_threads(1)  # per thread: the caller's own thread count is untouched
+def _init_worker(ready: threading.Barrier) -> None:
+    torch.set_num_threads(1)  # this thread's own count: the caller's thread keeps its own
     _worker.active = True
+    ready.wait()
 
 
 def _tile_pool() -> tuple[ThreadPoolExecutor | None, int]:
@@ -250,8 +252,25 @@ def _tile_pool() -> tuple[ThreadPoolExecutor | None, int]:
         if _pool is None or _pool_size != threads:
             if _pool is not None:
                 _pool.shutdown(wait=False)
-            _pool, _pool_size = ThreadPoolExecutor(threads, "torchphong-tile", _init_worker), threads
+            ready = threading.Barrier(threads + 1)
+            _pool, _pool_size = ThreadPoolExecutor(threads, "torchphong-tile", _init_worker, (ready,)), threads
+            for _ in range(threads):  # start every worker now: each runs its initializer and waits
+                _pool.submit(lambda: None)
+            ready.wait()
+            # torch.set_num_threads also records the count that threads started later inherit; the workers
+            # set it to 1, so set it back to the caller's count (the caller's own count is unchanged).
+            torch.set_num_threads(threads)
         return _pool, threads
+
+
+def _forget_pool() -> None:
+    # A forked child has the pool object but none of its threads: work submitted there would never run.
+    global _pool, _pool_size, _pool_lock
+    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], on_cpu: bool) -> list[_T]:
