@@ -6,9 +6,12 @@
   directional lights; the Lambertian least-squares start is kept beside the refined normals.
 
 Both run under ``torch.distributed`` (DDP) when given a process group, each process holding part of the images.
+How they run (optimiser, iterations, progress, callback, checkpoints, process group, NaN policy) is one
+:class:`FitOptions`, given as ``options=`` or as keywords of the same names.
 """
 
 from .material_fit import MaterialFit, fit_material
 from .normal_recovery import NormalFit, recover_normals
+from .options import FitOptions
 
-__all__ = ["fit_material", "MaterialFit", "recover_normals", "NormalFit"]
+__all__ = ["fit_material", "MaterialFit", "recover_normals", "NormalFit", "FitOptions"]

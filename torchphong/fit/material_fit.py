@@ -12,18 +12,20 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, shade, shade_terms
+from ..shading import ShadingTerms, check_options, shade, shade_terms
 from .groups import Grouping
-from .inputs import NAN_POLICIES, check_choice, check_mask, check_observed, check_steps, finite_weight
+from .inputs import check_choice, check_mask, check_observed, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
-from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .optimization import Job, Objective, Outcome, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
 
 __all__ = ["MaterialFit", "fit_material", "QUANTITIES"]
@@ -148,19 +150,20 @@ def fit_material(
     srgb: bool = False,
     huber_delta: float = 0.01,
     init: str | Material = "least-squares",
-    optimizer: str = "auto",
-    steps: int | None = None,
-    lr: float | None = None,
-    tol: float = 1e-9,
     fit_lights: bool = False,
     alpha_range: tuple[float, float] = (0.5, 1000.0),
-    nan_policy: str = "raise",
-    progress: bool = True,
-    callback: Callable[[int, float, Material], bool | None] | None = None,
-    checkpoint: str | Path | None = None,
-    checkpoint_every: int = 25,
-    resume: str | Path | None = None,
-    process_group=None,
+    options: FitOptions | None = None,
+    optimizer: str | Unset = UNSET,
+    steps: int | None | Unset = UNSET,
+    lr: float | None | Unset = UNSET,
+    tol: float | Unset = UNSET,
+    progress: bool | Unset = UNSET,
+    callback: Callable[[int, float, Material], bool | None] | None | Unset = UNSET,
+    checkpoint: str | Path | None | Unset = UNSET,
+    checkpoint_every: int | Unset = UNSET,
+    resume: str | Path | None | Unset = UNSET,
+    process_group: Any = UNSET,
+    nan_policy: str | Unset = UNSET,
 ) -> MaterialFit:
     r"""Fit Phong material constants to images whose geometry and lighting are known.
 
@@ -195,21 +198,25 @@ def fit_material(
             floored at 1e-4, whose gradient is about the constant itself (from a 0 start L-BFGS leaves k_a and k_s
             at the floor, and neither optimiser reaches the solution). Adam converges far more slowly than L-BFGS
             from a poor start; the closed-form start is the one that reaches the accuracy of the data.
-        optimizer: ``"lbfgs"``, ``"adam"`` or ``"auto"`` (L-BFGS, or Adam for the L1 loss).
-        steps: refinement iterations at most; default 100 (L-BFGS) or 500 (Adam). 0 returns the start.
-        lr: the optimiser's step size; default 1 (L-BFGS) or 0.02 (Adam, in parameter space).
-        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row.
         fit_lights: also fit each light's diffuse and specular intensity, as per-channel gains whose geometric
             mean over the lights is 1 (an overall scale cannot be told apart from the material's).
-        nan_policy: ``"raise"`` (a ``ValueError`` for NaN or Inf in fitted pixels of ``observed``) or
-            ``"mask"`` (leave those pixels out).
-        progress: show a ``tqdm`` progress bar with the current loss.
+        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
+            for its fields of the same names (their defaults are those of this function); give either
+            ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
+        optimizer: ``"lbfgs"``, ``"adam"`` or ``"auto"`` (default: L-BFGS, or Adam for the L1 loss).
+        steps: refinement iterations at most; default 100 (L-BFGS) or 500 (Adam). 0 returns the start.
+        lr: the optimiser's step size; default 1 (L-BFGS) or 0.02 (Adam, in parameter space).
+        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row; default 1e-9.
+        progress: show a ``tqdm`` progress bar with the current loss; default True.
         callback: ``callback(iteration, loss, material)`` after every iteration; returning True stops.
-        checkpoint: file to save the fit to every ``checkpoint_every`` iterations and at the end.
+        checkpoint: file to save the fit to every ``checkpoint_every`` (default 25) iterations and at the end.
+        checkpoint_every: see ``checkpoint``.
         resume: a checkpoint file to continue from (the closed-form start is skipped).
         process_group: a ``torch.distributed`` process group (e.g. ``torch.distributed.group.WORLD``): every
             process passes its own images, the fit is that of all images together (DDP averages the gradients).
             Per-pixel fits need one shared view (``normal`` of batch size 1) there.
+        nan_policy: ``"raise"`` (default: a ``ValueError`` for NaN or Inf in fitted pixels of ``observed``) or
+            ``"mask"`` (leave those pixels out).
 
     Returns:
         :class:`MaterialFit`.
@@ -217,6 +224,7 @@ def fit_material(
     Raises:
         ValueError: images and G-buffer of different shapes, a group without lit pixels, NaN observations,
             an under-determined per-pixel fit, unknown options.
+        TypeError: ``options`` together with option keywords.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -232,71 +240,204 @@ def fit_material(
         ([0.7, 0.4, 0.2], 20.0)
     """
     t_start = time.perf_counter()
-    # ------------------------------------------------------------------ checks (metadata and options first)
-    check_options(model, squarings, lambda_form)
-    check_choice(loss, "loss", LOSSES)
-    check_choice(optimizer, "optimizer", OPTIMIZERS)
-    check_choice(nan_policy, "nan_policy", NAN_POLICIES)
-    if not isinstance(init, Material):
-        check_choice(init, "init", INITS)
+    request = _Request(ambient_light, mask, model, squarings, lambda_form, groups, shared, fixed, loss, srgb,
+                       huber_delta, init, fit_lights, alpha_range)
+    run = _check_request(request, lights, merge_options("fit_material", options, {
+        "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
+        "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
+        "process_group": process_group, "nan_policy": nan_policy}))
+    scene, px = _fitted_pixels(observed, _Scene(normal, position, camera_position, lights, {}), request, run)
+
+    t_init = time.perf_counter()
+    seen = _observability(scene, px)
+    signature = {"groups": px.kind, "shape": list(px.target.shape), "model": model, "loss": loss, "srgb": bool(srgb),
+                 "optimizer": run.optimizer, "fit_lights": bool(fit_lights), "shared": sorted(shared),
+                 "fitted": seen.fitted, "rows": {q: px.grouping[q].size for q in QUANTITIES}}
+    resume_state = load_checkpoint(run.resume, "material", signature) if run.resume is not None else None
+    start = _initial_tables(scene, px, seen, request, resume_state)
+    init_seconds = time.perf_counter() - t_init
+
+    params = _Parameters(px.grouping, px.held, lights)
+    objective = _objective(scene, px, seen, request, params, start)
+    job = Job("material", "fit_material", signature, {"init": start.name, "init_tables": start.tables},
+              rounding_floor(px.target, px.weight, px.count, px.sync), px.rank, resume_state, params.material)
+    setup_seconds = time.perf_counter() - t_start
+    outcome = run_optimizer(objective, run, job)
+    return _result(objective.values(), px, seen, params, start, outcome, (setup_seconds, init_seconds))
+
+
+# The phases of fit_material, in order, and the small structures they hand on.
+
+_DEFAULTS = FitDefaults(optimizers=("auto", "lbfgs", "adam"), optimizer="auto", steps={"lbfgs": 100, "adam": 500},
+                        lr={})
+
+
+class _Request(NamedTuple):
+    """What :func:`fit_material` was asked besides the data and the :class:`FitOptions` (its keywords)."""
+
+    ambient_light: Tensor | None
+    mask: Tensor | None
+    model: str
+    squarings: int
+    lambda_form: str
+    groups: str | Tensor
+    shared: Sequence[str]
+    fixed: Mapping[str, float | Tensor] | None
+    loss: str
+    srgb: bool
+    huber_delta: float
+    init: str | Material
+    fit_lights: bool
+    alpha_range: tuple[float, float]
+
+
+class _Scene(NamedTuple):
+    """The known geometry and lights, and the keywords every render of the fit passes to the shading layer."""
+
+    normal: Tensor
+    position: Tensor
+    camera_position: Tensor
+    lights: Lights
+    shade_kw: dict[str, Any]
+
+    def terms(self, material: Material) -> ShadingTerms:
+        return shade_terms(self.normal, self.position, self.camera_position, self.lights, material, **self.shade_kw)
+
+    def render(self, lights: Lights, material: Material) -> Tensor:
+        return shade(self.normal, self.position, self.camera_position, lights, material, **self.shade_kw)
+
+
+@dataclass
+class _Pixels:
+    """The fitted pixels, how they are grouped, what is held, and how the processes of a DDP fit add up."""
+
+    target: Tensor  # (N, 3, H, W) the observations, 0 outside ``valid``
+    weight: Tensor  # ``valid`` as 0/1 in the images' dtype
+    valid: Tensor  # (N, 1, H, W) bool
+    count: float  # fitted values (pixels x 3) over all processes
+    kind: str  # "global", "pixel" or "ids"
+    grouping: dict[str, Grouping]  # quantity -> its grouping (the shared ones global)
+    main: Grouping
+    held: dict[str, Tensor]  # quantity -> its known map, not fitted
+    sync: Callable[[Tensor], Tensor]
+    world: int
+    rank: int
+
+
+class _Seen(NamedTuple):
+    """What the images observe: the basis images and the pixels, groups and quantities they tell about."""
+
+    unit: ShadingTerms  # the terms of the constants 1 (alpha 1)
+    lit: Tensor  # (N, 1, H, W) fitted pixels lit by at least one light
+    present: Tensor  # (G,) bool: main groups with fitted pixels
+    fitted: list[str]  # the quantities fitted (not held)
+    notes: list[str]
+
+
+class _Start(NamedTuple):
+    """Where the refinement starts: ``"least-squares"``, ``"constant"`` or ``"given"``, and the fitted rows."""
+
+    name: str
+    tables: dict[str, Tensor]  # fitted quantity -> (G, 3) or (G, 1) float64
+
+
+class _Parameters(NamedTuple):
+    """The unconstrained parameters ``theta`` of the refinement -> the material and lights they stand for."""
+
+    grouping: dict[str, Grouping]
+    held: dict[str, Tensor]
+    lights: Lights
+
+    def material(self, theta: Mapping[str, Tensor]) -> Material:
+        k = {q: self.held[q] if q in self.held else
+             self.grouping[q].gather((to_alpha if q == "shininess" else to_positive)(theta[q])) for q in QUANTITIES}
+        return Material(k["ambient"], k["diffuse"], k["specular"], k["shininess"])
+
+    def lights_of(self, theta: Mapping[str, Tensor]) -> Lights:
+        if "light_diffuse" not in theta:
+            return self.lights
+        return dataclasses.replace(self.lights, diffuse=self.lights.diffuse * to_gain(theta["light_diffuse"]),
+                                   specular=self.lights.specular * to_gain(theta["light_specular"]))
+
+    @staticmethod
+    def theta(tables: Mapping[str, Tensor], fitted: Sequence[str], dtype: torch.dtype) -> dict[str, Tensor]:
+        """Fitted rows -> the parameters that stand for them, in the order of ``fitted`` (which L-BFGS flattens
+        them in, so that a resumed fit sums its dot products as the original did)."""
+        return {q: (from_alpha if q == "shininess" else from_positive)(tables[q]).to(dtype) for q in fitted}
+
+
+def _check_request(request: _Request, lights: Lights, options: FitOptions) -> FitOptions:
+    """Check the options and the metadata of the request before any work; ``options`` resolved for this fit."""
+    check_options(request.model, request.squarings, request.lambda_form)
+    check_choice(request.loss, "loss", LOSSES)
+    run = options.resolve(_DEFAULTS, auto="adam" if request.loss == "l1" else "lbfgs")
+    if not isinstance(request.init, Material):
+        check_choice(request.init, "init", INITS)
+    shared, alpha_range = request.shared, request.alpha_range
     if isinstance(shared, str) or any(q not in QUANTITIES for q in shared):
         raise ValueError(f"shared: expected a sequence of names among {QUANTITIES}, got {shared!r}")
     if not (len(alpha_range) == 2 and 0 < alpha_range[0] < alpha_range[1]):
         raise ValueError(f"alpha_range: expected (lo, hi) with 0 < lo < hi, got {alpha_range!r}")
     if not isinstance(lights, Lights):
         raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
-    opt_name = ("adam" if loss == "l1" else "lbfgs") if optimizer == "auto" else optimizer
-    steps = (100 if opt_name == "lbfgs" else 500) if steps is None else steps
-    check_steps(steps)
-    batch, bg, height, width = check_observed(observed, normal, position)
+    return run
+
+
+def _fitted_pixels(observed: Tensor, scene: _Scene, request: _Request, run: FitOptions) -> tuple[_Scene, _Pixels]:
+    """Check the data against each other and choose the pixels to fit: groups, mask, non-finite observations.
+
+    Returns the scene with the keywords of its renders, and the fitted pixels."""
+    batch, bg, height, width = check_observed(observed, scene.normal, scene.position)
+    lights = scene.lights
     if lights.batch_size not in (1, batch):
         raise ValueError(f"lights: batch size {lights.batch_size} does not match observed (batch size {batch})")
     device, dtype = observed.device, observed.dtype
-    held = _check_fixed(fixed, batch, height, width, dtype, device)
-    sync, world, rank = make_sync(process_group)
-    kind, grouping, main, member = _groupings(groups, shared, batch, bg, height, width, device, process_group)
+    held = _check_fixed(request.fixed, batch, height, width, dtype, device)
+    sync, world, rank = make_sync(run.process_group)
+    kind, grouping, main, member = _groupings(request.groups, request.shared, batch, bg, height, width, device,
+                                              run.process_group)
     if kind == "pixel":
-        if process_group is not None and bg > 1 and world > 1:
+        if run.process_group is not None and bg > 1 and world > 1:
             raise ValueError("groups='pixel' with process_group: every process must fit the same view "
                              f"(normal of batch size 1), got normal of batch size {bg}")
-        _check_pixel_unknowns(shared, held, batch // bg, ambient_light is not None or lights.ambient is not None)
-    valid = member if mask is None else member & check_mask(mask, batch, height, width, device)
-    valid = finite_weight(observed, valid, nan_policy)
+        ambient = request.ambient_light is not None or lights.ambient is not None
+        _check_pixel_unknowns(request.shared, held, batch // bg, ambient)
+    valid = member if request.mask is None else member & check_mask(request.mask, batch, height, width, device)
+    valid = finite_weight(observed, valid, run.nan_policy)
     count = float(sync(valid.sum().to(torch.float64) * 3))
     if count == 0:
         raise ValueError("mask: no pixel left to fit (mask, groups and non-finite observations exclude all)")
-    weight = valid.to(dtype)
     target = torch.where(valid, observed, torch.zeros((), dtype=dtype, device=device))
-    shade_kw = {"ambient_light": ambient_light, "model": model, "squarings": squarings, "lambda_form": lambda_form,
-                "mask": valid}
+    shade_kw = {"ambient_light": request.ambient_light, "model": request.model, "squarings": request.squarings,
+                "lambda_form": request.lambda_form, "mask": valid}
+    return scene._replace(shade_kw=shade_kw), _Pixels(target, valid.to(dtype), valid, count, kind, grouping, main,
+                                                      held, sync, world, rank)
 
-    # ------------------------------------------------------------------ basis images and what they observe
-    t_init = time.perf_counter()
+
+def _observability(scene: _Scene, px: _Pixels) -> _Seen:
+    """Render the basis images and find what they observe: every group needs lit pixels for :math:`k_d`; a
+    :math:`k_a` no ambient light reaches is held at 0 (added to ``px.held``), unseen highlights are noted."""
     with torch.no_grad():
-        unit = shade_terms(normal, position, camera_position, lights, Material(1.0, 1.0, 1.0, 1.0), **shade_kw)
-
-        def specular_basis(alpha_map: Tensor) -> Tensor:
-            return shade_terms(normal, position, camera_position, lights, Material(0.0, 0.0, 1.0, alpha_map),
-                               **shade_kw).specular
-
+        unit = scene.terms(Material(1.0, 1.0, 1.0, 1.0))
+    valid, main, sync, held = px.valid, px.main, px.sync, px.held
     lit = valid & (unit.diffuse > 0).any(1, keepdim=True)
     members = sync(main.reduce(valid.to(torch.float64)))[:, 0]
     lit_rows = sync(main.reduce(lit.to(torch.float64)))[:, 0]
     present = members > 0
-    if kind != "pixel":
+    if px.kind != "pixel":
         unlit = (present & (lit_rows == 0)).nonzero().flatten().tolist()
         if unlit:
-            what = "the fitted pixels have" if kind == "global" else f"material id(s) {unlit} have"
+            what = "the fitted pixels have" if px.kind == "global" else f"material id(s) {unlit} have"
             raise ValueError(f"groups: {what} no lit pixels (no light reaches them): k_d cannot be fitted")
     elif float(lit_rows.sum()) == 0:
         raise ValueError("groups: no fitted pixel is lit by any light: k_d cannot be fitted")
     notes: list[str] = []
-    ambient_seen = float(sync((unit.ambient.abs() * weight).sum().to(torch.float64))) > 0
+    ambient_seen = float(sync((unit.ambient.abs() * px.weight).sum().to(torch.float64))) > 0
     if not ambient_seen and "ambient" not in held:
-        held["ambient"] = torch.zeros(1, 3, 1, 1, dtype=dtype, device=device)
+        held["ambient"] = torch.zeros(1, 3, 1, 1, dtype=px.target.dtype, device=px.target.device)
         notes.append("k_a is not observable (no ambient light reaches the fitted pixels); it is held at 0")
     if "specular" not in held or "shininess" not in held:
-        spec_group = grouping["specular" if "specular" not in held else "shininess"]
+        spec_group = px.grouping["specular" if "specular" not in held else "shininess"]
         seen = (valid & (unit.specular > 0).any(1, keepdim=True)).to(torch.float64)
         highlight = sync(spec_group.reduce(seen))[:, 0]
         rows = sync(spec_group.reduce(valid.to(torch.float64)))[:, 0]
@@ -306,100 +447,80 @@ def fit_material(
                 f"{len(blind)} pixel(s)" if spec_group.kind == "pixel" else f"material id(s) {blind}")
             notes.append(f"k_s and alpha are not observable in {where}: no highlight can be seen there "
                          "(their values are arbitrary)")
-    fitted = [q for q in QUANTITIES if q not in held]
+    return _Seen(unit, lit, present, [q for q in QUANTITIES if q not in held], notes)
 
-    signature = {"groups": kind, "shape": list(observed.shape), "model": model, "loss": loss, "srgb": bool(srgb),
-                 "optimizer": opt_name, "fit_lights": bool(fit_lights), "shared": sorted(shared),
-                 "fitted": fitted, "rows": {q: grouping[q].size for q in QUANTITIES}}
-    resume_state = load_checkpoint(resume, "material", signature) if resume is not None else None
 
-    # ------------------------------------------------------------------ the start
-    tables: dict[str, Tensor]
+def _initial_tables(scene: _Scene, px: _Pixels, seen: _Seen, request: _Request, resume_state: dict | None) -> _Start:
+    """The start of the refinement: a resumed fit's, the rows of a given material, a plain guess or the closed
+    form (:func:`_least_squares_start`)."""
+    init, grouping = request.init, px.grouping
     if resume_state is not None:
-        init_name = str(resume_state["init"])
-        tables = {q: t.to(device) for q, t in resume_state["init_tables"].items()}
+        name = str(resume_state["init"])
+        tables = {q: t.to(px.target.device) for q, t in resume_state["init_tables"].items()}
     elif isinstance(init, Material):
-        init_name = "given"
-        tables = _tables_from_material(init, grouping, valid, batch, height, width, sync)
+        name = "given"
+        tables = _tables_from_material(init, grouping, px.valid, px.sync)
     elif init == "constant":
-        init_name = "constant"
+        name = "constant"
         tables = {q: torch.full((grouping[q].size, 1 if q == "shininess" else 3), _GUESS[q], dtype=torch.float64,
-                                device=device) for q in QUANTITIES}
+                                device=px.target.device) for q in QUANTITIES}
     else:
-        init_name = "least-squares"
-        tables = _least_squares_start(target, weight, unit, specular_basis, fitted, held, grouping, alpha_range,
-                                      sync)
-    init_tables = {q: t.clone() for q, t in tables.items() if q in fitted}
-    init_seconds = time.perf_counter() - t_init
+        name = "least-squares"
+        tables = _least_squares_start(scene, px, seen.unit, seen.fitted, request.alpha_range)
+    return _Start(name, {q: t.clone() for q, t in tables.items() if q in seen.fitted})
 
-    # ------------------------------------------------------------------ refinement through the shading layer
-    theta = {q: (from_alpha if q == "shininess" else from_positive)(init_tables[q]).to(dtype) for q in fitted}
-    num_lights = lights.num_lights
-    if fit_lights:
+
+def _objective(scene: _Scene, px: _Pixels, seen: _Seen, request: _Request, params: _Parameters,
+               start: _Start) -> Objective:
+    """The parameters to refine (the light gains too with ``fit_lights``) and the loss of their render."""
+    dtype, device = px.target.dtype, px.target.device
+    theta = params.theta(start.tables, seen.fitted, dtype)
+    num_lights = scene.lights.num_lights
+    if request.fit_lights:
         if num_lights < 2:
-            notes.append("fit_lights: a single light's intensity cannot be told apart from the material's; kept")
+            seen.notes.append("fit_lights: a single light's intensity cannot be told apart from the material's; "
+                              "kept")
         else:
             theta["light_diffuse"] = torch.zeros(num_lights, 3, dtype=dtype, device=device)
             theta["light_specular"] = torch.zeros(num_lights, 3, dtype=dtype, device=device)
-
-    def material_of(th) -> Material:
-        k = {q: held[q] if q in held else
-             grouping[q].gather((to_alpha if q == "shininess" else to_positive)(th[q])) for q in QUANTITIES}
-        return Material(k["ambient"], k["diffuse"], k["specular"], k["shininess"])
-
-    def lights_of(th) -> Lights:
-        if "light_diffuse" not in th:
-            return lights
-        return dataclasses.replace(lights, diffuse=lights.diffuse * to_gain(th["light_diffuse"]),
-                                   specular=lights.specular * to_gain(th["light_specular"]))
+    loss, srgb, delta = request.loss, request.srgb, request.huber_delta
 
     def loss_fn(th) -> tuple[Tensor, Tensor]:
-        prediction = shade(normal, position, camera_position, lights_of(th), material_of(th), **shade_kw)
+        prediction = scene.render(params.lights_of(th), params.material(th))
         # Summed in float64: L-BFGS's line search compares losses that differ in their 7th digit.
-        local = (pixel_loss(prediction, target, loss, srgb=srgb, delta=huber_delta) * weight).double().sum()
-        total = sync(local.detach()) / count
-        return local * (world / count), total
+        local = (pixel_loss(prediction, px.target, loss, srgb=srgb, delta=delta) * px.weight).double().sum()
+        total = px.sync(local.detach()) / px.count
+        return local * (px.world / px.count), total
 
-    objective = Objective(theta, loss_fn)
-    setup_seconds = time.perf_counter() - t_start
-    user_callback = None
-    if callback is not None:
-        def user_callback(iteration: int, value: float) -> bool | None:
-            return callback(iteration, value, material_of(objective.values()))
+    return Objective(theta, loss_fn)
 
-    outcome = run_optimizer(
-        objective, optimizer=opt_name, steps=steps, lr=lr, tol=tol,
-        floor=rounding_floor(target, weight, count, sync), progress=progress, desc="fit_material",
-        callback=user_callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
-        checkpoint_info=("material", signature, {"init": init_name, "init_tables": init_tables}),
-        resume_state=resume_state, process_group=process_group, rank=rank)
 
-    # ------------------------------------------------------------------ the result
-    final = objective.values()
+def _result(final: dict[str, Tensor], px: _Pixels, seen: _Seen, params: _Parameters, start: _Start,
+            outcome: Outcome, seconds: tuple[float, float]) -> MaterialFit:
+    """The refined parameters as a :class:`MaterialFit`; ``seconds``: (setup, start) before the refinement."""
+    setup_seconds, init_seconds = seconds
     with torch.no_grad():
-        material = material_of(final).detach()
-        fitted_lights = lights_of(final).detach() if "light_diffuse" in final else None
-        init_theta = {q: (from_alpha if q == "shininess" else from_positive)(init_tables[q]).to(dtype)
-                      for q in fitted}
-        init_material = material_of(init_theta).detach()
-        out_tables = _tables_from_material(material, grouping, valid, batch, height, width, sync)
-        for q in fitted:
-            out_tables[q] = (to_alpha if q == "shininess" else to_positive)(final[q]).detach().to(torch.float64)
-        out_tables = {q: t.to(dtype) for q, t in out_tables.items()}
+        material = params.material(final).detach()
+        fitted_lights = params.lights_of(final).detach() if "light_diffuse" in final else None
+        init_material = params.material(params.theta(start.tables, seen.fitted, px.target.dtype)).detach()
+        tables = _tables_from_material(material, px.grouping, px.valid, px.sync)
+        for q in seen.fitted:
+            tables[q] = (to_alpha if q == "shininess" else to_positive)(final[q]).detach().to(torch.float64)
+        tables = {q: t.to(px.target.dtype) for q, t in tables.items()}
     materials: list[Material | None] = []
-    if kind != "pixel":
-        for row in range(main.size):
-            if not bool(present[row]):
+    if px.kind != "pixel":
+        for row in range(px.main.size):
+            if not bool(seen.present[row]):
                 materials.append(None)
                 continue
-            pick = {q: out_tables[q][0 if grouping[q].size == 1 else row] for q in QUANTITIES}
+            pick = {q: tables[q][0 if px.grouping[q].size == 1 else row] for q in QUANTITIES}
             materials.append(Material(pick["ambient"], pick["diffuse"], pick["specular"], float(pick["shininess"])))
     return MaterialFit(
-        material=material, materials=materials, tables=out_tables, lights=fitted_lights,
+        material=material, materials=materials, tables=tables, lights=fitted_lights,
         loss_history=outcome.loss_history, final_loss=outcome.final_loss, iterations=outcome.iterations,
-        seconds=setup_seconds + outcome.seconds, init=init_name, init_seconds=init_seconds,
-        init_material=init_material, optimizer=opt_name, status=outcome.status, message=outcome.message,
-        groups=kind, lit=lit, notes=notes, resumed_from=outcome.resumed_from)
+        seconds=setup_seconds + outcome.seconds, init=start.name, init_seconds=init_seconds,
+        init_material=init_material, optimizer=outcome.optimizer, status=outcome.status, message=outcome.message,
+        groups=px.kind, lit=seen.lit, notes=seen.notes, resumed_from=outcome.resumed_from)
 
 
 def _check_fixed(fixed, batch: int, height: int, width: int, dtype: torch.dtype,
@@ -451,10 +572,10 @@ def _check_pixel_unknowns(shared: Sequence[str], held: dict[str, Tensor], images
         )
 
 
-def _least_squares_start(target: Tensor, weight: Tensor, unit, specular_basis, fitted: list[str],
-                         held: dict[str, Tensor], grouping: dict[str, Grouping], alpha_range,
-                         sync) -> dict[str, Tensor]:
+def _least_squares_start(scene: _Scene, px: _Pixels, unit: ShadingTerms, fitted: list[str],
+                         alpha_range: tuple[float, float]) -> dict[str, Tensor]:
     """Variable projection: NNLS constants for every alpha tried, alpha by grid and golden section."""
+    target, weight, held, grouping, sync = px.target, px.weight, px.held, px.grouping, px.sync
     names = [q for q in CONSTANTS if q in fitted]
     alpha_group = grouping["shininess"]
     blocks = len({id(grouping[q]) for q in names})
@@ -465,7 +586,7 @@ def _least_squares_start(target: Tensor, weight: Tensor, unit, specular_basis, f
             known = known - held[q] * getattr(unit, q) * weight
 
     def solve(alpha_map: Tensor, sweeps: int) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
-        spec = specular_basis(alpha_map)
+        spec = scene.terms(Material(0.0, 0.0, 1.0, alpha_map)).specular
         y = known - held["specular"] * spec * weight if "specular" in held else known
         bases = {q: spec if q == "specular" else getattr(unit, q) for q in names}
         tables = solve_constants(y, weight, bases, {q: grouping[q] for q in names}, start=state["tables"],
@@ -491,9 +612,10 @@ def _least_squares_start(target: Tensor, weight: Tensor, unit, specular_basis, f
     return tables
 
 
-def _tables_from_material(material: Material, grouping: dict[str, Grouping], valid: Tensor, batch: int,
-                          height: int, width: int, sync) -> dict[str, Tensor]:
+def _tables_from_material(material: Material, grouping: dict[str, Grouping], valid: Tensor,
+                          sync: Callable[[Tensor], Tensor]) -> dict[str, Tensor]:
     """Rows of a user's starting material: the mean of its maps over each group's fitted pixels."""
+    batch, _, height, width = valid.shape
     w = valid.to(torch.float64)
     out = {}
     for q in QUANTITIES:

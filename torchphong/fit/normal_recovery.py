@@ -10,9 +10,10 @@ Lambertian solve reads as extra diffuse light and turns the normals toward, are 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -23,9 +24,10 @@ from ..lights import Lights
 from ..material import Material
 from ..shading import check_options, shade, shade_terms
 from .groups import Grouping
-from .inputs import NAN_POLICIES, check_choice, check_steps, finite_weight
+from .inputs import finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
-from .optimization import OPTIMIZERS, Objective, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .optimization import Job, Objective, Outcome, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_positive
 
 __all__ = ["NormalFit", "recover_normals"]
@@ -77,19 +79,20 @@ def recover_normals(
     model: str = "phong",
     squarings: int = 3,
     lambda_form: str = "dot",
-    optimizer: str = "adam",
-    steps: int | None = None,
-    lr: float | None = None,
-    tol: float = 1e-9,
     alpha_range: tuple[float, float] = (0.5, 1000.0),
     shadow_threshold: float = 0.02,
-    nan_policy: str = "raise",
-    progress: bool = True,
-    callback: Callable[[int, float, Tensor], bool | None] | None = None,
-    checkpoint: str | Path | None = None,
-    checkpoint_every: int = 25,
-    resume: str | Path | None = None,
-    process_group=None,
+    options: FitOptions | None = None,
+    optimizer: str | Unset = UNSET,
+    steps: int | None | Unset = UNSET,
+    lr: float | None | Unset = UNSET,
+    tol: float | Unset = UNSET,
+    progress: bool | Unset = UNSET,
+    callback: Callable[[int, float, Tensor], bool | None] | None | Unset = UNSET,
+    checkpoint: str | Path | None | Unset = UNSET,
+    checkpoint_every: int | Unset = UNSET,
+    resume: str | Path | None | Unset = UNSET,
+    process_group: Any = UNSET,
+    nan_policy: str | Unset = UNSET,
 ) -> NormalFit:
     r"""Recover per-pixel normals (and :math:`k_d`) from ``K >= 3`` images under known directional lights.
 
@@ -101,13 +104,17 @@ def recover_normals(
         view_direction: ``(B, 3)`` or ``(3,)`` toward the viewer (an orthographic camera), the lights' frame.
         mask: ``(B, 1, H, W)`` bool or 0/1, the pixels to solve.
         model: the reflection model of the refinement (``"phong"``, ``"blinn-phong"``, ``"phong-fast"``).
-        optimizer: ``"adam"`` (default, ``lr`` 0.01) or ``"lbfgs"`` for the refinement; ``steps`` default 600
-            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (the Lambertian normals).
+        alpha_range: the range of the 1-D search over alpha of the specular start.
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
             and left out of the Lambertian solve.
+        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
+            for its fields of the same names (their defaults are those of this function); give either
+            ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
+        optimizer: ``"adam"`` (default, ``lr`` 0.01) or ``"lbfgs"`` for the refinement; ``steps`` default 600
+            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (the Lambertian normals).
         callback: ``callback(iteration, loss, normal)`` after every iteration (``normal`` ``(B, 3, H, W)``, unit);
             returning True stops.
-        nan_policy, progress, checkpoint, resume, process_group: as in
+        steps, lr, tol, progress, checkpoint, checkpoint_every, resume, process_group, nan_policy: as in
             :func:`~torchphong.fit.fit_material` (with a process group each process holds some of the ``K``
             images and the lights that lit them).
 
@@ -116,7 +123,8 @@ def recover_normals(
 
     Raises:
         ValueError: fewer than 3 lights, lights that are not directional, ``K`` images for another number of
-            lights, NaN observations.
+            lights, NaN observations, unknown options.
+        TypeError: ``options`` together with option keywords.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -134,16 +142,106 @@ def recover_normals(
     """
     t_start = time.perf_counter()
     check_options(model, squarings, lambda_form)
-    check_choice(optimizer, "optimizer", OPTIMIZERS[1:])
-    check_choice(nan_policy, "nan_policy", NAN_POLICIES)
-    steps = (150 if optimizer == "lbfgs" else 600) if steps is None else steps
-    # Adam, not L-BFGS, by default: with per-pixel normals L-BFGS's line search stalls at the highlights' edges
-    # (where the specular gate switches) long before the normals have converged.
-    lr = (0.01 if optimizer == "adam" else None) if lr is None else lr
-    check_steps(steps)
+    run = merge_options("recover_normals", options, {
+        "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
+        "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
+        "process_group": process_group, "nan_policy": nan_policy}).resolve(_DEFAULTS)
+    obs = _observations(observed, lights, view_direction, mask, run)
+
+    t_init = time.perf_counter()
+    obs, lamb, notes = _lambertian_start(obs, lights, shadow_threshold)
+    views = _views(obs, lights, view_direction, (model, squarings, lambda_form))
+    signature = {"shape": list(observed.shape), "model": model, "optimizer": run.optimizer}
+    resume_state = load_checkpoint(run.resume, "normals", signature) if run.resume is not None else None
+    if resume_state is None:
+        theta = _specular_start(views, obs, lamb, alpha_range)
+    else:
+        theta = {k: v.to(observed.device) for k, v in resume_state["theta"].items()}
+    init_seconds = time.perf_counter() - t_init
+
+    objective = _objective(views, obs, theta)
+    job = Job("normals", "recover_normals", signature, {}, rounding_floor(obs.target, obs.weight, obs.count, obs.sync),
+              obs.rank, resume_state, lambda th: _unit_normals(th["normal"], obs.pixels))
+    setup_seconds = time.perf_counter() - t_start
+    outcome = run_optimizer(objective, run, job)
+    return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds))
+
+
+# The phases of recover_normals, in order, and the small structures they hand on.
+
+# Adam, not L-BFGS, by default: with per-pixel normals L-BFGS's line search stalls at the highlights' edges
+# (where the specular gate switches) long before the normals have converged.
+_DEFAULTS = FitDefaults(optimizers=("lbfgs", "adam"), optimizer="adam", steps={"lbfgs": 150, "adam": 600},
+                        lr={"adam": 0.01})
+
+
+class _Observations(NamedTuple):
+    """The images as ``B * K`` single-light observations, those fitted, and how the processes add up."""
+
+    target: Tensor  # (B * K, 3, H, W) the images, 0 outside ``valid``
+    weight: Tensor  # ``valid`` as 0/1 in the images' dtype
+    valid: Tensor  # (B * K, 1, H, W) bool, the observations fitted
+    pixels: Tensor  # (B, 1, H, W) bool, the pixels asked for (``mask``); after the start, those solved among them
+    k_images: int
+    count: float  # fitted values over all processes; known once the Lambertian solve has chosen the pixels
+    sync: Callable[[Tensor], Tensor]
+    world: int
+    rank: int
+
+
+class _Lambertian(NamedTuple):
+    """The Lambertian least-squares start: ``(B, 3, H, W)`` unit normals and albedo."""
+
+    normal: Tensor
+    diffuse: Tensor
+
+
+class _Views(NamedTuple):
+    """The renders of the refinement: each observation lit by its own light, seen by an orthographic camera."""
+
+    per_image: Lights  # B * K sets of one directional light
+    position: Tensor  # (1, 3, H, W) zeros: directional lights and an orthographic view need no surface points
+    shade_kw: dict[str, Any]
+    pixel: Grouping  # k_d: one row per pixel of a view
+    per_view: Grouping  # k_s and alpha: one row per view
+
+    def images(self, per_view_map: Tensor) -> Tensor:
+        """A ``(B, C, H, W)`` map of the views -> ``(B * K, C, H, W)``, one per observation."""
+        return per_view_map.repeat_interleave(self.pixel.repeat, 0)
+
+    def material(self, theta: Mapping[str, Tensor]) -> Material:
+        """The material of the parameters: ``k_d`` per pixel, ``k_s`` and alpha per view, no ambient term."""
+        return Material(0.0, to_positive(theta["diffuse"]), self.per_view.gather(to_positive(theta["specular"])),
+                        self.per_view.gather(to_alpha(theta["shininess"])))
+
+
+def _observations(observed: Tensor, lights: Lights, view_direction: Tensor, mask: Tensor | None,
+                  run: FitOptions) -> _Observations:
+    """Check the data (:func:`_check_lights_and_view`) and choose the observations to fit (``mask``, non-finite
+    values); the Lambertian start then leaves out the pixels it cannot solve."""
     check_tensor(observed, "observed")
     check_shape(observed, "observed", ["B", "K", 3, "H", "W"])
     batch, k_images, _, height, width = observed.shape
+    sync, world, rank = _check_lights_and_view(observed, lights, view_direction, run.process_group)
+    device, dtype = observed.device, observed.dtype
+    flat = observed.reshape(batch * k_images, 3, height, width)
+    valid = torch.ones(batch, 1, height, width, dtype=torch.bool, device=device)
+    if mask is not None:
+        if not isinstance(mask, Tensor):
+            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
+        if mask.dim() != 4 or tuple(mask.shape[1:]) != (1, height, width) or mask.shape[0] not in (1, batch):
+            raise ValueError(f"mask: expected shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")
+        valid = valid & (mask != 0)
+    valid_obs = finite_weight(flat, valid.repeat_interleave(k_images, 0), run.nan_policy)
+    target = torch.where(valid_obs, flat, torch.zeros((), dtype=dtype, device=device))
+    return _Observations(target, valid_obs.to(dtype), valid_obs, valid, k_images, 0.0, sync, world, rank)
+
+
+def _check_lights_and_view(observed: Tensor, lights: Lights, view_direction: Tensor,
+                           process_group: Any) -> tuple[Callable[[Tensor], Tensor], int, int]:
+    """One directional light per image of ``observed`` ``(B, K, 3, H, W)`` (3 or more over all processes), and a
+    view direction per view; returns :func:`~.optimization.make_sync` of the process group."""
+    batch, k_images = observed.shape[:2]
     if not isinstance(lights, Lights):
         raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
     sync, world, rank = make_sync(process_group)
@@ -168,122 +266,119 @@ def recover_normals(
         if view_direction.shape[0] not in (1, batch):
             raise ValueError(f"view_direction: batch size {view_direction.shape[0]} does not match observed "
                              f"(batch size {batch})")
-    device, dtype = observed.device, observed.dtype
-    n_obs = batch * k_images
-    flat = observed.reshape(n_obs, 3, height, width)
-    valid = torch.ones(batch, 1, height, width, dtype=torch.bool, device=device)
-    if mask is not None:
-        if not isinstance(mask, Tensor):
-            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
-        if mask.dim() != 4 or tuple(mask.shape[1:]) != (1, height, width) or mask.shape[0] not in (1, batch):
-            raise ValueError(f"mask: expected shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")
-        valid = valid & (mask != 0)
-    valid_obs = finite_weight(flat, valid.repeat_interleave(k_images, 0), nan_policy)
-    weight = valid_obs.to(dtype)
-    target = torch.where(valid_obs, flat, torch.zeros((), dtype=dtype, device=device))
+    return sync, world, rank
 
-    # ------------------------------------------------------------------ Lambertian least squares
-    t_init = time.perf_counter()
+
+def _lambertian_start(obs: _Observations, lights: Lights,
+                      shadow_threshold: float) -> tuple[_Observations, _Lambertian, list[str]]:
+    """The Lambertian least squares (:func:`_lambertian`); the observations narrowed to the pixels it solved,
+    which need 3 lit observations, and the notes on those left out."""
+    n_obs, _, height, width = obs.target.shape
+    batch, k_images = n_obs // obs.k_images, obs.k_images
     res = lights.position.expand(batch, k_images, 4)
     direction = safe_normalize(res[..., :3], dim=-1)  # (B, K, 3)
     intensity = lights.diffuse.expand(batch, k_images, 3)
     with torch.no_grad():
-        lamb_normal, lamb_kd, solved = _lambertian(target.reshape(batch, k_images, 3, height, width),
-                                                  valid_obs.reshape(batch, k_images, 1, height, width),
-                                                  direction, intensity, shadow_threshold, sync)
-    valid_px = valid & solved
-    valid_obs = valid_obs & valid_px.repeat_interleave(k_images, 0)
-    weight = valid_obs.to(dtype)
-    count = float(sync(valid_obs.sum().to(torch.float64) * 3))
+        normal, kd, solved = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
+                                         obs.valid.reshape(batch, k_images, 1, height, width),
+                                         direction, intensity, shadow_threshold, obs.sync)
+    valid_px = obs.pixels & solved
+    valid_obs = obs.valid & valid_px.repeat_interleave(k_images, 0)
+    count = float(obs.sync(valid_obs.sum().to(torch.float64) * 3))
     if count == 0:
         raise ValueError("observed: no pixel has 3 or more lit observations; no normal can be recovered")
     notes: list[str] = []
-    unsolved = int(sync((valid & ~solved).sum()))
+    unsolved = int(obs.sync((obs.pixels & ~solved).sum()))
     if unsolved:
         notes.append(f"{unsolved} pixel(s) have fewer than 3 lit observations and are left at 0")
+    narrowed = obs._replace(weight=valid_obs.to(obs.target.dtype), valid=valid_obs, pixels=valid_px, count=count)
+    return narrowed, _Lambertian(normal, kd), notes
 
+
+def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str]) -> _Views:
+    """The lights split one per observation, the view of each, and the keywords of every render
+    (``shading``: the model, squarings and lambda form)."""
+    n_obs, _, height, width = obs.target.shape
+    batch, k_images = n_obs // obs.k_images, obs.k_images
+    res = lights.position.expand(batch, k_images, 4)
+    intensity = lights.diffuse.expand(batch, k_images, 3)
     per_image = Lights.directional(res[..., :3].reshape(n_obs, 1, 3), intensity.reshape(n_obs, 1, 3),
                                    lights.specular.expand(batch, k_images, 3).reshape(n_obs, 1, 3))
     view = view_direction.reshape(-1, 3).expand(batch, 3).repeat_interleave(k_images, 0)
-    position = torch.zeros(1, 3, height, width, dtype=dtype, device=device)
+    position = torch.zeros(1, 3, height, width, dtype=obs.target.dtype, device=obs.target.device)
+    model, squarings, lambda_form = shading
     shade_kw = {"view_direction": view, "model": model, "squarings": squarings, "lambda_form": lambda_form,
-                "mask": valid_obs}
+                "mask": obs.valid}
+    return _Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
+                  Grouping.make("object", batch, k_images, height, width))
 
-    def images(normal: Tensor) -> Tensor:
-        return normal.repeat_interleave(k_images, 0)
 
-    pixel = Grouping.make("pixel", batch, k_images, height, width)
-    per_view = Grouping.make("object", batch, k_images, height, width)
-    signature = {"shape": list(observed.shape), "model": model, "optimizer": optimizer}
-    resume_state = load_checkpoint(resume, "normals", signature) if resume is not None else None
-    if resume_state is None:
-        # Specular start: with the Lambertian normals fixed, k_d per pixel and k_s, alpha per view by the same
-        # variable projection as fit_material.
-        with torch.no_grad():
-            n_img = images(lamb_normal)
-            diffuse_basis = shade_terms(n_img, position, None, per_image, Material(0.0, 1.0, 0.0, 1.0),
-                                        **shade_kw).diffuse
-            groups = {"diffuse": pixel, "specular": per_view}
+def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
+                    alpha_range: tuple[float, float]) -> dict[str, Tensor]:
+    """The parameters the refinement starts from: the Lambertian normals and albedo, and k_s, alpha per view by
+    the variable projection of fit_material with those normals held."""
+    dtype, per_view = obs.target.dtype, views.per_view
+    target, weight, sync = obs.target, obs.weight, obs.sync
+    with torch.no_grad():
+        n_img = views.images(lamb.normal)
+        diffuse_basis = shade_terms(n_img, views.position, None, views.per_image, Material(0.0, 1.0, 0.0, 1.0),
+                                    **views.shade_kw).diffuse
+        groups = {"diffuse": views.pixel, "specular": per_view}
 
-            def solve(alpha_rows: Tensor):
-                spec = shade_terms(n_img, position, None, per_image,
-                                   Material(0.0, 0.0, 1.0, per_view.gather(alpha_rows.reshape(-1, 1).to(dtype))),
-                                   **shade_kw).specular
-                bases = {"diffuse": diffuse_basis, "specular": spec}
-                return solve_constants(target, weight, bases, groups, sync=sync), bases
+        def solve(alpha_rows: Tensor):
+            spec = shade_terms(n_img, views.position, None, views.per_image,
+                               Material(0.0, 0.0, 1.0, per_view.gather(alpha_rows.reshape(-1, 1).to(dtype))),
+                               **views.shade_kw).specular
+            bases = {"diffuse": diffuse_basis, "specular": spec}
+            return solve_constants(target, weight, bases, groups, sync=sync), bases
 
-            def evaluate(alpha_rows: Tensor) -> Tensor:
-                tables, bases = solve(alpha_rows)
-                return residual_per_group(target, weight, bases, groups, tables, per_view, sync)
+        def evaluate(alpha_rows: Tensor) -> Tensor:
+            tables, bases = solve(alpha_rows)
+            return residual_per_group(target, weight, bases, groups, tables, per_view, sync)
 
-            alpha, _ = search_alpha(evaluate, batch, alpha_range, device=device)
-            tables, _ = solve(alpha)
-        theta = {
-            "normal": lamb_normal.clone(),
-            "diffuse": from_positive(lamb_kd.double()).to(dtype),
-            "specular": from_positive(tables["specular"]).to(dtype),
-            "shininess": from_alpha(alpha.reshape(-1, 1)).to(dtype),
-        }
-    else:
-        theta = {k: v.to(device) for k, v in resume_state["theta"].items()}
-    init_seconds = time.perf_counter() - t_init
+        alpha, _ = search_alpha(evaluate, per_view.size, alpha_range, device=target.device)
+        tables, _ = solve(alpha)
+    return {
+        "normal": lamb.normal.clone(),
+        "diffuse": from_positive(lamb.diffuse.double()).to(dtype),
+        "specular": from_positive(tables["specular"]).to(dtype),
+        "shininess": from_alpha(alpha.reshape(-1, 1)).to(dtype),
+    }
 
-    def material_of(th) -> Material:
-        return Material(0.0, to_positive(th["diffuse"]), per_view.gather(to_positive(th["specular"])),
-                        per_view.gather(to_alpha(th["shininess"])))
+
+def _objective(views: _Views, obs: _Observations, theta: dict[str, Tensor]) -> Objective:
+    """The parameters to refine and the squared error of their render."""
 
     def loss_fn(th) -> tuple[Tensor, Tensor]:
-        m = material_of(th)
-        m = Material(0.0, images(m.diffuse), m.specular, m.shininess)
-        prediction = shade(images(th["normal"]), position, None, per_image, m, **shade_kw)
-        local = (((prediction - target) ** 2) * weight).double().sum()  # float64: see fit_material
-        total = sync(local.detach()) / count
-        return local * (world / count), total
+        m = views.material(th)
+        m = Material(0.0, views.images(m.diffuse), m.specular, m.shininess)
+        prediction = shade(views.images(th["normal"]), views.position, None, views.per_image, m, **views.shade_kw)
+        local = (((prediction - obs.target) ** 2) * obs.weight).double().sum()  # float64: see fit_material
+        total = obs.sync(local.detach()) / obs.count
+        return local * (obs.world / obs.count), total
 
-    objective = Objective(theta, loss_fn)
-    setup_seconds = time.perf_counter() - t_start
-    user_callback = None
-    if callback is not None:
-        def user_callback(iteration: int, value: float) -> bool | None:
-            current = torch.where(valid_px, safe_normalize(objective.theta["normal"].detach(), dim=1), 0.0)
-            return callback(iteration, value, current)
+    return Objective(theta, loss_fn)
 
-    outcome = run_optimizer(
-        objective, optimizer=optimizer, steps=steps, lr=lr, tol=tol,
-        floor=rounding_floor(target, weight, count, sync), progress=progress, desc="recover_normals",
-        callback=user_callback, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
-        checkpoint_info=("normals", signature, {}), resume_state=resume_state, process_group=process_group,
-        rank=rank)
-    final = objective.values()
+
+def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
+    """The parameters' normals made unit, 0 outside the solved pixels."""
+    return torch.where(solved, safe_normalize(normal, dim=1), 0.0)
+
+
+def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _Lambertian, outcome: Outcome,
+            notes: list[str], seconds: tuple[float, float]) -> NormalFit:
+    """The refined parameters as a :class:`NormalFit`; ``seconds``: (setup, start) before the refinement."""
+    setup_seconds, init_seconds = seconds
     with torch.no_grad():
-        normal = torch.where(valid_px, safe_normalize(final["normal"], dim=1), 0.0)
-        material = material_of(final)
-        material = Material(0.0, torch.where(valid_px, material.diffuse, 0.0), material.specular, material.shininess)
+        normal = _unit_normals(final["normal"], obs.pixels)
+        material = views.material(final)
+        material = Material(0.0, torch.where(obs.pixels, material.diffuse, 0.0), material.specular,
+                            material.shininess)
     return NormalFit(
-        normal=normal, material=material, lambertian_normal=lamb_normal, lambertian_diffuse=lamb_kd,
-        solved=valid_px, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
+        normal=normal, material=material, lambertian_normal=lamb.normal, lambertian_diffuse=lamb.diffuse,
+        solved=obs.pixels, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
         iterations=outcome.iterations, seconds=setup_seconds + outcome.seconds, init_seconds=init_seconds,
-        optimizer=optimizer, status=outcome.status, message=outcome.message, notes=notes,
+        optimizer=outcome.optimizer, status=outcome.status, message=outcome.message, notes=notes,
         resumed_from=outcome.resumed_from)
 
 

@@ -17,13 +17,16 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["OPTIMIZERS", "Objective", "Outcome", "run_optimizer", "load_checkpoint", "make_sync", "rounding_floor"]
+if TYPE_CHECKING:
+    from .options import FitOptions
 
-OPTIMIZERS = ("auto", "lbfgs", "adam")
+__all__ = ["Objective", "Outcome", "Job", "run_optimizer", "load_checkpoint", "make_sync", "rounding_floor"]
+
 CHECKPOINT_FORMAT = "torchphong.fit/1"
 
 
@@ -107,20 +110,20 @@ def _make_optimizer(name: str, params, lr: float | None) -> torch.optim.Optimize
     return torch.optim.Adam(params, lr=0.02 if lr is None else lr)
 
 
-def save_checkpoint(path: str | Path, kind: str, signature: dict, objective: Objective, optimizer, outcome: Outcome,
-                    extra: dict) -> None:
+def save_checkpoint(path: str | Path, job: Job, objective: Objective, optimizer: torch.optim.Optimizer,
+                    outcome: Outcome) -> None:
     """Plain tensors and Python scalars only, so that ``torch.load(weights_only=True)`` reads it back."""
     state = {
         "format": CHECKPOINT_FORMAT,
-        "kind": kind,
-        "signature": signature,
+        "kind": job.kind,
+        "signature": job.signature,
         "theta": objective.values(),
         "optimizer": optimizer.state_dict(),
         "iteration": outcome.iterations,
         "loss_history": torch.tensor(outcome.loss_history, dtype=torch.float64),
         "seconds": outcome.seconds,
         "optimizer_name": outcome.optimizer,
-        **extra,
+        **job.extra,
     }
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
@@ -144,44 +147,45 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict) -> dict:
     return state
 
 
-def run_optimizer(
-    objective: Objective,
-    *,
-    optimizer: str,
-    steps: int,
-    lr: float | None,
-    tol: float,
-    floor: float,
-    progress: bool,
-    desc: str,
-    callback: Callable[[int, float], bool | None] | None,
-    checkpoint: str | Path | None,
-    checkpoint_every: int,
-    checkpoint_info: tuple[str, dict, dict] | None,
-    resume_state: dict | None,
-    process_group,
-    rank: int,
-) -> Outcome:
-    """Refine ``objective.theta`` for up to ``steps`` iterations (counted from the start of the fit).
+class Job(NamedTuple):
+    """What one fit hands :func:`run_optimizer` beside its (resolved) :class:`~.options.FitOptions`."""
 
-    Stops early when the loss is at most ``floor`` (what rounding alone leaves), when the loss changed by at
-    most ``tol`` (relative) in 3 iterations in a row, when
-    ``callback(iteration, loss)`` returns True, or when the loss is not finite: then the last parameters whose
-    loss was finite are kept and the outcome says so.
+    kind: str
+    """``"material"`` or ``"normals"``: what its checkpoints hold, checked on resume."""
+    desc: str
+    """The progress bar's label."""
+    signature: dict
+    """What a checkpoint must match to be resumed by this fit (see :func:`load_checkpoint`)."""
+    extra: dict
+    """Saved with every checkpoint (e.g. the start, which a resumed fit reports)."""
+    floor: float
+    """The loss below which there is nothing left to gain (:func:`rounding_floor`)."""
+    rank: int
+    """This process's rank (0 without a process group): only rank 0 shows progress and writes checkpoints."""
+    resume_state: dict | None
+    """A loaded checkpoint to continue from, or ``None``."""
+    current: Callable[[dict[str, Tensor]], object]
+    """Parameters -> what the user's callback receives as its third argument."""
+
+
+def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcome:
+    """Refine ``objective.theta`` for up to ``options.steps`` iterations (counted from the start of the fit).
+
+    Stops early when the loss is at most ``job.floor`` (what rounding alone leaves), when the loss changed by
+    at most ``options.tol`` (relative) in 3 iterations in a row, when the callback returns True, or when the
+    loss is not finite: then the last parameters whose loss was finite are kept and the outcome says so.
+    ``options`` must be resolved (:meth:`~.options.FitOptions.resolve`): a concrete optimiser and steps.
     """
     from tqdm.auto import tqdm
 
-    outcome = Outcome(optimizer=optimizer)
+    outcome = Outcome(optimizer=options.optimizer)
     model: nn.Module = objective
-    if process_group is not None:
-        model = nn.parallel.DistributedDataParallel(objective, process_group=process_group)
-    opt = _make_optimizer(optimizer, list(objective.theta.values()), lr)
-    if resume_state is not None:
-        objective.assign({k: v.to(p) for k, v in resume_state["theta"].items() for p in [objective.theta[k]]})
-        opt.load_state_dict(resume_state["optimizer"])
-        outcome.loss_history = [float(x) for x in resume_state["loss_history"]]
-        outcome.iterations = outcome.resumed_from = int(resume_state["iteration"])
-        outcome.seconds = float(resume_state["seconds"])
+    if options.process_group is not None:
+        model = nn.parallel.DistributedDataParallel(objective, process_group=options.process_group)
+    opt = _make_optimizer(options.optimizer, list(objective.theta.values()), options.lr)
+    if job.resume_state is not None:
+        _restore(job.resume_state, objective, opt, outcome)
+    callback = _iteration_callback(options.callback, objective, job.current)
 
     def closure() -> Tensor:
         opt.zero_grad(set_to_none=False)
@@ -192,8 +196,9 @@ def run_optimizer(
     last_good = objective.values()
     quiet = 0
     start = time.perf_counter() - outcome.seconds
-    bar = tqdm(total=steps, initial=min(outcome.iterations, steps), desc=desc, disable=not progress or rank != 0,
-               leave=False, dynamic_ncols=True)
+    steps = options.steps
+    bar = tqdm(total=steps, initial=min(outcome.iterations, steps), desc=job.desc,
+               disable=not options.progress or job.rank != 0, leave=False, dynamic_ncols=True)
     try:
         while outcome.iterations < steps:
             before = objective.values()
@@ -210,37 +215,18 @@ def run_optimizer(
             outcome.iterations += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.3e}", refresh=False)
-            if checkpoint is not None and checkpoint_info is not None and rank == 0 and \
-                    outcome.iterations % max(checkpoint_every, 1) == 0:
+            if options.checkpoint is not None and job.rank == 0 and \
+                    outcome.iterations % max(options.checkpoint_every, 1) == 0:
                 outcome.seconds = time.perf_counter() - start
-                kind, signature, extra = checkpoint_info
-                save_checkpoint(checkpoint, kind, signature, objective, opt, outcome, extra)
+                save_checkpoint(options.checkpoint, job, objective, opt, outcome)
             if callback is not None and callback(outcome.iterations, loss):
                 outcome.status, outcome.message = "callback", "stopped by the callback"
                 break
-            if loss <= floor:
-                outcome.status = "converged"
-                outcome.message = f"loss {loss:.3e} reached the rounding floor of the data type ({floor:.1e})"
+            quiet = quiet + 1 if prev is not None and abs(prev - loss) <= options.tol * max(abs(prev), 1e-300) else 0
+            if _converged(outcome, loss, job.floor, quiet, options.tol):
                 break
-            if prev is not None and abs(prev - loss) <= tol * max(abs(prev), 1e-300):
-                quiet += 1
-                if quiet >= 3:
-                    outcome.status = "converged"
-                    # (for L-BFGS this includes a stalled line search, which finds no decrease either)
-                    outcome.message = f"loss changed by at most {tol:g} (relative) in 3 iterations"
-                    break
-            else:
-                quiet = 0
-        # The parameters after the last step have not been evaluated yet: make sure they are finite.
         if outcome.status != "nan":
-            with torch.no_grad():
-                _, total = objective()
-            outcome.final_loss = float(total)
-            if not math.isfinite(outcome.final_loss) or not _finite(objective.values()):
-                objective.assign(last_good)
-                outcome.status = "nan"
-                outcome.message = "loss became non-finite after the last step; kept the previous parameters"
-                outcome.final_loss = outcome.loss_history[-1] if outcome.loss_history else math.nan
+            _check_last(objective, outcome, last_good)
         if outcome.status == "max_steps":
             outcome.message = f"ran the {steps} iterations asked for"
     finally:
@@ -248,7 +234,55 @@ def run_optimizer(
     outcome.seconds = time.perf_counter() - start
     if outcome.status == "nan":
         warnings.warn(f"fit stopped: {outcome.message}", RuntimeWarning, stacklevel=3)
-    if checkpoint is not None and checkpoint_info is not None and rank == 0:
-        kind, signature, extra = checkpoint_info
-        save_checkpoint(checkpoint, kind, signature, objective, opt, outcome, extra)
+    if options.checkpoint is not None and job.rank == 0:
+        save_checkpoint(options.checkpoint, job, objective, opt, outcome)
     return outcome
+
+
+def _restore(state: dict, objective: Objective, opt: torch.optim.Optimizer, outcome: Outcome) -> None:
+    """Continue from a checkpoint: its parameters, optimiser state, history, iteration count and seconds."""
+    objective.assign({k: v.to(p) for k, v in state["theta"].items() for p in [objective.theta[k]]})
+    opt.load_state_dict(state["optimizer"])
+    outcome.loss_history = [float(x) for x in state["loss_history"]]
+    outcome.iterations = outcome.resumed_from = int(state["iteration"])
+    outcome.seconds = float(state["seconds"])
+
+
+def _iteration_callback(user: Callable[..., bool | None] | None, objective: Objective,
+                        current: Callable[[dict[str, Tensor]], object]) -> Callable[[int, float], bool | None] | None:
+    """The user's ``callback(iteration, loss, current)`` as the loop's ``(iteration, loss)``."""
+    if user is None:
+        return None
+
+    def callback(iteration: int, value: float) -> bool | None:
+        return user(iteration, value, current(objective.values()))
+
+    return callback
+
+
+def _converged(outcome: Outcome, loss: float, floor: float, quiet: int, tol: float) -> bool:
+    """Whether to stop after an iteration: the loss reached the rounding floor, or it was ``quiet`` (changed by at
+    most ``tol``) 3 iterations in a row; says why in ``outcome``."""
+    if loss <= floor:
+        outcome.status = "converged"
+        outcome.message = f"loss {loss:.3e} reached the rounding floor of the data type ({floor:.1e})"
+        return True
+    if quiet >= 3:
+        outcome.status = "converged"
+        # (for L-BFGS this includes a stalled line search, which finds no decrease either)
+        outcome.message = f"loss changed by at most {tol:g} (relative) in 3 iterations"
+        return True
+    return False
+
+
+def _check_last(objective: Objective, outcome: Outcome, last_good: dict[str, Tensor]) -> None:
+    """The parameters after the last step have not been evaluated yet: their loss is the final one, and if it
+    (or they) are not finite, the previous parameters are restored."""
+    with torch.no_grad():
+        _, total = objective()
+    outcome.final_loss = float(total)
+    if not math.isfinite(outcome.final_loss) or not _finite(objective.values()):
+        objective.assign(last_good)
+        outcome.status = "nan"
+        outcome.message = "loss became non-finite after the last step; kept the previous parameters"
+        outcome.final_loss = outcome.loss_history[-1] if outcome.loss_history else math.nan

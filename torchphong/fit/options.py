@@ -1,0 +1,139 @@
+"""The options every fit shares: optimiser, iterations, stopping, progress, callback, checkpoints, DDP, NaNs.
+
+:class:`FitOptions` holds them; :func:`~torchphong.fit.fit_material` and :func:`~torchphong.fit.recover_normals`
+take one as ``options=`` or the same names as keywords. :func:`merge_options` turns either form into one
+:class:`FitOptions`, and :meth:`FitOptions.resolve` checks it and fills in the defaults of the fit at hand, once,
+before any work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+from .inputs import NAN_POLICIES, check_choice, check_steps
+
+__all__ = ["FitOptions", "FitDefaults", "merge_options", "UNSET"]
+
+
+class _Unset(enum.Enum):
+    """The default of a fit's option keywords: tells "not given" apart from every value a user may pass."""
+
+    UNSET = "unset"
+
+    def __repr__(self) -> str:
+        return "<FitOptions default>"
+
+
+UNSET = _Unset.UNSET
+Unset = Literal[_Unset.UNSET]
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    r"""How a fit runs: the options :func:`~torchphong.fit.fit_material` and :func:`~torchphong.fit.recover_normals`
+    share, as one value to pass around (``options=``), reuse between fits or vary with
+    :func:`dataclasses.replace`.
+
+    ``None`` in ``optimizer``, ``steps`` and ``lr`` means the default of the fit it is given to, since the two
+    fits differ there. The fields are checked when a fit starts, before any work, against that fit's choices
+    (``recover_normals`` has no ``"auto"``), with the messages of the keywords.
+
+    Args:
+        optimizer: ``"lbfgs"``, ``"adam"`` or, for ``fit_material`` only, ``"auto"`` (L-BFGS, or Adam for the
+            L1 loss). Default ``None``: ``"auto"`` for ``fit_material``, ``"adam"`` for ``recover_normals``.
+        steps: refinement iterations at most, >= 0 (0 returns the start). Default ``None``: 100 (L-BFGS) or 500
+            (Adam) for ``fit_material``, 150 (L-BFGS) or 600 (Adam) for ``recover_normals``.
+        lr: the optimiser's step size. Default ``None``: 1 for L-BFGS, 0.02 for Adam in ``fit_material`` and
+            0.01 for Adam in ``recover_normals``.
+        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row. Default 1e-9.
+        progress: show a ``tqdm`` progress bar with the current loss. Default True.
+        callback: ``callback(iteration, loss, current)`` after every iteration, ``current`` the fit's
+            :class:`~torchphong.Material` (``fit_material``) or ``(B, 3, H, W)`` unit normals
+            (``recover_normals``); returning True stops the fit. Default ``None``.
+        checkpoint: file to save the fit to every ``checkpoint_every`` iterations and at the end (plain tensors,
+            read with ``weights_only=True``). Default ``None`` (no checkpoints).
+        checkpoint_every: iterations between checkpoints. Default 25.
+        resume: a checkpoint file of the same fit to continue from (the start is skipped). Default ``None``.
+        process_group: a ``torch.distributed`` process group: every process passes its own images and the fit
+            is that of all images together (DDP). Default ``None`` (one process).
+        nan_policy: ``"raise"`` (a ``ValueError`` for NaN or Inf in fitted pixels of the images) or ``"mask"``
+            (leave those pixels out). Default ``"raise"``.
+
+    Example:
+        >>> import torch
+        >>> import torchphong as tp
+        >>> from torchphong.synthetic import sphere_gbuffer
+        >>> g = sphere_gbuffer(16, 16)
+        >>> lights = tp.Lights.directional(torch.tensor([[[1.0, 1.0, 1.0], [-1.0, 0.5, 1.0]]]),
+        ...                                torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+        >>> image = tp.shade(g.normal, g.position, torch.zeros(3), lights, tp.Material(0.0, 0.6, 0.3, 20.0),
+        ...                  mask=g.mask)
+        >>> quick = tp.fit.FitOptions(steps=5, progress=False)
+        >>> fit = tp.fit.fit_material(image, g.normal, g.position, torch.zeros(3), lights, mask=g.mask,
+        ...                           options=quick)
+        >>> fit.optimizer, fit.iterations <= 5
+        ('lbfgs', True)
+        >>> tp.fit.fit_material(image, g.normal, g.position, torch.zeros(3), lights,
+        ...                     options=tp.fit.FitOptions(steps=-1))
+        Traceback (most recent call last):
+        ...
+        ValueError: steps: expected >= 0, got -1
+    """
+
+    optimizer: str | None = None
+    steps: int | None = None
+    lr: float | None = None
+    tol: float = 1e-9
+    progress: bool = True
+    callback: Callable[..., bool | None] | None = None
+    checkpoint: str | Path | None = None
+    checkpoint_every: int = 25
+    resume: str | Path | None = None
+    process_group: Any = None
+    nan_policy: str = "raise"
+
+    def resolve(self, defaults: FitDefaults, auto: str = "lbfgs") -> FitOptions:
+        """These options checked, with ``optimizer`` (``"auto"`` -> ``auto``), ``steps`` and ``lr`` made the
+        fit's defaults where they are ``None``: the one place a fit checks its options."""
+        name = defaults.optimizer if self.optimizer is None else self.optimizer
+        check_choice(name, "optimizer", defaults.optimizers)
+        check_choice(self.nan_policy, "nan_policy", NAN_POLICIES)
+        name = auto if name == "auto" else name
+        steps = defaults.steps[name] if self.steps is None else self.steps
+        check_steps(steps)
+        lr = defaults.lr.get(name) if self.lr is None else self.lr
+        return dataclasses.replace(self, optimizer=name, steps=steps, lr=lr)
+
+
+class FitDefaults(NamedTuple):
+    """What one fit takes for the :class:`FitOptions` left at ``None``, and the optimisers it accepts."""
+
+    optimizers: tuple[str, ...]
+    """The accepted values of ``optimizer``."""
+    optimizer: str
+    """The default optimiser (may be ``"auto"``, which :meth:`FitOptions.resolve` resolves)."""
+    steps: Mapping[str, int]
+    """Optimiser -> default iterations."""
+    lr: Mapping[str, float]
+    """Optimiser -> default step size; one not in it gets ``None``, the optimiser's own (:mod:`.optimization`)."""
+
+
+def merge_options(fit: str, options: FitOptions | None, keywords: Mapping[str, object]) -> FitOptions:
+    """The options of a call: ``options``, or the option keywords it was given (those not left at
+    :data:`UNSET`) as :class:`FitOptions`; both at once is an error naming the keywords, since neither can
+    quietly win."""
+    given = {name: value for name, value in keywords.items() if value is not UNSET}
+    if options is None:
+        return FitOptions(**given)
+    if not isinstance(options, FitOptions):
+        raise TypeError(f"options: expected torchphong.fit.FitOptions, got {type(options).__name__}")
+    if given:
+        names = ", ".join(given)
+        raise TypeError(f"{fit}: got options= and the keyword(s) {names}, which are fields of FitOptions; "
+                        f"give them in one place (e.g. dataclasses.replace(options, {next(iter(given))}=...))")
+    return options
