@@ -363,6 +363,142 @@ class TestFromMesh:
             from_mesh(sphere, PinholeCamera(cam.intrinsics, cam.extrinsics, cam.height * 0, cam.width))
 
 
+class TestUnusableGeometry:
+    """Faces with NaN, Inf or huge vertices, unusable meshes and folders: the same answer from both backends."""
+
+    @staticmethod
+    def spoiled(value: float, vertices=(5,)) -> tuple[trimesh.Trimesh, trimesh.Trimesh, np.ndarray]:
+        clean = trimesh.creation.icosphere(2)
+        v = clean.vertices.copy()
+        v[list(vertices)] = value
+        dropped = np.flatnonzero(np.isin(clean.faces, vertices).any(1))
+        return clean, trimesh.Trimesh(v, clean.faces, process=False), dropped
+
+    @pytest.mark.parametrize("backend", sorted({*BACKENDS, "numpy"}))
+    @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, 1e300, 2e18])
+    def test_faces_dropped_with_a_warning(self, backend, value):
+        clean, bad, dropped = self.spoiled(value)
+        cam = look_at((0.0, 0.0, 4.0), height=11, width=11, fov_degrees=30, dtype=torch.float64)
+        ref = from_mesh(clean, cam, backend=backend)
+        with pytest.warns(RuntimeWarning, match=r"meshes\[0\]: dropped 5 of 320 faces"):
+            g = from_mesh(bad, cam, backend=backend)
+        # Embree used to see nothing at all: now the mesh is there, only the dropped faces are missing
+        seen = ref.mask & ~torch.isin(ref.face_index, torch.from_numpy(dropped))
+        assert int(seen.sum()) > 60 and bool(g.mask[seen].all())
+        torch.testing.assert_close(g.position * seen, ref.position * seen, rtol=0, atol=1e-5)
+        # face_index counts the faces of the mesh as given, and never names a dropped face
+        hit = g.face_index[g.mask]
+        assert bool(((hit >= 0) & (hit < 320)).all()) and not bool(torch.isin(hit, torch.from_numpy(dropped)).any())
+        assert bool(torch.isfinite(g.position).all() and torch.isfinite(g.normal).all())
+        torch.testing.assert_close(g.normal.norm(dim=1)[g.mask[:, 0]], torch.ones(int(g.mask.sum())))
+
+    def test_clean_mesh_is_untouched(self, recwarn):
+        clean, _, _ = self.spoiled(np.nan)
+        cam = look_at((0.0, 0.0, 4.0), height=9, width=9, fov_degrees=30)
+        g = from_mesh(clean, cam)
+        assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+        assert int(g.mask.sum()) > 0
+
+    @pytest.mark.parametrize("backend", sorted({*BACKENDS, "numpy"}))
+    @pytest.mark.parametrize("value", [np.nan, np.inf, 1e300, -1e19])
+    def test_no_usable_face_is_an_error(self, backend, value):
+        clean, bad, _ = self.spoiled(value, vertices=range(len(trimesh.creation.icosphere(2).vertices)))
+        cam = look_at((0.0, 0.0, 4.0), height=8, width=8)
+        with pytest.raises(ValueError, match=r"meshes\[1\]: expected finite vertex coordinates of magnitude at most"):
+            from_mesh([clean, bad], cam, backend=backend)
+        with pytest.raises(ValueError, match=r"meshes\[0\]: .*NaN, Inf or larger"):
+            load_meshes([bad])
+
+    @pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")  # trimesh's own load
+    def test_unusable_geometry_in_a_file_is_named(self, tmp_path):
+        _, bad, _ = self.spoiled(1e300, vertices=range(len(trimesh.creation.icosphere(2).vertices)))
+        path = tmp_path / "huge.obj"
+        bad.export(path)
+        with pytest.raises(ValueError, match=r"meshes\[0\] \(huge.obj\): expected finite"):
+            load_meshes(path)
+
+    def test_folder_is_not_a_mesh(self, tmp_path):
+        cam = look_at((0.0, 0.0, 4.0), height=8, width=8)
+        with pytest.raises(ValueError, match="expected a mesh file, got the folder"):
+            from_mesh(tmp_path, cam)
+        with pytest.raises(ValueError, match=r"meshes\[1\]: expected a mesh file, got the folder"):
+            load_meshes([trimesh.creation.box(), str(tmp_path)])
+        with pytest.raises(ValueError, match="does not exist"):  # a missing file is still reported as such
+            load_meshes(tmp_path / "missing.obj")
+
+
+class TestUnusableCamera:
+    @pytest.mark.parametrize("name", ["eye", "target", "up"])
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e300])
+    def test_look_at_non_finite(self, name, value):
+        args = {"eye": (0.0, 0.0, 4.0), "target": (0.0, 0.0, 0.0), "up": (0.0, 1.0, 0.0)}
+        args[name] = (value, 0.0, 1.0)
+        with pytest.raises(ValueError, match=f"^{name}: expected finite coordinates in torch.float32"):
+            look_at(**args)
+
+    def test_look_at_non_finite_in_a_batch(self):
+        with pytest.raises(ValueError, match="eye: expected finite"):
+            look_at(torch.tensor([[0.0, 0.0, 4.0], [math.nan, 0.0, 4.0]]))
+
+    @pytest.mark.parametrize("kwargs,match", [
+        ({"up": (0.0, 0.0, 0.0)}, "up: expected a non-zero direction"),
+        ({"up": (0.0, 0.0, 1.0)}, "up not parallel"),
+        ({"up": (0.0, 0.0, -3.0)}, "up not parallel"),
+        ({"up": (1e-8, 0.0, 1.0)}, "up not parallel"),  # parallel up to rounding: the right axis is noise
+        ({"target": (0.0, 0.0, 4.0)}, "expected target != eye"),
+    ])
+    def test_look_at_degenerate(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            look_at((0.0, 0.0, 4.0), **kwargs)
+
+    def test_look_at_overflow(self):
+        with pytest.raises(ValueError, match="overflow"):
+            look_at((1e30, 0.0, 4.0))  # finite in float32, but its squared length is not
+        with pytest.raises(ValueError, match="overflow"):
+            look_at((1e300, 0.0, 4.0), dtype=torch.float64)
+        assert look_at((1e15, 0.0, 4.0), dtype=torch.float64).batch_size == 1  # large but fine
+
+    @staticmethod
+    def cameras():
+        cam = look_at((0.0, 0.0, 4.0), height=8, width=8)
+        k, e = cam.intrinsics, cam.extrinsics
+
+        def with_(t: torch.Tensor, index, value) -> torch.Tensor:
+            t = t.clone()
+            t[index] = value
+            return t
+
+        return cam, {
+            "nan extrinsics": (k, with_(e, (0, 0, 3), math.nan), "finite extrinsics"),
+            "inf extrinsics": (k, with_(e, (0, 2, 3), math.inf), "finite extrinsics"),
+            "nan intrinsics": (with_(k, (0, 0, 2), math.nan), e, "finite intrinsics"),
+            "zero extrinsics": (k, torch.zeros(1, 4, 4), "R a rotation"),
+            "singular rotation": (k, with_(e, (0, 2, slice(0, 3)), 0.0), "R a rotation"),
+            "scaled rotation": (k, with_(e, (0, slice(0, 3), slice(0, 3)), 2 * e[0, :3, :3]), "R a rotation"),
+            "projective row": (k, with_(e, (0, 3, 2), 0.5), "bottom row"),
+        }
+
+    @pytest.mark.parametrize("case", ["nan extrinsics", "inf extrinsics", "nan intrinsics", "zero extrinsics",
+                                      "singular rotation", "scaled rotation", "projective row"])
+    def test_bad_camera_is_an_error(self, case):
+        cam, cases = self.cameras()
+        k, e, match = cases[case]
+        bad = PinholeCamera(k, e, cam.height, cam.width)
+        for fn in (check_camera, lambda c: from_mesh(trimesh.creation.icosphere(1), c),
+                   lambda c: from_depth(torch.ones(1, 1, 8, 8), c)):
+            with pytest.raises(ValueError, match=f"camera: expected {match}" if "finite" in match else match):
+                fn(bad)
+
+    def test_rounded_rotation_passes(self):
+        cam = look_at((1.0, 2.0, 4.0), height=8, width=8, dtype=torch.float64)
+        rounded = PinholeCamera(cam.intrinsics, cam.extrinsics.round(decimals=6), cam.height, cam.width)
+        assert check_camera(rounded) == (8, 8)
+        single = look_at((1.0, 2.0, 4.0), height=8, width=8)
+        for low in (torch.float16, torch.bfloat16):  # stored once in low precision, read back as float32
+            assert check_camera(PinholeCamera(*(x.to(low).float() for x in (single.intrinsics, single.extrinsics)),
+                                              single.height, single.width)) == (8, 8)
+
+
 # ---------------------------------------------------------------------------------------------------- from_depth
 
 

@@ -13,6 +13,7 @@ Every source returns world-frame positions and unit normals facing the side the 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,10 @@ NORMALS = ("smooth", "flat", "auto")
 
 # normals="auto" smooths across edges whose faces meet at less than this angle and keeps sharper edges.
 CREASE_DEGREES = 30.0
+
+# Vertex coordinates beyond this magnitude count as unusable, like NaN and Inf: Embree intersects in float32 and
+# the shading squares lengths in float32 (largest about 3.4e38), so larger values overflow to inf on the way.
+MAX_COORDINATE = 1e18
 
 # What from_mesh shades a mesh with when no material is given (its colours, if any, modulate the diffuse).
 DEFAULT_MATERIAL = Material(ambient=0.1, diffuse=0.8, specular=0.3, shininess=32.0)
@@ -158,7 +163,8 @@ def load_meshes(sources: Any) -> list[trimesh.Trimesh]:
         One ``trimesh.Trimesh`` per geometry, in order.
 
     Raises:
-        ValueError: a file that does not exist or trimesh cannot read, or a mesh without triangles.
+        ValueError: a file that does not exist or trimesh cannot read, a folder, a mesh without triangles, or a
+            mesh without one face whose vertices are finite and at most ``MAX_COORDINATE`` (1e18) in magnitude.
 
     Example:
         >>> import trimesh
@@ -182,6 +188,8 @@ def _load_one(source: Any, name: str) -> list[trimesh.Trimesh]:
     trimesh = _trimesh()
     if isinstance(source, (str, Path)):
         path = Path(source)
+        if path.is_dir():
+            raise ValueError(f"{name}: expected a mesh file, got the folder {str(path)!r}")
         if not path.is_file():
             raise ValueError(f"{name}: mesh file {str(path)!r} does not exist")
         try:
@@ -198,7 +206,43 @@ def _load_one(source: Any, name: str) -> list[trimesh.Trimesh]:
     meshes = [m for m in meshes if len(m.faces) > 0]
     if not meshes:
         raise ValueError(f"{name}: the mesh is empty (no triangles)")
+    for i, m in enumerate(meshes):
+        if not _usable_faces(m).any():
+            where = f"{name} geometry {i}" if len(meshes) > 1 else name
+            coords = np.abs(np.asarray(m.vertices, dtype=np.float64))
+            finite = coords[np.isfinite(coords)]
+            largest = f"{finite.max():.3g}" if finite.size else "none"
+            raise ValueError(f"{where}: expected finite vertex coordinates of magnitude at most {MAX_COORDINATE:g}, "
+                             f"got a NaN, Inf or larger coordinate in every face (largest finite: {largest})")
     return meshes
+
+
+def _usable_faces(mesh: trimesh.Trimesh) -> np.ndarray:
+    """``(F,)`` bool: the faces whose three vertices are finite and within :data:`MAX_COORDINATE`."""
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # NaN compares False: it is what is being looked for
+        good = (np.abs(vertices) <= MAX_COORDINATE).all(axis=1)
+    return good[np.asarray(mesh.faces)].all(axis=1)
+
+
+def _drop_unusable_faces(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, np.ndarray | None]:
+    """``mesh`` without faces that have an unusable vertex, and the original index of every face kept.
+
+    One such face would otherwise hide the whole mesh with Embree (it scales the mesh by its NaN bounding box)
+    and break the numpy intersector's bounding boxes, so both backends get the same cleaned mesh. ``None``
+    means nothing was dropped and ``mesh`` is the caller's own object (its cached intersector is reused).
+    """
+    usable = _usable_faces(mesh)
+    if usable.all():
+        return mesh, None
+    kept = np.flatnonzero(usable)
+    warnings.warn(f"{name}: dropped {len(usable) - len(kept)} of {len(usable)} faces with a vertex that is not "
+                  f"finite or beyond {MAX_COORDINATE:g} in magnitude (face_index still counts every face)",
+                  RuntimeWarning, stacklevel=4)
+    clean = mesh.copy()
+    clean.update_faces(usable)
+    clean.remove_unreferenced_vertices()  # the bounding box (Embree's scaling) must not see the dropped vertices
+    return clean, kept
 
 
 def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
@@ -253,6 +297,14 @@ class _PackedScene:
         trimesh = _trimesh()
         meshes = [m for g in groups for m in g]
         self.group_of_mesh = np.array([i for i, g in enumerate(groups) for _ in g], dtype=np.int64)
+        cleaned = [_drop_unusable_faces(m, f"meshes[{g}]") for m, g in zip(meshes, self.group_of_mesh)]
+        # face_index reports faces of the meshes as given: kept face (cleaned numbering) -> original face.
+        self.original_face: np.ndarray | None = None
+        if any(kept is not None for _, kept in cleaned):
+            offsets = np.cumsum([0] + [len(m.faces) for m in meshes])
+            self.original_face = np.concatenate([o + (np.arange(len(m.faces)) if kept is None else kept)
+                                                 for (m, kept), o in zip(cleaned, offsets)])
+        meshes = [m for m, _ in cleaned]
         self.face_offset = np.cumsum([0] + [len(m.faces) for m in meshes])
         self.vertex_offset = np.cumsum([0] + [len(m.vertices) for m in meshes])
         self.colours = [_Colour(m) for m in meshes]
@@ -312,7 +364,7 @@ class _PackedScene:
         out["position"][ray] = loc
         out["normal"][ray] = normal
         out["bary"][ray] = bary
-        out["face"][ray] = tri
+        out["face"][ray] = tri if self.original_face is None else self.original_face[tri]
         out["group"][ray] = self.group_of_mesh[mesh_of_face]
         if self.has_colour:
             for i, colour in enumerate(self.colours):
@@ -463,8 +515,15 @@ def from_mesh(
         A camera that sees nothing gives an empty mask, not an error.
 
     Raises:
-        ValueError: a missing or unreadable file, an empty mesh, a zero-size image, a non-positive focal length,
-            an unknown backend or normals mode, or a material list of the wrong length.
+        ValueError: a missing or unreadable file, a folder, an empty mesh or one without a usable face (see the
+            note), a zero-size image, a non-positive focal length, non-finite or non-rigid extrinsics (see
+            :func:`~torchphong.camera.check_camera`), an unknown backend or normals mode, or a material list of
+            the wrong length.
+
+    Note:
+        Faces with a vertex that is NaN, Inf or beyond ``MAX_COORDINATE`` (1e18: float32 ray casting and
+        shading square lengths) are dropped with a ``RuntimeWarning``, the same for both backends (one NaN
+        vertex would otherwise hide the whole mesh from Embree); ``face_index`` still counts the faces as given.
 
     Note:
         Ray casting is not differentiable: geometry and camera carry no gradient (the material maps do). For a
