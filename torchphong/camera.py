@@ -29,6 +29,10 @@ def _as_batch(v: _Vec, name: str, dtype: torch.dtype, device: torch.device | str
         t = t[None]
     if t.dim() != 2 or t.shape[-1] != 3:
         raise ValueError(f"{name}: expected shape (3,) or (B, 3), got {tuple(t.shape)}")
+    # Checked after the cast: a float64 value beyond the float32 range becomes inf here, and a NaN would
+    # otherwise give a camera that silently sees nothing.
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: expected finite coordinates in {dtype}, got {t.tolist()}")
     return t
 
 
@@ -97,8 +101,19 @@ def look_at(
     eye_t, target_t, up_t = (v.expand(b, 3) for v in (eye_t, target_t, up_t))
     forward = target_t - eye_t
     right = torch.linalg.cross(forward, up_t, dim=-1)
-    if bool((forward.norm(dim=-1) == 0).any()) or bool((right.norm(dim=-1) <= 1e-12 * forward.norm(dim=-1)).any()):
-        raise ValueError("eye, target, up: expected target != eye and up not parallel to target - eye")
+    if bool((up_t.norm(dim=-1) == 0).any()):
+        raise ValueError(f"up: expected a non-zero direction, got {up_t.tolist()}")
+    if bool((forward.norm(dim=-1) == 0).any()):
+        raise ValueError(f"eye, target: expected target != eye, got eye {eye_t.tolist()} and target "
+                         f"{target_t.tolist()}")
+    lengths = torch.stack([forward.norm(dim=-1), up_t.norm(dim=-1), right.norm(dim=-1)])
+    if not bool(torch.isfinite(lengths).all()):
+        raise ValueError(f"eye, target, up: the camera axes overflow {dtype} (coordinates too large), got eye "
+                         f"{eye_t.tolist()}, target {target_t.tolist()} and up {up_t.tolist()}")
+    # The sine of the angle between up and the view: below 1e-6 the right axis is rounding noise.
+    if bool((lengths[2] <= 1e-6 * lengths[0] * lengths[1]).any()):
+        raise ValueError(f"eye, target, up: expected up not parallel to target - eye, got up {up_t.tolist()} "
+                         f"and target - eye {forward.tolist()}")
     forward = forward / forward.norm(dim=-1, keepdim=True)
     right = right / right.norm(dim=-1, keepdim=True)
     down = torch.linalg.cross(forward, right, dim=-1)
@@ -179,8 +194,14 @@ def check_camera(camera: object, name: str = "camera") -> tuple[int, int]:
     """Check a kornia ``PinholeCamera`` for use as a G-buffer source and return its image size ``(H, W)``.
 
     Raises ``TypeError`` for another type and ``ValueError`` for a batch whose image sizes differ, a zero-size
-    image or a non-positive focal length. It reads values of the small camera tensors (a host sync), so it runs
-    once per G-buffer, not per pixel.
+    image, a non-positive focal length, non-finite intrinsics or extrinsics, or extrinsics that are not a
+    world-to-camera rigid transform (a 3x3 rotation, so also not singular, and the bottom row ``(0, 0, 0, 1)``:
+    :func:`camera_position` and kornia's unprojection rely on it). It reads values of the small camera tensors
+    (a host sync), so it runs once per G-buffer, not per pixel.
+
+    Example:
+        >>> check_camera(look_at((0.0, 0.0, 3.0), height=32, width=48))
+        (32, 48)
     """
     if not isinstance(camera, PinholeCamera):
         raise TypeError(f"{name}: expected a kornia.geometry.camera.PinholeCamera, got {type(camera).__name__}")
@@ -196,4 +217,34 @@ def check_camera(camera: object, name: str = "camera") -> tuple[int, int]:
     fx, fy = camera.fx, camera.fy
     if not bool(torch.isfinite(fx).all() and torch.isfinite(fy).all() and (fx > 0).all() and (fy > 0).all()):
         raise ValueError(f"{name}: expected positive focal lengths, got fx={fx.tolist()} fy={fy.tolist()}")
+    _check_extrinsics(camera, name)
     return h, w
+
+
+
+
+def _rigid_tolerance(dtype: torch.dtype) -> float:
+    """How far ``R R^T`` may be from the identity: lenient (a rotation once stored in bfloat16 passes), since the
+    check is there for singular, scaled and garbage matrices, not to police rounding."""
+    return max(2e-2, 32 * torch.finfo(dtype).eps)
+
+
+def _check_extrinsics(camera: PinholeCamera, name: str) -> None:
+    """Finite intrinsics, and extrinsics that are a rigid world-to-camera transform (see :func:`check_camera`)."""
+    if not bool(torch.isfinite(camera.intrinsics).all()):
+        raise ValueError(f"{name}: expected finite intrinsics, got {camera.intrinsics.tolist()}")
+    ext = camera.extrinsics
+    if ext.dim() != 3 or ext.shape[-2:] != (4, 4):
+        raise ValueError(f"{name}: expected (B, 4, 4) extrinsics, got {tuple(ext.shape)}")
+    if not bool(torch.isfinite(ext).all()):
+        raise ValueError(f"{name}: expected finite extrinsics, got {ext.tolist()}")
+    tol = _rigid_tolerance(ext.dtype)
+    ext = ext.detach().double()
+    rot = ext[:, :3, :3]
+    eye = torch.eye(3, dtype=ext.dtype, device=ext.device)
+    off = (rot @ rot.transpose(-1, -2) - eye).abs().amax((-2, -1))
+    bottom = ext[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=ext.dtype, device=ext.device)
+    if bool((off > tol).any()) or bool((bottom.abs() > tol).any()):
+        raise ValueError(f"{name}: expected world-to-camera extrinsics [R | t; 0 0 0 1] with R a rotation, got "
+                         f"singular values of R {torch.linalg.svdvals(rot).tolist()} and bottom row "
+                         f"{ext[:, 3].tolist()}")
