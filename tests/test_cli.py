@@ -60,3 +60,18 @@ class TestDemo:
         res = subprocess.run([sys.executable, "-m", "torchphong", "demo", "--model", "gouraud"],
                              capture_output=True, text=True)
         assert res.returncode == 2 and "invalid choice" in res.stderr
+
+
+@pytest.mark.parametrize("out,message", [
+    ("missing/x.png", "--out: folder "),
+    (".", "--out: expected a file to write, got the folder"),
+])
+def test_demo_out_is_checked_first(tmp_path, monkeypatch, capsys, out, message):
+    import torchphong.cli.demo as demo
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(demo, "demo_inputs", lambda h, w: pytest.fail("work done before --out was checked"))
+    assert main(["demo", "--out", out, "--size", "8", "8"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"torchphong demo: error: {message}") and err.count("\n") == 1
+    assert not (tmp_path / "missing").exists()

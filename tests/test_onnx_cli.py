@@ -59,6 +59,7 @@ class TestExportCommand:
     def test_check_flag_and_float16(self, tmp_path, capsys):
         _needs_onnx()
         path = tmp_path / "sub" / "half.onnx"
+        path.parent.mkdir()  # export refuses a missing folder, as every command does (it used to create it)
         assert main(["export", str(path), "--dtype", "float16", "--check"]) == 0
         out = capsys.readouterr().out
         assert out.startswith(f"wrote {path} (phong, opset 18, float16")
@@ -75,6 +76,22 @@ class TestExportCommand:
             main(["export", str(tmp_path / "x.onnx"), "--model", "gouraud"])
         assert exc.value.code == 2
         assert not (tmp_path / "x.onnx").exists()
+
+
+    @pytest.mark.parametrize("where,message", [
+        ("missing/x.onnx", "out: folder "),
+        (".", "out: expected a file to write, got the folder"),
+    ])
+    def test_out_refused_like_render(self, tmp_path, monkeypatch, capsys, where, message):
+        # No folder is created (render and demo refuse a missing one too), and it is checked before the export.
+        import torchphong.cli.export as export
+
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(export, "onnx_tools", lambda: pytest.fail("exported before the path was checked"))
+        assert main(["export", where]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"torchphong export: error: {message}") and err.count("\n") == 1
+        assert not (tmp_path / "missing").exists()
 
 
 class TestCheckCommand:
@@ -97,6 +114,14 @@ class TestCheckCommand:
         assert "FAIL" in out and "B=1 H=5 W=6 M=8" in out
         data = json.loads(report.read_text())
         assert data["passed"] is False and len(data["cases"]) == 4
+
+    def test_json_refused_before_the_check(self, tmp_path, monkeypatch, capsys):
+        import torchphong.cli.check as check
+
+        monkeypatch.setattr(check, "onnx_tools", lambda: pytest.fail("checked before --json was"))
+        assert main(["check", str(tmp_path / "any.onnx"), "--json", str(tmp_path / "missing" / "r.json")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("torchphong check: error: --json: folder ") and err.count("\n") == 1
 
     @pytest.mark.parametrize("content", [None, b"", b"\x00\xff" * 40, "truncated"])
     def test_bad_file(self, fast_file, tmp_path, capsys, content):

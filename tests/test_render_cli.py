@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from torchphong.cli import build_parser, main
 from torchphong.gbuffer import from_mesh, load_meshes
 
 SIZE = ["--size", "24", "32"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def png(path: Path) -> np.ndarray:
@@ -172,3 +174,159 @@ class TestRender:
                               capture_output=True, text=True, cwd=Path(__file__).parents[1])
         assert proc.returncode == 2
         assert proc.stderr.strip().count("\n") == 0 and "does not exist" in proc.stderr
+
+
+class TestRenderBadInput:
+    """Every bad input: exit 2, one line naming the option, nothing written, no work done first."""
+
+    @pytest.mark.parametrize("argv,match", [
+        (["--device", "banana"], "--device: expected a torch device"),
+        (["--device", "meta"], "--device: expected a device that holds values"),
+        (["--device", "cuda:99"], "--device: device 'cuda:99' is not available"),
+        (["--eye", "nan", "0", "4"], "--eye: expected finite X Y Z, got nan 0 4"),
+        (["--eye", "inf", "0", "4"], "--eye: expected finite X Y Z, got inf 0 4"),
+        (["--target", "inf", "0", "0"], "--target: expected finite"),
+        (["--target", "0", "nan", "0"], "--target: expected finite"),
+        (["--up", "0", "0", "0"], "--up: expected a non-zero direction"),
+        (["--up", "nan", "1", "0"], "--up: expected finite"),
+        (["--eye", "0", "5", "0", "--target", "0", "0", "0"], "--up: expected a direction not parallel"),
+        (["--eye", "0", "5", "0", "--target", "0", "0", "0", "--up", "0", "-2", "0"], "not parallel"),
+        (["--eye", "1", "1", "1", "--target", "1", "1", "1"], "--eye, --target: expected different points"),
+        (["--eye", "1e308", "1e308", "0"], "--eye, --target: expected coordinates whose distance is finite"),
+        (["--shininess", "inf"], "--shininess"),
+        (["--shininess", "nan"], "--shininess"),
+        (["--focal", "inf"], "--focal"),
+        (["--fov", "nan"], "--fov"),
+        (["--diffuse", "1e39"], "--diffuse: expected colour values within the float32 range"),
+        (["--diff-gain", "nan"], "--diff-gain"),
+        (["--diff-gain", "0"], "--diff-gain"),
+    ])
+    def test_options(self, tmp_path, capsys, argv, match):
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, *argv]) == 2
+        assert match in one_error_line(capsys)
+        assert not (tmp_path / "x.png").exists()
+
+    @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA build with a GPU renders on cuda")
+    def test_cuda_on_a_cpu_build(self, tmp_path, capsys):
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--device", "cuda"]) == 2
+        assert "--device: device 'cuda' is not available here" in one_error_line(capsys)
+
+    def test_out(self, tmp_path, capsys):
+        for out, match in ((tmp_path / "missing" / "x.png", "--out: folder "), (tmp_path, "--out: expected a file"),
+                           ("/nonexistent-folder/x.png", "does not exist")):
+            assert main(["render", "--out", str(out), *SIZE]) == 2
+            assert match in one_error_line(capsys)
+        (tmp_path / "file").write_text("")
+        assert main(["render", "--out", str(tmp_path / "file" / "x.png"), *SIZE]) == 2
+        assert "to be a folder, got a file" in one_error_line(capsys)
+        assert not (tmp_path / "missing").exists()
+
+    def test_out_is_checked_before_the_work(self, tmp_path, capsys, monkeypatch):
+        import torchphong.cli.render as render
+
+        monkeypatch.setattr(render, "default_meshes", lambda: pytest.fail("meshes loaded before --out was checked"))
+        assert main(["render", "--out", str(tmp_path / "missing" / "x.png"), *SIZE]) == 2
+        assert "--out" in one_error_line(capsys)
+
+    def test_write_failure_names_out(self, tmp_path, capsys, monkeypatch):
+        import torchphong.cli.render as render
+
+        def refuse(*args, **kwargs):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(render, "save_png", refuse)
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE]) == 2
+        line = one_error_line(capsys)
+        assert "--out: cannot write" in line and "No space left on device" in line
+
+    @pytest.mark.parametrize("size,views", [((30000, 30000), 1), ((3000, 3000), 1000), ((10 ** 6, 10 ** 6), 1)])
+    def test_size_beyond_memory(self, tmp_path, capsys, size, views):
+        argv = ["render", "--out", str(tmp_path / "x.png"), "--size", *map(str, size), "--views", str(views)]
+        assert main(argv) == 2  # refused from the estimate: nothing the size of the picture is allocated
+        line = one_error_line(capsys)
+        assert line.startswith("torchphong render: error: --size: ") and "GiB of memory" in line and "available" in line
+
+    def test_memory_estimate_against_what_is_available(self, tmp_path, capsys, monkeypatch):
+        import torchphong.cli._output as output
+
+        monkeypatch.setattr(output, "available_memory", lambda: 1000)
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE]) == 2
+        assert "24 x 32 pixels, 1 view needs about" in one_error_line(capsys)
+        monkeypatch.setattr(output, "available_memory", lambda: None)  # unknown: no refusal
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--quiet"]) == 0
+
+    def test_out_of_memory_fallback(self, tmp_path, capsys, monkeypatch):
+        import torchphong.cli.render as render
+
+        def oom(*args, **kwargs):
+            raise MemoryError("Unable to allocate 12.0 GiB for an array")
+
+        monkeypatch.setattr(render, "from_mesh", oom)
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE]) == 2
+        assert "out of memory (Unable to allocate 12.0 GiB" in one_error_line(capsys)
+
+    @pytest.mark.parametrize("scale", [1e300, 1e19])
+    def test_huge_mesh(self, tmp_path, capsys, scale):
+        path = tmp_path / "huge.obj"
+        sphere = trimesh.creation.icosphere(1)
+        trimesh.Trimesh(sphere.vertices * scale, sphere.faces, process=False).export(path)
+        assert main(["render", str(path), "--out", str(tmp_path / "x.png"), *SIZE]) == 2
+        assert "(huge.obj): expected finite vertex coordinates" in one_error_line(capsys)
+        assert not (tmp_path / "x.png").exists()
+
+    def test_mesh_with_a_few_huge_vertices(self, tmp_path, capsys):
+        path = tmp_path / "spiky.obj"
+        sphere = trimesh.creation.icosphere(2)
+        v = sphere.vertices.copy()
+        v[7] *= 1e30
+        trimesh.Trimesh(v, sphere.faces, process=False).export(path)
+        out = tmp_path / "x.png"
+        assert main(["render", str(path), "--out", str(out), *SIZE, "--quiet"]) == 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("torchphong render: warning: meshes[0]: dropped")
+        image = png(out)
+        assert (image.reshape(-1, 3) != image[0, 0]).any(axis=1).mean() > 0.1  # framed by the faces kept
+
+    def test_folder_as_mesh(self, tmp_path, capsys):
+        assert main(["render", str(tmp_path), "--out", str(tmp_path / "x.png"), *SIZE]) == 2
+        assert "expected a mesh file, got the folder" in one_error_line(capsys)
+
+
+@pytest.mark.parametrize("argv", [[], ["ball.ply"]])
+def test_without_the_mesh_extra(tmp_path, argv):
+    # trimesh hidden: `render` names the extra in one line, with or without mesh files, before any work.
+    trimesh.creation.icosphere(1).export(tmp_path / "ball.ply")
+    script = textwrap.dedent(f"""
+        import sys
+        class Block:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("trimesh", "embreex"):
+                    raise ImportError(f"No module named {{name!r}}", name=name)
+        sys.meta_path.insert(0, Block())
+        import torchphong as tp
+        from torchphong.cli import main
+        sys.exit(main(["render", "--out", "x.png", "--size", "8", "8", *{argv!r}]))
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr == ("torchphong render: error: render needs trimesh, the [mesh] extra: "
+                           "pip install 'torchphong[mesh]'\n")
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_default_meshes_without_the_mesh_extra(monkeypatch):
+    import builtins
+
+    from torchphong.scene import default_meshes
+
+    real = builtins.__import__
+
+    def block(name, *args, **kwargs):
+        if name.split(".")[0] == "trimesh":
+            raise ImportError(f"No module named {name!r}")
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", block)
+    with pytest.raises(ImportError, match=r"pip install 'torchphong\[mesh\]'"):
+        default_meshes()

@@ -18,7 +18,7 @@ from kornia.geometry.camera import PinholeCamera
 from torch import Tensor
 
 from .camera import camera_position, look_at
-from .gbuffer import GBuffer, from_mesh
+from .gbuffer import GBuffer, _trimesh, from_mesh
 from .lights import Lights
 from .material import Material
 
@@ -78,8 +78,7 @@ def default_meshes() -> list[Any]:
         >>> [len(m.faces) for m in default_meshes()]
         [5120, 2048, 12, 12]
     """
-    import trimesh
-
+    trimesh = _trimesh()  # the [mesh] extra: a missing trimesh is one ImportError that names it
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.75)
     sphere.apply_translation((-1.35, 0.75, 0.3))
     # A torus leaning back 60 degrees from upright, resting on the ground.

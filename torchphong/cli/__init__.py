@@ -2,7 +2,9 @@
 
 Every sub-command module defines ``register(subparsers)``, which adds its parser and sets ``run`` as the
 function to call with the parsed arguments. Bad input (``ValueError``, ``TypeError``, ``OSError``) prints one
-line and exits with status 2, without a traceback.
+line and exits with status 2, without a traceback; so does running out of memory (the commands that allocate
+much estimate it first and refuse in one line: this is the fallback). Every command checks the files it will
+write before any work, and none creates folders.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+
+import torch
 
 __all__ = ["main", "build_parser"]
 
@@ -35,6 +39,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, OSError, KeyError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"torchphong {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    except (MemoryError, torch.OutOfMemoryError) as exc:
+        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else "the allocator gave up"
+        print(f"torchphong {args.command}: error: out of memory ({detail}); use a smaller --size or batch",
+              file=sys.stderr)
         return 2
 
 

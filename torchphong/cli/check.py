@@ -10,6 +10,7 @@ import argparse
 import json
 
 from ..shading import LAMBDA_FORMS, MODELS
+from ._output import check_output_file
 
 
 def _shape(text: str) -> tuple[int, int, int, int]:
@@ -54,13 +55,14 @@ def onnx_tools():
 
 
 def run(args: argparse.Namespace) -> int:
+    report_path = check_output_file(args.json, "--json") if args.json else None
     tponnx = onnx_tools()
     report = tponnx.validate(args.file, shapes=args.shapes, rtol=args.rtol, atol=args.atol, seed=args.seed,
                              model=args.model, squarings=args.squarings, lambda_form=args.lambda_form,
                              threads=args.threads)
     print(f"{args.file}:")
     print(report.table())
-    if args.json:
-        with open(args.json, "w") as f:
+    if report_path is not None:
+        with open(report_path, "w") as f:
             json.dump(report.to_dict(), f, indent=2)
     return 0 if report.passed else 1

@@ -12,6 +12,7 @@ from ..lights import Lights
 from ..material import Material
 from ..shading import MODELS, shade
 from ..synthetic import sphere_gbuffer
+from ._output import check_output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,13 +51,14 @@ def run(args: argparse.Namespace) -> int:
     h, w = args.size
     if h <= 0 or w <= 0:
         raise ValueError(f"--size: expected positive H W, got {h} {w}")
+    out = check_output_file(args.out, "--out")
     t0 = time.perf_counter()
     g, lights, material = demo_inputs(h, w)
     t1 = time.perf_counter()
     image = shade(g.normal, g.position, torch.zeros(3), lights, material, mask=g.mask, model=args.model,
                   ambient_light=torch.tensor([0.1, 0.1, 0.12]), background=torch.tensor([0.02, 0.02, 0.03]))
     t2 = time.perf_counter()
-    path = save_png(image, args.out, exposure=args.exposure)
+    path = save_png(image, out, exposure=args.exposure)
     print(f"wrote {path} ({w}x{h}, {args.model}): G-buffer {1e3 * (t1 - t0):.1f} ms, "
           f"shading {1e3 * (t2 - t1):.1f} ms")
     return 0

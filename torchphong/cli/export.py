@@ -7,6 +7,7 @@ import argparse
 import torch
 
 from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
+from ._output import check_output_file
 from .check import onnx_tools
 
 _DTYPES = {"float32": torch.float32, "float16": torch.float16}
@@ -16,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from ..onnx import DEFAULT_OPSET, OPSETS
 
     p = sub.add_parser("export", help="export the shading layer to ONNX", description=__doc__)
-    p.add_argument("out", help="the .onnx file to write (parent folders are created)")
+    p.add_argument("out", help="the .onnx file to write (its folder must exist)")
     p.add_argument("--model", choices=MODELS, default="phong")
     p.add_argument("--squarings", type=int, default=3, help=f"n for phong-fast, 0..{MAX_SQUARINGS} (default: 3)")
     p.add_argument("--lambda-form", choices=LAMBDA_FORMS, default="dot", help="lambda for phong-fast")
@@ -29,8 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Checked first, as every command does: a missing folder is refused, not created (tp.onnx.export would).
+    out = check_output_file(args.out, "out")
     tponnx = onnx_tools()
-    path = tponnx.export(args.out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
+    path = tponnx.export(out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
                          opset=args.opset, dtype=_DTYPES[args.dtype])
     extra = f", squarings={args.squarings}, lambda_form={args.lambda_form}" if args.model == "phong-fast" else ""
     print(f"wrote {path} ({args.model}{extra}, opset {args.opset}, {args.dtype}, "

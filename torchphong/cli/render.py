@@ -11,7 +11,9 @@ import argparse
 import math
 import sys
 import time
+import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,6 +25,7 @@ from ..lights import Lights
 from ..material import Material
 from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET, default_lights, default_materials, default_meshes
 from ..shading import MODELS
+from ._output import check_device, check_memory, check_output_file, require_mesh_extra
 
 _EPILOG = """\
 light SPEC is KIND:X,Y,Z[:R,G,B]: a point or spot light at X,Y,Z (a spot aims at the camera target) or a
@@ -97,6 +100,8 @@ def _colour(text: str, name: str) -> torch.Tensor:
     values = _floats(text, name)
     if any(v < 0 for v in values):
         raise ValueError(f"{name}: expected non-negative colour values, got {text!r}")
+    if any(v > torch.finfo(torch.float32).max for v in values):  # finite here, inf once shaded in float32
+        raise ValueError(f"{name}: expected colour values within the float32 range, got {text!r}")
     return torch.tensor(values)
 
 
@@ -142,8 +147,8 @@ def _material_overrides(args: argparse.Namespace) -> dict[str, object]:
         if text is not None:
             out[field] = _colour(text, f"--{field}")
     if args.shininess is not None:
-        if not args.shininess >= 0:
-            raise ValueError(f"--shininess: expected >= 0, got {args.shininess}")
+        if not (math.isfinite(args.shininess) and args.shininess >= 0):
+            raise ValueError(f"--shininess: expected a finite number >= 0, got {args.shininess}")
         out["shininess"] = args.shininess
     return out
 
@@ -159,6 +164,45 @@ def _orbit(eye: np.ndarray, target: np.ndarray, up: np.ndarray, views: int) -> n
     return np.stack(eyes)
 
 
+def _point(values: Sequence[float] | None, option: str) -> np.ndarray | None:
+    if values is None:
+        return None
+    point = np.array(values, dtype=np.float64)
+    if not np.isfinite(point).all():
+        raise ValueError(f"{option}: expected finite X Y Z, got {' '.join(f'{v:g}' for v in values)}")
+    return point
+
+
+def _check_view(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> None:
+    """The camera options make a camera: target away from the eye, up not along the view (every orbit view
+    keeps the first one's angle to up, so one check covers them)."""
+    view = target - eye
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing length is what is checked for
+        length, up_length = float(np.linalg.norm(view)), float(np.linalg.norm(up))
+    if not math.isfinite(length) or not math.isfinite(up_length):
+        raise ValueError(f"--eye, --target: expected coordinates whose distance is finite, got eye {eye.tolist()} "
+                         f"and target {target.tolist()}")
+    if length == 0:
+        raise ValueError(f"--eye, --target: expected different points, got {eye.tolist()} for both")
+    if float(np.linalg.norm(np.cross(view / length, up / up_length))) <= 1e-6:
+        raise ValueError(f"--up: expected a direction not parallel to the view direction --target - --eye, got "
+                         f"up {up.tolist()} and view {view.tolist()}")
+
+
+# Measured peak memory of a render of the default scene: about 360 bytes per pixel and view with Embree (the
+# G-buffer, shading and PNG); trimesh's numpy intersector needs about 7.5 KB per pixel more while it casts one
+# view. The estimate is rounded up: it is there to refuse impossible sizes in one line, before allocating.
+_BYTES_PER_PIXEL = 400
+_NUMPY_CAST_BYTES_PER_PIXEL = 8000
+
+
+def _estimate_bytes(height: int, width: int, views: int, backend: str, compare: bool) -> int:
+    pixels = height * width
+    per_view = _BYTES_PER_PIXEL + (3 * 4 * 4 if compare else 0)  # --compare: three more images and a grid
+    numpy_cast = backend == "numpy" or (backend == "auto" and not _has_embree())
+    return pixels * views * per_view + (pixels * _NUMPY_CAST_BYTES_PER_PIXEL if numpy_cast else 0)
+
+
 # ---------------------------------------------------------------------------------------------------- command
 
 
@@ -168,29 +212,41 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--size: expected a positive H W, got {h} {w}")
     if args.views <= 0:
         raise ValueError(f"--views: expected a positive count, got {args.views}")
-    if args.focal is not None and not args.focal > 0:
+    # Before any work: where the picture goes, the extra that casts rays, the device and the memory.
+    out = check_output_file(args.out, "--out")
+    require_mesh_extra("render")
+    device = check_device(args.device)
+    eye_arg, target_arg = _point(args.eye, "--eye"), _point(args.target, "--target")
+    up = _point(args.up, "--up")
+    if float(np.linalg.norm(up)) == 0:
+        raise ValueError("--up: expected a non-zero direction, got 0 0 0")
+    views = f"{args.views} view{'s' if args.views > 1 else ''}"
+    check_memory(_estimate_bytes(h, w, args.views, args.backend, args.compare), f"{h} x {w} pixels, {views}",
+                 "--size")
+    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
         raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
     if args.focal is None and not 0 < args.fov < 180:
         raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
     if not (math.isfinite(args.exposure) and args.exposure > 0):
         raise ValueError(f"--exposure: expected a positive number, got {args.exposure}")
+    if not (math.isfinite(args.diff_gain) and args.diff_gain > 0):
+        raise ValueError(f"--diff-gain: expected a positive number, got {args.diff_gain}")
     background = _colour(args.background, "--background")
     ambient_light = _colour(args.ambient_light, "--ambient-light")
     overrides = _material_overrides(args)
-    device = torch.device(args.device)
     timings: list[tuple[str, float, str]] = []
 
     # Stage 1: the meshes and their materials.
     t0 = time.perf_counter()
     if args.meshes:
-        meshes = load_meshes(args.meshes)
+        meshes = _quietly(load_meshes, args.meshes)
         what = ", ".join(args.meshes)
         base = DEFAULT_MATERIAL
         materials = Material(**{**{f: getattr(base, f) for f in ("ambient", "diffuse", "specular", "shininess")},
                                 **overrides})
         normals = args.normals
-        lo = np.min([m.bounds[0] for m in meshes], axis=0)
-        hi = np.max([m.bounds[1] for m in meshes], axis=0)
+        # Framed by the faces from_mesh keeps: a dropped NaN or huge vertex must not move the camera.
+        lo, hi = _usable_bounds(meshes)
         center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2) or 1.0
         # Frame the bounding sphere: at this distance it just fits the narrower field of view.
         focal = args.focal or 0.5 * h / math.tan(math.radians(args.fov) / 2)
@@ -206,9 +262,9 @@ def run(args: argparse.Namespace) -> int:
         normals = args.normals
         center, radius = np.array(DEFAULT_TARGET), 1.6
         default_eye, default_target = np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET)
-    eye = np.array(args.eye, dtype=np.float64) if args.eye else default_eye
-    target = np.array(args.target, dtype=np.float64) if args.target else default_target
-    up = np.array(args.up, dtype=np.float64)
+    eye = eye_arg if eye_arg is not None else default_eye
+    target = target_arg if target_arg is not None else default_target
+    _check_view(eye, target, up)
     camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
                      torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
                      dtype=torch.float64)
@@ -219,8 +275,8 @@ def run(args: argparse.Namespace) -> int:
 
     # Stage 2: the G-buffer.
     t0 = time.perf_counter()
-    g = from_mesh(meshes, camera, materials=materials, normals=normals, backend=args.backend,
-                  progress=not args.quiet and args.views > 1, device=device)
+    g = _quietly(from_mesh, meshes, camera, materials=materials, normals=normals, backend=args.backend,
+                 progress=not args.quiet and args.views > 1, device=device)
     coverage = float(g.mask.float().mean())
     backend = args.backend if args.backend != "auto" else ("embree" if _has_embree() else "numpy")
     timings.append(("G-buffer", time.perf_counter() - t0, f"{backend}, {100 * coverage:.0f}% of pixels hit"))
@@ -238,18 +294,10 @@ def run(args: argparse.Namespace) -> int:
 
     # Stage 4: encoding and writing.
     t0 = time.perf_counter()
-    if args.compare:
-        srgb = {m: to_srgb(images[m], args.exposure) for m in models}
-        diff = difference_image(srgb["phong"], srgb["phong-fast"], gain=args.diff_gain)
-        panels = torch.stack([srgb["phong"], srgb["blinn-phong"], srgb["phong-fast"], diff], dim=1)  # (B, 4, 3..)
-        grid = image_grid(panels.flatten(0, 1), columns=4)
-        path = save_png(grid, args.out, linear=False)
-        delta = (srgb["phong"] - srgb["phong-fast"]).abs()
-        note = f"panels: phong | blinn-phong | phong-fast | {args.diff_gain:g} x |phong - phong-fast| " \
-               f"(max {float(delta.max()):.3f}, mean {float(delta.mean()):.4f} in sRGB)"
-    else:
-        path = save_png(images[args.model], args.out, exposure=args.exposure)
-        note = ""
+    try:
+        path, note = _write(args, images, models, out)
+    except OSError as exc:  # checked before the work, but a disk can fill or a path be refused late
+        raise OSError(f"--out: cannot write {str(out)!r}: {exc.strerror or exc}") from None
     timings.append(("write PNG", time.perf_counter() - t0, str(path)))
 
     if not args.quiet:
@@ -265,6 +313,47 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write(args: argparse.Namespace, images: dict[str, torch.Tensor], models: Sequence[str],
+           out: Path) -> tuple[Path, str]:
+    """Encode and write the PNG: the picture, or the --compare grid; return the path and a note to print."""
+    if not args.compare:
+        return save_png(images[args.model], out, exposure=args.exposure), ""
+    srgb = {m: to_srgb(images[m], args.exposure) for m in models}
+    diff = difference_image(srgb["phong"], srgb["phong-fast"], gain=args.diff_gain)
+    panels = torch.stack([srgb["phong"], srgb["blinn-phong"], srgb["phong-fast"], diff], dim=1)  # (B, 4, 3..)
+    grid = image_grid(panels.flatten(0, 1), columns=4)
+    path = save_png(grid, out, linear=False)
+    delta = (srgb["phong"] - srgb["phong-fast"]).abs()
+    note = f"panels: phong | blinn-phong | phong-fast | {args.diff_gain:g} x |phong - phong-fast| " \
+           f"(max {float(delta.max()):.3f}, mean {float(delta.mean()):.4f} in sRGB)"
+    return path, note
+
+
 def _has_embree() -> bool:
     return "embree" in available_backends()
+
+
+def _usable_bounds(meshes: list) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box of the vertices of the faces :func:`~torchphong.gbuffer.from_mesh` ray casts."""
+    from ..gbuffer import _usable_faces
+
+    points = np.concatenate([np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)[_usable_faces(m)]]
+                             .reshape(-1, 3) for m in meshes])
+    return points.min(axis=0), points.max(axis=0)
+
+
+_PACKAGE = str(Path(__file__).resolve().parents[1])
+
+
+def _quietly(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` with torchphong's warnings as one stderr line each and third-party ones (trimesh and
+    numpy on NaN or huge vertices, repeated by the clear torchphong warning or error) dropped."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            for w in caught:
+                if str(Path(w.filename).resolve()).startswith(_PACKAGE):
+                    print(f"torchphong render: warning: {w.message}", file=sys.stderr)
 

@@ -1,0 +1,101 @@
+"""Checks the sub-commands run before any work: output files, the torch device, memory, the optional extras.
+
+Each raises ``ValueError`` or ``OSError`` with a one-line message naming the option, which
+:func:`torchphong.cli.main` prints before exiting with status 2.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+__all__ = ["check_output_file", "check_device", "check_memory", "available_memory", "require_mesh_extra"]
+
+
+def check_output_file(path: str | os.PathLike, option: str) -> Path:
+    """The file ``option`` names, once it is known that it can be written; nothing is created.
+
+    Every command refuses a folder that does not exist (none creates folders), so a typo in a path fails
+    before the work, not after it.
+
+    Raises:
+        ValueError: the path is a folder, its folder does not exist or is not a folder, or the file or its
+            folder is not writable.
+
+    Example:
+        >>> import tempfile
+        >>> check_output_file(os.path.join(tempfile.gettempdir(), "x.png"), "--out").name
+        'x.png'
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{option}: expected a file to write, got the folder {str(path)!r}")
+    folder = path.parent
+    if not folder.exists():
+        raise ValueError(f"{option}: folder {str(folder)!r} does not exist (create it first)")
+    if not folder.is_dir():
+        raise ValueError(f"{option}: expected {str(folder)!r} to be a folder, got a file")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{option}: file {str(path)!r} is not writable")
+    if not path.exists() and not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{option}: folder {str(folder)!r} is not writable")
+    return path
+
+
+def check_device(text: str, option: str = "--device") -> torch.device:
+    """The torch device ``text`` names, once a tensor can be made on it.
+
+    Raises:
+        ValueError: not a device string, the ``meta`` device (it holds no values to write), or a device this
+            build or machine does not have (``cuda`` on a CPU-only build, ``cuda:3`` on a one-GPU machine).
+    """
+    try:
+        device = torch.device(text)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{option}: expected a torch device such as cpu, cuda or cuda:0, got {text!r}") from None
+    if device.type == "meta":
+        raise ValueError(f"{option}: expected a device that holds values (cpu, cuda, ...), got {text!r}")
+    try:
+        torch.empty(1, device=device)
+    # torch reports a missing backend as AssertionError ("Torch not compiled with CUDA enabled") or RuntimeError.
+    except (RuntimeError, AssertionError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{option}: device {text!r} is not available here ({reason})") from None
+    return device
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``), or ``None`` where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2 ** 30:.1f} GiB"
+
+
+def check_memory(needed: int, what: str, option: str) -> None:
+    """Refuse ``needed`` bytes beyond the memory available, before anything is allocated.
+
+    Raises:
+        ValueError: naming ``option``, what needs the memory, the estimate and what is available.
+    """
+    available = available_memory()
+    if available is not None and needed > available:
+        raise ValueError(f"{option}: {what} needs about {_gib(needed)} of memory, {_gib(available)} is available")
+
+
+def require_mesh_extra(command: str) -> None:
+    """Raise a one-line ``OSError`` naming the ``[mesh]`` extra unless trimesh imports."""
+    try:
+        import trimesh  # noqa: F401
+    except ImportError:
+        raise OSError(f"{command} needs trimesh, the [mesh] extra: pip install 'torchphong[mesh]'") from None
