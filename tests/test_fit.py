@@ -180,7 +180,8 @@ class TestFitMaterial:
         g, lights, true, image = sphere_scene(24)
         closed = fit(image, g, lights, steps=0).material
         start = tp.Material(closed.ambient * 1.3, closed.diffuse * 1.3, closed.specular * 0.7, closed.shininess * 0.6)
-        r = fit(image, g, lights, init=start, optimizer="lbfgs")
+        # 300 steps: float32 L-BFGS takes 95 to 105 iterations from here, depending on rounding in the shading.
+        r = fit(image, g, lights, init=start, optimizer="lbfgs", steps=300)
         assert r.init == "given" and r.status == "converged"
         torch.testing.assert_close(r.init_material.diffuse, closed.diffuse * 1.3)
         assert r.loss_history[0] > 1e-2
