@@ -187,9 +187,10 @@ class TestFitMaterial:
         assert r.loss_history[0] > 1e-2
         for q in ("ambient", "diffuse", "specular"):
             err = (as3(getattr(r.materials[0], q)) - as3(getattr(true, q))).abs().max()
-            assert err < 1e-4, (q, float(err))  # measured 1.8e-5 (k_a); 2.9e-2 when the line search stalls
-        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 5e-5  # measured 3.9e-6
-        assert r.final_loss < 1e-11  # measured 5e-13; 1.5e-6 when the line search stalls
+            # measured 1.8e-5 and 7.1e-5 (k_a) on two float32 trajectories; 2.9e-2 when the line search stalls
+            assert err < 3e-4, (q, float(err))
+        assert abs(r.materials[0].shininess - 35.0) / 35.0 < 3e-4  # measured 3.9e-6 and 7.8e-5
+        assert r.final_loss < 1e-10  # measured 5e-13 and 2.7e-11; 1.5e-6 when the line search stalls
 
     def test_per_id_target(self):
         g, lights, (ka, kd, ks, alpha), image = three_spheres(64)
