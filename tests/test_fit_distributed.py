@@ -67,3 +67,40 @@ def test_ddp_matches_one_process(tmp_path):
         for q, value in single.items():
             torch.testing.assert_close(ddp[name][q], value, rtol=1e-12 if q == "loss" else rtol, atol=1e-14,
                                        msg=f"{name}: {q}")
+
+
+def checkpoint_worker(rank: int, world: int, init_file: str, folder: str) -> None:
+    """Rank 0 alone is given an unwritable checkpoint path: every process must raise before any work (none may wait
+    in a collective for it); then a checkpoint written under DDP resumes under DDP, and not on other images."""
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        g, lights, images = data()
+        half = slice(2 * rank, 2 * rank + 2)
+        mine = lights.apply(lambda t: t[half])
+        kw = {"init": "constant", "optimizer": "adam"}
+        bad = f"{folder}/missing/ck.pt" if rank == 0 else None
+        try:
+            run_fit(images[half], g, mine, dist.group.WORLD, checkpoint=bad, steps=3, **kw)
+        except ValueError as exc:
+            message = str(exc)
+        else:
+            message = "no error"
+        assert ("does not exist" if rank == 0 else "another process of the process group refused") in message, message
+        path = f"{folder}/ck.pt"
+        run_fit(images[half], g, mine, dist.group.WORLD, checkpoint=path, steps=3, **kw)
+        dist.barrier()
+        run_fit(images[half], g, mine, dist.group.WORLD, resume=path, steps=5, **kw)
+        try:
+            run_fit(images[half] * (1.01 if rank == 1 else 1.0), g, mine, dist.group.WORLD, resume=path, steps=5,
+                    **kw)
+        except ValueError as exc:
+            assert "different problem" in str(exc), str(exc)
+        else:
+            raise AssertionError("resumed on other images")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_checkpoints(tmp_path):
+    mp.spawn(checkpoint_worker, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)

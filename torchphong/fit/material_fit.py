@@ -24,7 +24,16 @@ from .groups import Grouping
 from .inputs import check_choice, check_mask, check_observed, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
-from .optimization import Job, Objective, Outcome, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .optimization import (
+    Job,
+    Objective,
+    Outcome,
+    fingerprint,
+    load_checkpoint,
+    make_sync,
+    rounding_floor,
+    run_optimizer,
+)
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
 
@@ -51,7 +60,8 @@ class MaterialFit:
         tables: quantity -> ``(G, 3)`` (``(G, 1)`` for shininess) fitted values, one row per group.
         lights: the lights with fitted intensities when ``fit_lights=True``, else ``None``.
         loss_history: the loss at the start of every refinement iteration.
-        final_loss: the loss of the returned parameters.
+        final_loss: the loss of the returned parameters: the lowest finite loss evaluated (the last, unless a
+            step made the loss worse or not finite; ``message`` then says so).
         iterations: refinement iterations run (in total, when resumed).
         seconds: wall-clock seconds of the whole fit (closed-form start included).
         init: how the fit started: ``"least-squares"``, ``"constant"`` or ``"given"``.
@@ -59,7 +69,7 @@ class MaterialFit:
         init_material: the material the refinement started from (same layout as ``material``).
         optimizer: ``"lbfgs"`` or ``"adam"``.
         status: ``"converged"``, ``"max_steps"``, ``"callback"`` or ``"nan"`` (the loss became NaN or Inf; the
-            last parameters with a finite loss were kept).
+            parameters with the lowest finite loss were kept).
         message: the status in words.
         groups: ``"global"``, ``"pixel"`` or ``"ids"``.
         lit: ``(N, 1, H, W)`` bool, pixels that were fitted and are lit by at least one light, where
@@ -253,14 +263,23 @@ def fit_material(
     signature = {"groups": px.kind, "shape": list(px.target.shape), "model": model, "loss": loss, "srgb": bool(srgb),
                  "optimizer": run.optimizer, "fit_lights": bool(fit_lights), "shared": sorted(shared),
                  "fitted": seen.fitted, "rows": {q: px.grouping[q].size for q in QUANTITIES}}
-    resume_state = load_checkpoint(run.resume, "material", signature) if run.resume is not None else None
+    problem = _fingerprint(scene, px, request) if run.checkpoint is not None or run.resume is not None else ""
+    resume_state = None
+    if run.resume is not None:
+        rows = {q: (px.grouping[q].size, 1 if q == "shininess" else 3) for q in seen.fitted}
+        theta = dict(rows)
+        if fit_lights and lights.num_lights >= 2:
+            theta |= {"light_diffuse": (lights.num_lights, 3), "light_specular": (lights.num_lights, 3)}
+        resume_state = load_checkpoint(run.resume, "material", signature, problem,
+                                       {"theta": theta, "init_tables": rows}, {"init": str, "init_tables": dict})
     start = _initial_tables(scene, px, seen, request, resume_state)
     init_seconds = time.perf_counter() - t_init
 
     params = _Parameters(px.grouping, px.held, lights)
     objective = _objective(scene, px, seen, request, params, start)
     job = Job("material", "fit_material", signature, {"init": start.name, "init_tables": start.tables},
-              rounding_floor(px.target, px.weight, px.count, px.sync), px.rank, resume_state, params.material)
+              rounding_floor(px.target, px.weight, px.count, px.sync), px.rank, resume_state, params.material,
+              problem)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(objective, run, job)
     return _result(objective.values(), px, seen, params, start, outcome, (setup_seconds, init_seconds))
@@ -412,6 +431,16 @@ def _fitted_pixels(observed: Tensor, scene: _Scene, request: _Request, run: FitO
                 "lambda_form": request.lambda_form, "mask": valid}
     return scene._replace(shade_kw=shade_kw), _Pixels(target, valid.to(dtype), valid, count, kind, grouping, main,
                                                       held, sync, world, rank)
+
+
+def _fingerprint(scene: _Scene, px: _Pixels, request: _Request) -> str:
+    """The :func:`~.optimization.fingerprint` of the problem: the fitted observations, the geometry, the
+    lights, the ambient light, the material-id layout and the held quantities."""
+    lights = scene.lights
+    tensors = [px.target, px.valid, scene.normal, scene.position, scene.camera_position,
+               *(getattr(lights, f.name) for f in dataclasses.fields(lights)), request.ambient_light,
+               px.main.ids, *(px.held[q] for q in sorted(px.held))]
+    return fingerprint(tensors, px.sync, px.target.device)
 
 
 def _observability(scene: _Scene, px: _Pixels) -> _Seen:

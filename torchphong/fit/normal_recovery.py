@@ -26,7 +26,16 @@ from ..shading import check_options, shade, shade_terms
 from .groups import Grouping
 from .inputs import finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
-from .optimization import Job, Objective, Outcome, load_checkpoint, make_sync, rounding_floor, run_optimizer
+from .optimization import (
+    Job,
+    Objective,
+    Outcome,
+    fingerprint,
+    load_checkpoint,
+    make_sync,
+    rounding_floor,
+    run_optimizer,
+)
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_positive
 
@@ -152,7 +161,17 @@ def recover_normals(
     obs, lamb, notes = _lambertian_start(obs, lights, shadow_threshold)
     views = _views(obs, lights, view_direction, (model, squarings, lambda_form))
     signature = {"shape": list(observed.shape), "model": model, "optimizer": run.optimizer}
-    resume_state = load_checkpoint(run.resume, "normals", signature) if run.resume is not None else None
+    problem = ""
+    if run.checkpoint is not None or run.resume is not None:
+        problem = fingerprint([obs.target, obs.valid, lights.position, lights.diffuse, lights.specular,
+                               view_direction], obs.sync, obs.target.device)
+    resume_state = None
+    if run.resume is not None:
+        batch, _, _, height, width = observed.shape
+        per_view = views.per_view.size
+        theta = {"normal": (batch, 3, height, width), "diffuse": (batch, 3, height, width),
+                 "specular": (per_view, 3), "shininess": (per_view, 1)}
+        resume_state = load_checkpoint(run.resume, "normals", signature, problem, {"theta": theta})
     if resume_state is None:
         theta = _specular_start(views, obs, lamb, alpha_range)
     else:
@@ -161,7 +180,7 @@ def recover_normals(
 
     objective = _objective(views, obs, theta)
     job = Job("normals", "recover_normals", signature, {}, rounding_floor(obs.target, obs.weight, obs.count, obs.sync),
-              obs.rank, resume_state, lambda th: _unit_normals(th["normal"], obs.pixels))
+              obs.rank, resume_state, lambda th: _unit_normals(th["normal"], obs.pixels), problem)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(objective, run, job)
     return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds))

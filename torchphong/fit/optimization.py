@@ -10,24 +10,31 @@ process takes the same step.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
+import pickle
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from .._paths import check_output_file
+
 if TYPE_CHECKING:
     from .options import FitOptions
 
-__all__ = ["Objective", "Outcome", "Job", "run_optimizer", "load_checkpoint", "make_sync", "rounding_floor"]
+__all__ = ["Objective", "Outcome", "Job", "run_optimizer", "load_checkpoint", "check_checkpoint_files", "fingerprint",
+           "make_sync", "rounding_floor"]
 
-CHECKPOINT_FORMAT = "torchphong.fit/1"
+# /2: with the problem's fingerprint and the best parameters (/1 files are refused with their own message).
+CHECKPOINT_FORMAT = "torchphong.fit/2"
 
 
 def make_sync(process_group) -> tuple[Callable[[Tensor], Tensor], int, int]:
@@ -110,41 +117,218 @@ def _make_optimizer(name: str, params, lr: float | None) -> torch.optim.Optimize
     return torch.optim.Adam(params, lr=0.02 if lr is None else lr)
 
 
-def save_checkpoint(path: str | Path, job: Job, objective: Objective, optimizer: torch.optim.Optimizer,
-                    outcome: Outcome) -> None:
-    """Plain tensors and Python scalars only, so that ``torch.load(weights_only=True)`` reads it back."""
+def check_checkpoint_files(checkpoint: Path | None, resume: Path | None, process_group: Any = None) -> None:
+    """Refuse a checkpoint file that cannot be written or a resume file that does not exist, before any work
+    (:meth:`~.options.FitOptions.resolve`).
+
+    The checkpoint and its temporary sibling (``<name>.tmp``, replaced onto it) are checked on the process that
+    writes them, rank 0; the resume file on every process that is given one. With a process group every process
+    learns the verdict (one ``all_reduce``, made by every process whatever it was given), so that none is left
+    waiting in a later collective for one that has raised.
+
+    Raises:
+        ValueError: ``checkpoint:`` the path is a folder, its folder is missing or is not a folder, or it is not
+            writable (the messages of :func:`torchphong._paths.check_output_file`); ``resume:`` the file does
+            not exist; on the other processes, that another one refused its file.
+    """
+    rank, dist = 0, None
+    if process_group is not None:
+        import torch.distributed as dist
+
+        if not dist.is_available() or not dist.is_initialized():
+            return  # make_sync names that problem, with its own message
+        rank = dist.get_rank(process_group)
+    problem: ValueError | None = None
+    if resume is not None and not resume.is_file():
+        problem = ValueError(f"resume: checkpoint file {str(resume)!r} does not exist"
+                             + (" (it is a folder)" if resume.is_dir() else ""))
+    if problem is None and rank == 0 and checkpoint is not None:
+        try:
+            check_output_file(checkpoint, "checkpoint")
+            check_output_file(_temporary(checkpoint), "checkpoint")
+        except ValueError as exc:
+            problem = exc
+    if dist is not None:
+        device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend(process_group) == "nccl" \
+            else torch.device("cpu")
+        flag = torch.tensor([0 if problem is None else 1], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX, group=process_group)
+        if int(flag) and problem is None:
+            problem = ValueError("checkpoint, resume: another process of the process group refused its checkpoint "
+                                 "or resume file (its error says why)")
+    if problem is not None:
+        raise problem
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(path.name + ".tmp")
+
+
+def fingerprint(tensors: Sequence[Tensor | None], sync: Callable[[Tensor], Tensor], device: torch.device) -> str:
+    """A short hash of the problem a fit solves (its images, geometry, lights, group layout), saved in checkpoints
+    so that a fit resumes only its own problem.
+
+    sha256 over every tensor's dtype, shape and bytes (``None`` counts as a marker): one copy to the host, done
+    only when a fit checkpoints or resumes. Under DDP each process hashes its own share and the digests are
+    summed (as 16-bit words, so nothing overflows), one fingerprint for all processes together.
+    """
+    h = hashlib.sha256()
+    for t in tensors:
+        if t is None:
+            h.update(b"none;")
+            continue
+        t = t.detach()
+        h.update(f"{t.dtype};{tuple(t.shape)};".encode())
+        h.update(t.cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    words = torch.tensor(list(memoryview(h.digest()).cast("H")), dtype=torch.int64, device=device)
+    return hashlib.sha256(sync(words).cpu().numpy().tobytes()).hexdigest()[:32]
+
+
+class _Best(NamedTuple):
+    """The parameters with the lowest finite loss evaluated so far, after ``iteration`` iterations."""
+
+    loss: float = math.inf
+    values: dict[str, Tensor] | None = None
+    iteration: int = 0
+
+
+def _checkpoint_bytes(job: Job, theta: dict[str, Tensor], optimizer: dict, outcome: Outcome, best: _Best) -> bytes:
+    """The checkpoint of this moment, serialised: plain tensors and Python scalars only, so that
+    ``torch.load(weights_only=True)`` reads it back. A snapshot, since the next step changes the state in place."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "kind": job.kind,
         "signature": job.signature,
-        "theta": objective.values(),
-        "optimizer": optimizer.state_dict(),
+        "fingerprint": job.fingerprint,
+        "theta": theta,
+        "optimizer": optimizer,
         "iteration": outcome.iterations,
         "loss_history": torch.tensor(outcome.loss_history, dtype=torch.float64),
         "seconds": outcome.seconds,
         "optimizer_name": outcome.optimizer,
+        "best_theta": theta if best.values is None else best.values,
+        "best_loss": best.loss,
+        "best_iteration": best.iteration,
         **job.extra,
     }
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
+
+
+def _write_checkpoint(path: str | Path, data: bytes) -> None:
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
+    tmp = _temporary(path)
+    tmp.write_bytes(data)
     os.replace(tmp, path)  # never leave a half-written checkpoint behind
 
 
-def load_checkpoint(path: str | Path, kind: str, signature: dict) -> dict:
-    """Read a checkpoint (``weights_only=True``) and check it belongs to a fit like this one."""
+# What every checkpoint holds beside a fit's own entries, and the type each must have.
+_KEYS: dict[str, type | tuple[type, ...]] = {
+    "signature": dict, "fingerprint": str, "theta": dict, "optimizer": dict, "iteration": int,
+    "loss_history": Tensor, "seconds": (int, float), "optimizer_name": str, "best_theta": dict,
+    "best_loss": (int, float), "best_iteration": int,
+}
+
+
+def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
+                    tensors: Mapping[str, Mapping[str, tuple[int, ...]]], extra: Mapping[str, type] | None = None
+                    ) -> dict:
+    """Read a checkpoint (``weights_only=True``: a pickled object in it is refused, never run) and check that it
+    is whole and belongs to this fit and this problem.
+
+    Args:
+        path: the file.
+        kind: ``"material"`` or ``"normals"``, the fit resuming.
+        signature: the fit's settings, which must equal the checkpoint's.
+        problem: the :func:`fingerprint` of this fit's data, which must equal the checkpoint's.
+        tensors: entry -> name -> shape of the tensor dicts it must hold (``"theta"`` at least; ``"best_theta"``
+            is checked against ``"theta"``'s), each finite.
+        extra: the fit's own entries and their types (e.g. ``{"init": str}``).
+
+    Returns:
+        The checkpoint's dict.
+
+    Raises:
+        ValueError: one, naming the file and what is wrong: missing, empty, unreadable (corrupt or truncated),
+            not plain tensors, not a torchphong fit checkpoint, another kind of fit, other settings, another
+            problem, a missing or mistyped entry, tensors of other names or shapes, or non-finite values.
+    """
     path = Path(path)
+    where = f"resume: {str(path)!r}"
     if not path.is_file():
         raise ValueError(f"resume: checkpoint file {str(path)!r} does not exist")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    if path.stat().st_size == 0:
+        raise ValueError(f"{where} is empty (0 bytes), not a torchphong fit checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's weights-only unpickler refuses both objects (a GLOBAL it does not allow) and damaged data; its
+        # own first line says neither, the "WeightsUnpickler error:" line says which.
+        detail = next((line.split("WeightsUnpickler error:", 1)[1].strip() for line in str(exc).splitlines()
+                       if "WeightsUnpickler error:" in line), _first_line(exc))
+        if "global" in detail.lower():
+            raise ValueError(f"{where} holds objects other than plain tensors, which are never loaded "
+                             f"(weights_only=True): {detail}") from exc
+        raise ValueError(f"{where} cannot be read: corrupt or truncated (UnpicklingError: {detail})") from exc
+    except Exception as exc:  # torch reports a damaged file as EOFError, RuntimeError, IndexError, ...
+        raise ValueError(f"{where} cannot be read: corrupt or truncated ({type(exc).__name__}: "
+                         f"{_first_line(exc)})") from exc
+    if isinstance(state, dict) and state.get("format") == "torchphong.fit/1":
+        raise ValueError(f"{where} was written by an older torchphong, without the fingerprint of its problem, "
+                         "so it cannot be told to belong to this one; start the fit afresh")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"resume: {str(path)!r} is not a torchphong fit checkpoint")
+        raise ValueError(f"{where} is not a torchphong fit checkpoint")
     if state.get("kind") != kind:
-        raise ValueError(f"resume: {str(path)!r} holds a {state.get('kind')} fit, this is a {kind} fit")
-    if state.get("signature") != signature:
+        raise ValueError(f"{where} holds a {state.get('kind')} fit, this is a {kind} fit")
+    types = {**_KEYS, **(extra or {})}
+    missing = [k for k in types if k not in state]
+    if missing:
+        raise ValueError(f"{where} is incomplete: it lacks {', '.join(repr(k) for k in missing)}")
+    for key, expected in types.items():
+        value = state[key]
+        if isinstance(value, bool) or not isinstance(value, expected):
+            names = " or ".join(t.__name__ for t in (expected if isinstance(expected, tuple) else (expected,)))
+            raise ValueError(f"{where}: {key!r} is a {type(value).__name__}, expected {names}")
+    if state["signature"] != signature:
         diff = {k: (state["signature"].get(k), v) for k, v in signature.items() if state["signature"].get(k) != v}
-        raise ValueError(f"resume: {str(path)!r} was written for a different fit (checkpoint, this fit): {diff}")
+        raise ValueError(f"{where} was written for a different fit (checkpoint, this fit): {diff}")
+    if state["fingerprint"] != problem:
+        raise ValueError(f"{where} was written for a different problem: other observed images, mask, geometry, "
+                         f"lights or material-id layout (fingerprint {state['fingerprint']}, this fit's {problem})")
+    for key, shapes in {**tensors, "best_theta": tensors["theta"]}.items():
+        _check_tensors(state[key], key, shapes, where)
+    history, iteration = state["loss_history"], state["iteration"]
+    if iteration < 0 or history.dim() != 1 or history.numel() != iteration or \
+            not bool(torch.isfinite(history).all()):
+        raise ValueError(f"{where}: expected 'iteration' >= 0 and as many finite values in 'loss_history', got "
+                         f"iteration {iteration} and loss_history of shape {tuple(history.shape)}")
+    if not (math.isfinite(state["best_loss"]) and 0 <= state["best_iteration"] <= iteration
+            and math.isfinite(state["seconds"]) and state["seconds"] >= 0):
+        raise ValueError(f"{where}: expected a finite 'best_loss', 0 <= 'best_iteration' <= 'iteration' and "
+                         f"finite 'seconds' >= 0, got {state['best_loss']}, {state['best_iteration']}, "
+                         f"{state['seconds']}")
     return state
+
+
+def _check_tensors(value: dict, key: str, shapes: Mapping[str, tuple[int, ...]], where: str) -> None:
+    """``value`` holds exactly the floating tensors ``shapes`` names, of those shapes, finite."""
+    if set(value) != set(shapes):
+        raise ValueError(f"{where}: {key!r} holds {sorted(value)}, expected {sorted(shapes)}")
+    for name, shape in shapes.items():
+        t = value[name]
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            what = f"dtype {t.dtype}" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"{where}: {key}[{name!r}] is {what}, expected a floating tensor")
+        if tuple(t.shape) != tuple(shape):
+            raise ValueError(f"{where}: {key}[{name!r}] has shape {tuple(t.shape)}, expected {tuple(shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{where}: {key}[{name!r}] holds NaN or Inf")
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 class Job(NamedTuple):
@@ -166,6 +350,8 @@ class Job(NamedTuple):
     """A loaded checkpoint to continue from, or ``None``."""
     current: Callable[[dict[str, Tensor]], object]
     """Parameters -> what the user's callback receives as its third argument."""
+    fingerprint: str = ""
+    """The :func:`fingerprint` of the problem, saved with every checkpoint (empty when none is written)."""
 
 
 def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcome:
@@ -173,8 +359,14 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
 
     Stops early when the loss is at most ``job.floor`` (what rounding alone leaves), when the loss changed by
     at most ``options.tol`` (relative) in 3 iterations in a row, when the callback returns True, or when the
-    loss is not finite: then the last parameters whose loss was finite are kept and the outcome says so.
-    ``options`` must be resolved (:meth:`~.options.FitOptions.resolve`): a concrete optimiser and steps.
+    loss is not finite (status ``"nan"``). In every case ``objective`` is left at the parameters with the
+    lowest finite loss evaluated (the last ones, unless a step made the loss worse or not finite), and
+    ``final_loss`` is their loss; the message says when they are not the last.
+
+    A checkpoint is written only once its parameters have been evaluated to a finite loss: the one due after
+    an iteration is held (serialised) until the next iteration's evaluation, the last one after the final
+    evaluation. ``options`` must be resolved (:meth:`~.options.FitOptions.resolve`): a concrete optimiser and
+    steps.
     """
     from tqdm.auto import tqdm
 
@@ -183,9 +375,11 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
     if options.process_group is not None:
         model = nn.parallel.DistributedDataParallel(objective, process_group=options.process_group)
     opt = _make_optimizer(options.optimizer, list(objective.theta.values()), options.lr)
+    best = _Best()
     if job.resume_state is not None:
-        _restore(job.resume_state, objective, opt, outcome)
+        best = _restore(job.resume_state, objective, opt, outcome, options.resume)
     callback = _iteration_callback(options.callback, objective, job.current)
+    writes = options.checkpoint is not None and job.rank == 0
 
     def closure() -> Tensor:
         opt.zero_grad(set_to_none=False)
@@ -193,7 +387,8 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
         local.backward()
         return total
 
-    last_good = objective.values()
+    pending: bytes | None = None  # a checkpoint whose parameters the next evaluation will tell finite or not
+    nan_loss: float | None = None
     quiet = 0
     start = time.perf_counter() - outcome.seconds
     steps = options.steps
@@ -202,50 +397,135 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
     try:
         while outcome.iterations < steps:
             before = objective.values()
-            loss = float(opt.step(closure))
+            loss = float(opt.step(closure))  # the loss of ``before``
             if not math.isfinite(loss):
-                objective.assign(last_good)
+                nan_loss = loss
                 outcome.status = "nan"
-                outcome.message = (f"loss became {loss} at iteration {outcome.iterations}; kept the parameters of "
-                                   f"the last finite loss")
                 break
-            last_good = before
+            if pending is not None:
+                _write_checkpoint(options.checkpoint, pending)
+                pending = None
+            if loss < best.loss:
+                best = _Best(loss, before, outcome.iterations)
             prev = outcome.loss_history[-1] if outcome.loss_history else None
             outcome.loss_history.append(loss)
             outcome.iterations += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.3e}", refresh=False)
-            if options.checkpoint is not None and job.rank == 0 and \
-                    outcome.iterations % max(options.checkpoint_every, 1) == 0:
+            if writes and outcome.iterations % max(options.checkpoint_every, 1) == 0:
                 outcome.seconds = time.perf_counter() - start
-                save_checkpoint(options.checkpoint, job, objective, opt, outcome)
+                pending = _checkpoint_bytes(job, objective.values(), opt.state_dict(), outcome, best)
             if callback is not None and callback(outcome.iterations, loss):
                 outcome.status, outcome.message = "callback", "stopped by the callback"
                 break
             quiet = quiet + 1 if prev is not None and abs(prev - loss) <= options.tol * max(abs(prev), 1e-300) else 0
             if _converged(outcome, loss, job.floor, quiet, options.tol):
                 break
-        if outcome.status != "nan":
-            _check_last(objective, outcome, last_good)
+        resumable = _finish(objective, outcome, best, nan_loss)
         if outcome.status == "max_steps":
-            outcome.message = f"ran the {steps} iterations asked for"
+            outcome.message = f"ran the {steps} iterations asked for" + outcome.message
     finally:
         bar.close()
     outcome.seconds = time.perf_counter() - start
     if outcome.status == "nan":
         warnings.warn(f"fit stopped: {outcome.message}", RuntimeWarning, stacklevel=3)
-    if options.checkpoint is not None and job.rank == 0:
-        save_checkpoint(options.checkpoint, job, objective, opt, outcome)
+    if writes and resumable is not None:
+        # (the pending periodic checkpoint, if any, is this one's past: the final one replaces it)
+        _write_checkpoint(options.checkpoint, _checkpoint_bytes(job, resumable, _finite_state(opt, options),
+                                                                outcome, best))
     return outcome
 
 
-def _restore(state: dict, objective: Objective, opt: torch.optim.Optimizer, outcome: Outcome) -> None:
-    """Continue from a checkpoint: its parameters, optimiser state, history, iteration count and seconds."""
-    objective.assign({k: v.to(p) for k, v in state["theta"].items() for p in [objective.theta[k]]})
-    opt.load_state_dict(state["optimizer"])
+def _finish(objective: Objective, outcome: Outcome, best: _Best, nan_loss: float | None) -> dict[str, Tensor] | None:
+    """Evaluate the parameters after the last step (no iteration has yet), then leave ``objective`` at the best
+    parameters and say so in ``outcome``.
+
+    Returns the parameters a checkpoint may hold, evaluated finite (the last ones, else the best), or ``None``
+    when no finite loss was ever seen."""
+    last = objective.values()
+    total = math.nan
+    if nan_loss is None:
+        with torch.no_grad():
+            _, value = objective()
+        total = float(value)
+    last_ok = math.isfinite(total) and _finite(last)
+    if last_ok and total <= best.loss:
+        outcome.final_loss = total
+        return last
+    where = f"kept the parameters after iteration {best.iteration}, the lowest finite loss ({best.loss:.3e})" \
+        if best.values is not None else "no finite loss was seen; returned the start"
+    if best.values is not None:
+        objective.assign(best.values)
+        outcome.final_loss = best.loss
+    if nan_loss is not None:
+        outcome.message = f"loss became {nan_loss} at iteration {outcome.iterations}; {where}"
+    elif not last_ok:
+        outcome.status = "nan"
+        outcome.message = f"loss became non-finite after the last step; {where}"
+    else:
+        # appended to the reason the fit stopped ("ran the ... iterations" is put before it by the caller)
+        outcome.message += f"; the loss rose to {total:.3e} after the last step: {where}"
+    return last if last_ok else best.values
+
+
+def _finite_state(opt: torch.optim.Optimizer, options: FitOptions) -> dict:
+    """The optimiser's state to checkpoint: its own, or after a step that went NaN (which leaves NaN moments
+    behind) that of a fresh optimiser, so that a resumed fit restarts cleanly from the best parameters."""
+    state = opt.state_dict()
+    tensors = [t for per in opt.state.values() for v in per.values() for t in (v if isinstance(v, list) else [v])
+               if isinstance(t, Tensor)]
+    if all(bool(torch.isfinite(t).all()) for t in tensors):
+        return state
+    params = [p.detach().clone() for group in opt.param_groups for p in group["params"]]
+    return _make_optimizer(options.optimizer, params, options.lr).state_dict()
+
+
+def _restore(state: dict, objective: Objective, opt: torch.optim.Optimizer, outcome: Outcome,
+             path: str | Path | None) -> _Best:
+    """Continue from a checkpoint (checked by :func:`load_checkpoint`): its parameters, optimiser state, history,
+    iteration count, seconds and best parameters; returns the best."""
+    where = f"resume: {str(path)!r}"
+    params = objective.theta
+    if set(state["theta"]) != set(params) or any(tuple(v.shape) != tuple(params[k].shape)
+                                                 for k, v in state["theta"].items()):
+        raise ValueError(f"{where}: 'theta' holds {_shapes(state['theta'])}, this fit's parameters are "
+                         f"{_shapes(dict(params))}")
+    objective.assign({k: v.to(params[k]) for k, v in state["theta"].items()})
+    try:
+        opt.load_state_dict(state["optimizer"])
+    except (KeyError, ValueError, RuntimeError, TypeError, IndexError) as exc:
+        raise ValueError(f"{where}: its optimizer state does not fit this fit ({type(exc).__name__}: "
+                         f"{_first_line(exc)})") from exc
+    _check_optimizer_state(opt, where)
     outcome.loss_history = [float(x) for x in state["loss_history"]]
     outcome.iterations = outcome.resumed_from = int(state["iteration"])
     outcome.seconds = float(state["seconds"])
+    best_values = {k: v.to(params[k]) for k, v in state["best_theta"].items()}
+    return _Best(float(state["best_loss"]), best_values, int(state["best_iteration"]))
+
+
+def _shapes(values: dict) -> dict[str, tuple[int, ...]]:
+    return {k: tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__ for k, v in values.items()}
+
+
+def _check_optimizer_state(opt: torch.optim.Optimizer, where: str) -> None:
+    """The loaded optimiser state is finite and shaped for these parameters: torch checks neither when loading,
+    and would fail (or go NaN) at the first step instead."""
+    params = [p for group in opt.param_groups for p in group["params"]]
+    total = sum(p.numel() for p in params)
+    for p in params:
+        for key, value in opt.state.get(p, {}).items():
+            for t in value if isinstance(value, list) else [value]:
+                if not isinstance(t, Tensor):
+                    continue
+                if not bool(torch.isfinite(t).all()):
+                    raise ValueError(f"{where}: its optimizer state {key!r} holds NaN or Inf")
+                # Adam keeps moments the shape of each parameter; L-BFGS flat vectors of all of them.
+                size = p.numel() if key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq") else total if key in (
+                    "d", "prev_flat_grad", "old_dirs", "old_stps") else None
+                if size is not None and t.numel() != size:
+                    raise ValueError(f"{where}: its optimizer state {key!r} has {t.numel()} values, this fit's "
+                                     f"parameters need {size}")
 
 
 def _iteration_callback(user: Callable[..., bool | None] | None, objective: Objective,
@@ -273,16 +553,3 @@ def _converged(outcome: Outcome, loss: float, floor: float, quiet: int, tol: flo
         outcome.message = f"loss changed by at most {tol:g} (relative) in 3 iterations"
         return True
     return False
-
-
-def _check_last(objective: Objective, outcome: Outcome, last_good: dict[str, Tensor]) -> None:
-    """The parameters after the last step have not been evaluated yet: their loss is the final one, and if it
-    (or they) are not finite, the previous parameters are restored."""
-    with torch.no_grad():
-        _, total = objective()
-    outcome.final_loss = float(total)
-    if not math.isfinite(outcome.final_loss) or not _finite(objective.values()):
-        objective.assign(last_good)
-        outcome.status = "nan"
-        outcome.message = "loss became non-finite after the last step; kept the previous parameters"
-        outcome.final_loss = outcome.loss_history[-1] if outcome.loss_history else math.nan

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 from .inputs import NAN_POLICIES, check_choice, check_steps
+from .optimization import check_checkpoint_files
 
 __all__ = ["FitOptions", "FitDefaults", "merge_options", "UNSET"]
 
@@ -56,9 +58,12 @@ class FitOptions:
             :class:`~torchphong.Material` (``fit_material``) or ``(B, 3, H, W)`` unit normals
             (``recover_normals``); returning True stops the fit. Default ``None``.
         checkpoint: file to save the fit to every ``checkpoint_every`` iterations and at the end (plain tensors,
-            read with ``weights_only=True``). Default ``None`` (no checkpoints).
+            read with ``weights_only=True``), with a fingerprint of the problem (images, mask, geometry, lights,
+            material-id layout); only parameters whose loss was evaluated finite are written. Its folder must
+            exist and be writable: checked before any work (``ValueError``). Default ``None`` (no checkpoints).
         checkpoint_every: iterations between checkpoints. Default 25.
-        resume: a checkpoint file of the same fit to continue from (the start is skipped). Default ``None``.
+        resume: a checkpoint file of the same fit on the same problem to continue from (the start is skipped); a
+            damaged file or another problem is one ``ValueError`` naming the file. Default ``None``.
         process_group: a ``torch.distributed`` process group: every process passes its own images and the fit
             is that of all images together (DDP). Default ``None`` (one process).
         nan_policy: ``"raise"`` (a ``ValueError`` for NaN or Inf in fitted pixels of the images) or ``"mask"``
@@ -107,6 +112,10 @@ class FitOptions:
         steps = defaults.steps[name] if self.steps is None else self.steps
         check_steps(steps)
         lr = defaults.lr.get(name) if self.lr is None else self.lr
+        # The files last: a fit must not run for hours to fail on a checkpoint it cannot write or resume from.
+        checkpoint = None if self.checkpoint is None else _check_path_type(self.checkpoint, "checkpoint")
+        resume = None if self.resume is None else _check_path_type(self.resume, "resume")
+        check_checkpoint_files(checkpoint, resume, self.process_group)
         return dataclasses.replace(self, optimizer=name, steps=steps, lr=lr)
 
 
@@ -121,6 +130,12 @@ class FitDefaults(NamedTuple):
     """Optimiser -> default iterations."""
     lr: Mapping[str, float]
     """Optimiser -> default step size; one not in it gets ``None``, the optimiser's own (:mod:`.optimization`)."""
+
+
+def _check_path_type(path: object, name: str) -> Path:
+    if isinstance(path, bool) or not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"{name}: expected a file path (str or os.PathLike), got {type(path).__name__}")
+    return Path(path)
 
 
 def merge_options(fit: str, options: FitOptions | None, keywords: Mapping[str, object]) -> FitOptions:
