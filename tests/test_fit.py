@@ -845,6 +845,38 @@ class TestBestParameters:
         assert bool(torch.isfinite(r.normal).all())
 
 
+class TestSparseIds:
+    """Item 11 of issue 11: cost follows the number of distinct material ids, and the result says which."""
+
+    @pytest.mark.parametrize("big", [200_000, 10**9, 2**63 - 1])
+    def test_one_pixel_with_a_huge_id(self, big):
+        g, lights, _, image = sphere_scene(16)
+        ids = torch.where(g.mask, 0, -1)
+        ids[0, 0, 8, 8] = big  # one lit pixel of the sphere
+        r = fit(image, g, lights, groups=ids, init="constant", optimizer="adam", steps=2)
+        assert r.ids.tolist() == [0, big] and len(r.materials) == 2
+        assert all(t.shape[0] == 2 for t in r.tables.values())
+        assert r.groups == "ids" and r.materials[0] is not None and r.materials[1] is not None
+        torch.testing.assert_close(r.material.diffuse[0, :, 8, 8].double(), r.tables["diffuse"][1].double())
+
+    def test_ids_with_gaps_and_their_messages(self):
+        g, lights, _, image = sphere_scene(16)
+        ids = torch.where(g.mask, torch.where(g.position[:, :1] < 0, 5, 70), -1)
+        r = fit(image, g, lights, groups=ids, steps=2)
+        assert r.ids.tolist() == [5, 70] and len(r.materials) == 2
+        for m in r.materials:
+            assert (as3(m.diffuse) - torch.tensor([0.7, 0.4, 0.2])).abs().max() < 1e-4
+        one_side = tp.Lights.directional(torch.tensor([[[-1.0, 0.0, 0.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        with pytest.raises(ValueError, match=r"material id\(s\) \[70\] have no lit pixels"):
+            fit(image, g, one_side, groups=ids)
+
+    def test_dense_ids_are_unchanged(self):
+        g, lights, _, image = three_spheres(24)
+        r = fit(image, g, lights, groups=g.material_id, steps=2)
+        assert r.ids.tolist() == [0, 1, 2] and len(r.materials) == 3
+        assert fit(image, g, lights, steps=0).ids is None
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 @dataclasses.dataclass
 class StandInScene:

@@ -49,9 +49,10 @@ def _fields(material) -> list[tuple[str, list[float]]]:
     return out
 
 
-def _table(truth: list, fitted: list) -> list[str]:
+def _table(truth: list, fitted: list, ids: list[int]) -> list[str]:
+    """Rows ``truth[k]``, ``fitted[k]`` of material id ``ids[k]``."""
     lines = [f"{'id':>3} {'quantity':<10} {'channel':<7} {'true':>10} {'fitted':>10} {'error':>10}"]
-    for i, (t, f) in enumerate(zip(truth, fitted)):
+    for i, t, f in zip(ids, truth, fitted):
         if f is None:
             continue
         for (name, tv), (_, fv) in zip(_fields(t) if t is not None else _fields(f), _fields(f)):
@@ -89,12 +90,14 @@ def run(args: argparse.Namespace) -> int:
                           ambient_light=scene.ambient_light, mask=g.mask, model=args.model, groups=groups,
                           loss=args.loss, optimizer=args.optimizer, steps=args.steps,
                           progress=not args.no_progress)
-    truth = list(scene.materials) if args.groups == "ids" else (
+    # The fit's rows are the ids that occur (some may not at a small --size), in result.ids.
+    ids = result.ids.tolist() if result.ids is not None else [0]
+    truth = [scene.materials[i] for i in ids] if args.groups == "ids" else (
         list(scene.materials)[:1] if len(scene.materials) == 1 else [None])
     print(f"fit {w}x{h}, {args.model}, noise {args.noise:g}, groups {args.groups}: start {result.init}, "
           f"{result.optimizer} {result.iterations} iterations, {result.seconds:.2f} s, final loss "
           f"{result.final_loss:.3e} ({result.status})")
-    for line in _table(truth, result.materials):
+    for line in _table(truth, result.materials, ids):
         print(line)
     for note in result.notes:
         print(f"note: {note}")

@@ -32,6 +32,9 @@ class Grouping:
         bg, repeat, height, width: the layout of the observations, ``N = bg * repeat``.
         ids: ``(N, P)`` int64 row of every observed pixel for ``"ids"`` (``size`` where the pixel has no
             group, a row that is dropped), else ``None``.
+        labels: ``(G,)`` int64 for ``"ids"``: the material id of each row, ascending, else ``None``. Rows are
+            the distinct ids that occur, not ``0..max``, so that sparse ids (one pixel with id 1e9) cost what
+            their number does.
     """
 
     kind: str
@@ -41,6 +44,7 @@ class Grouping:
     height: int
     width: int
     ids: Tensor | None = None
+    labels: Tensor | None = None
 
     @property
     def pixels(self) -> int:
@@ -54,12 +58,17 @@ class Grouping:
         return cls(kind, size, bg, repeat, height, width)
 
     @classmethod
-    def from_ids(cls, ids: Tensor, size: int, bg: int, repeat: int) -> Grouping:
-        """``ids``: ``(N, 1, H, W)`` int64, rows ``0..size-1``; any other value marks a pixel without a group."""
+    def from_ids(cls, ids: Tensor, labels: Tensor, bg: int, repeat: int) -> Grouping:
+        """``ids``: ``(N, 1, H, W)`` int64 material ids; ``labels``: ``(G,)`` the distinct ids that get a row,
+        ascending. A pixel whose id is not among them (a negative one) has no group."""
         n, _, h, w = ids.shape
         flat = ids.reshape(n, h * w)
-        flat = torch.where((flat >= 0) & (flat < size), flat, torch.full_like(flat, size))
-        return cls("ids", size, bg, repeat, h, w, flat)
+        size = int(labels.numel())
+        # Binary search: O(P log G), whatever the ids' values are.
+        row = torch.searchsorted(labels, flat).clamp_max(max(size - 1, 0))
+        found = labels[row] == flat if size else torch.zeros_like(flat, dtype=torch.bool)
+        flat = torch.where(found, row, torch.full_like(flat, size))
+        return cls("ids", size, bg, repeat, h, w, flat, labels)
 
     def gather(self, table: Tensor) -> Tensor:
         """Rows ``(G, C)`` to maps that broadcast against the ``N`` observations.

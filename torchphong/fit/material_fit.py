@@ -55,9 +55,10 @@ class MaterialFit:
             (shininess ``(B, 1, H, W)``): ``(1, 3, 1, 1)`` for a global fit, maps for per-pixel and per-id fits
             (0 on pixels outside every group).
         materials: one :class:`~torchphong.Material` per group (fields ``(3,)`` tensors and a float
-            shininess) for ``"global"`` (one entry) and material-id fits (indexed by id; ``None`` for an id that
-            does not occur); empty for ``"pixel"``.
-        tables: quantity -> ``(G, 3)`` (``(G, 1)`` for shininess) fitted values, one row per group.
+            shininess) for ``"global"`` (one entry) and material-id fits (entry ``i`` for id ``ids[i]``;
+            ``None`` for an id whose pixels are all masked out); empty for ``"pixel"``.
+        tables: quantity -> ``(G, 3)`` (``(G, 1)`` for shininess) fitted values, one row per group (row ``i``
+            for id ``ids[i]`` in a material-id fit).
         lights: the lights with fitted intensities when ``fit_lights=True``, else ``None``.
         loss_history: the loss at the start of every refinement iteration.
         final_loss: the loss of the returned parameters: the lowest finite loss evaluated (the last, unless a
@@ -76,6 +77,9 @@ class MaterialFit:
             :math:`k_d` is observed.
         notes: anything the fit could not do as asked (e.g. :math:`k_a` without ambient light).
         resumed_from: the iteration a resumed fit started at, else ``None``.
+        ids: ``(G,)`` int64 for a material-id fit: the distinct ids >= 0 of the map (over all processes),
+            ascending, one per entry of ``materials`` and row of ``tables``; else ``None``. For ids ``0..K-1``
+            that all occur, entry ``i`` is id ``i``; sparse ids cost what their number does, not their value.
     """
 
     material: Material
@@ -96,6 +100,7 @@ class MaterialFit:
     lit: Tensor
     notes: list[str] = field(default_factory=list)
     resumed_from: int | None = None
+    ids: Tensor | None = None
 
     def __repr__(self) -> str:
         return (f"MaterialFit(groups={self.groups!r}, init={self.init!r}, optimizer={self.optimizer!r}, "
@@ -124,15 +129,18 @@ def _groupings(groups: object, shared: Sequence[str], batch: int, bg: int, heigh
         ids = groups.long()
         if ids.shape[0] != batch:
             ids = ids.repeat_interleave(batch // ids.shape[0], 0)
-        size = torch.tensor(int(ids.max()) + 1 if ids.numel() else 0, device=device)
+        # One row per distinct id, not per id up to the largest: cost follows the number of materials.
+        labels = torch.unique(ids[ids >= 0])
         if process_group is not None:
             import torch.distributed as dist
 
-            dist.all_reduce(size, op=dist.ReduceOp.MAX, group=process_group)
-        size = int(size)
-        if size <= 0:
+            every: list[list[int] | None] = [None] * dist.get_world_size(process_group)
+            dist.all_gather_object(every, labels.tolist(), group=process_group)
+            labels = torch.tensor(sorted({i for part in every for i in part or []}), dtype=torch.int64,
+                                  device=device)
+        if labels.numel() == 0:
             raise ValueError("groups: the material-id map holds no id >= 0 (negative ids mark pixels without one)")
-        main = Grouping.from_ids(ids, size, bg, repeat)
+        main = Grouping.from_ids(ids, labels, bg, repeat)
         kind, member = "ids", ids >= 0
     else:
         raise TypeError(f"groups: expected 'global', 'pixel' or an integer (B, 1, H, W) tensor, got "
@@ -191,7 +199,8 @@ def fit_material(
             ``"phong-fast"`` (with ``squarings`` and ``lambda_form``, as in :func:`torchphong.shade`).
         groups: the granularity: ``"global"`` (one material for all images), ``"pixel"`` (one per pixel of the
             G-buffer, shared by the images of one view), or a ``(B, 1, H, W)`` (or ``(1, 1, H, W)``) integer
-            material-id map, one material per id >= 0 shared by all images (negative ids are not fitted).
+            material-id map, one material per distinct id >= 0 shared by all images (negative ids are not
+            fitted; the result's ``ids`` lists the ids, any int64 values).
         shared: quantities among ``"ambient"``, ``"diffuse"``, ``"specular"``, ``"shininess"`` fitted as one
             value for all images instead of per group. A single image per pixel determines one constant per
             pixel, so a per-pixel fit needs several images of the view (under different lights) or ``fixed``.
@@ -439,8 +448,13 @@ def _fingerprint(scene: _Scene, px: _Pixels, request: _Request) -> str:
     lights = scene.lights
     tensors = [px.target, px.valid, scene.normal, scene.position, scene.camera_position,
                *(getattr(lights, f.name) for f in dataclasses.fields(lights)), request.ambient_light,
-               px.main.ids, *(px.held[q] for q in sorted(px.held))]
+               px.main.ids, px.main.labels, *(px.held[q] for q in sorted(px.held))]
     return fingerprint(tensors, px.sync, px.target.device)
+
+
+def _ids_of(grouping: Grouping, rows: Tensor) -> list[int]:
+    """The material ids of ``rows`` of an id grouping (the rows themselves for the others)."""
+    return (rows if grouping.labels is None else grouping.labels[rows]).tolist()
 
 
 def _observability(scene: _Scene, px: _Pixels) -> _Seen:
@@ -454,7 +468,7 @@ def _observability(scene: _Scene, px: _Pixels) -> _Seen:
     lit_rows = sync(main.reduce(lit.to(torch.float64)))[:, 0]
     present = members > 0
     if px.kind != "pixel":
-        unlit = (present & (lit_rows == 0)).nonzero().flatten().tolist()
+        unlit = _ids_of(main, (present & (lit_rows == 0)).nonzero().flatten())
         if unlit:
             what = "the fitted pixels have" if px.kind == "global" else f"material id(s) {unlit} have"
             raise ValueError(f"groups: {what} no lit pixels (no light reaches them): k_d cannot be fitted")
@@ -470,7 +484,7 @@ def _observability(scene: _Scene, px: _Pixels) -> _Seen:
         seen = (valid & (unit.specular > 0).any(1, keepdim=True)).to(torch.float64)
         highlight = sync(spec_group.reduce(seen))[:, 0]
         rows = sync(spec_group.reduce(valid.to(torch.float64)))[:, 0]
-        blind = ((rows > 0) & (highlight == 0)).nonzero().flatten().tolist()
+        blind = _ids_of(spec_group, ((rows > 0) & (highlight == 0)).nonzero().flatten())
         if blind:
             where = "any fitted pixel" if spec_group.kind == "global" else (
                 f"{len(blind)} pixel(s)" if spec_group.kind == "pixel" else f"material id(s) {blind}")
@@ -549,7 +563,7 @@ def _result(final: dict[str, Tensor], px: _Pixels, seen: _Seen, params: _Paramet
         loss_history=outcome.loss_history, final_loss=outcome.final_loss, iterations=outcome.iterations,
         seconds=setup_seconds + outcome.seconds, init=start.name, init_seconds=init_seconds,
         init_material=init_material, optimizer=outcome.optimizer, status=outcome.status, message=outcome.message,
-        groups=px.kind, lit=seen.lit, notes=seen.notes, resumed_from=outcome.resumed_from)
+        groups=px.kind, lit=seen.lit, notes=seen.notes, resumed_from=outcome.resumed_from, ids=px.main.labels)
 
 
 def _check_fixed(fixed, batch: int, height: int, width: int, dtype: torch.dtype,
