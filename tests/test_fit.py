@@ -984,3 +984,47 @@ class TestCommandLine:
         assert main(["fit", "--noise", "-1", "--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--noise" in err[0]
+
+    @pytest.mark.parametrize("size", [("1", "1"), ("3", "3"), ("4", "4")])
+    def test_undetermined_size_is_refused(self, monkeypatch, tmp_path, capsys, size):
+        # 10 unknowns per material from 3 values per pixel: a --size that cannot determine them is refused
+        # before the fit, instead of being reported "converged".
+        from torchphong.cli import fit as fit_cli
+        from torchphong.cli import main
+
+        monkeypatch.setattr(fit_cli, "_load_scene", stand_in_scene)
+        monkeypatch.setattr(tp.fit, "fit_material", lambda *a, **k: pytest.fail("fitted"))
+        assert main(["fit", "--size", *size, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("torchphong fit: error: --size: ") and "larger --size" in err[0]
+        assert not (tmp_path / "o").exists()
+
+    @pytest.mark.parametrize("out,message", [
+        ("file", "--out: expected a folder for loss.png and images.png, got the file"),
+        ("missing/o", "--out: folder "),
+        ("taken", "--out: expected a file to write, got the folder"),
+    ])
+    def test_out_is_checked_first(self, monkeypatch, tmp_path, capsys, out, message):
+        from torchphong.cli import fit as fit_cli
+        from torchphong.cli import main
+
+        (tmp_path / "file").write_text("x")
+        (tmp_path / "taken" / "loss.png").mkdir(parents=True)
+        monkeypatch.setattr(fit_cli, "_load_scene", lambda h, w: pytest.fail("work done before --out was checked"))
+        assert main(["fit", "--size", "8", "8", "--out", str(tmp_path / out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"torchphong fit: error: {message}") and err.count("\n") == 1
+        assert "Errno" not in err and not (tmp_path / "missing").exists()
+
+    @pytest.mark.parametrize("module,extra", [("matplotlib", "[fit]"), ("trimesh", "[mesh]")])
+    def test_missing_extra_is_one_line_before_the_fit(self, monkeypatch, tmp_path, capsys, module, extra):
+        import sys
+
+        from torchphong.cli import main
+
+        monkeypatch.setitem(sys.modules, module, None)  # import now raises ImportError
+        monkeypatch.setattr(tp.fit, "fit_material", lambda *a, **k: pytest.fail("fitted without the extra"))
+        assert main(["fit", "--size", "8", "8", "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and extra in err[0] and f"torchphong{extra}" in err[0]
+        assert not (tmp_path / "o").exists()

@@ -10,7 +10,8 @@ import torch
 
 from .._paths import check_output_file
 
-__all__ = ["check_output_file", "check_device", "check_memory", "available_memory", "require_mesh_extra"]
+__all__ = ["check_output_file", "check_device", "check_memory", "available_memory", "require_mesh_extra",
+           "require_fit_extra"]
 
 
 def check_device(text: str, option: str = "--device") -> torch.device:
@@ -68,3 +69,12 @@ def require_mesh_extra(command: str) -> None:
         import trimesh  # noqa: F401
     except ImportError:
         raise OSError(f"{command} needs trimesh, the [mesh] extra: pip install 'torchphong[mesh]'") from None
+
+
+def require_fit_extra(command: str) -> None:
+    """Raise a one-line ``OSError`` naming the ``[fit]`` extra unless matplotlib imports (before the fit, so that
+    a fit is never run only to fail on its plot)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise OSError(f"{command} needs matplotlib, the [fit] extra: pip install 'torchphong[fit]'") from None

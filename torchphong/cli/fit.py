@@ -13,6 +13,7 @@ import torch
 
 from ..color import save_png
 from ..shading import MODELS, shade
+from ._output import check_output_file, require_fit_extra, require_mesh_extra
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,13 +27,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loss", choices=("l2", "l1", "huber"), default="l2")
     p.add_argument("--optimizer", choices=("auto", "lbfgs", "adam"), default="auto")
     p.add_argument("--steps", type=int, default=None, help="refinement iterations (default: the optimizer's)")
-    p.add_argument("--out", default="torchphong-fit", help="folder for loss.png and images.png (created)")
+    p.add_argument("--out", default="torchphong-fit",
+                   help="folder for loss.png and images.png (created if missing; its parent must exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
 
 def _load_scene(height: int, width: int):
-    """The built-in default scene (imported here so that the command line starts fast)."""
+    """The built-in default scene (imported here so that the command line starts fast); its meshes need the
+    ``[mesh]`` extra, named in one line when it is missing."""
+    require_mesh_extra("fit")
     from ..scene import default_scene
 
     return default_scene(height, width)
@@ -66,6 +70,42 @@ def _table(truth: list, fitted: list, ids: list[int]) -> list[str]:
     return lines
 
 
+# The unknowns of one material: k_a, k_d, k_s per RGB channel and alpha (the scene has ambient light).
+_UNKNOWNS = 10
+
+
+def _check_out_folder(text: str) -> Path:
+    """``--out``: an existing folder whose loss.png and images.png can be written, or a new one (created when
+    the results are written) in an existing, writable folder; like every command, no folder tree is created.
+
+    Raises:
+        ValueError: naming ``--out``, what was expected and what the path is.
+    """
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: expected a folder for loss.png and images.png, got the file {str(out)!r}")
+    if out.is_dir():
+        for name in ("loss.png", "images.png"):
+            check_output_file(out / name, "--out")
+    else:
+        check_output_file(out, "--out")  # a new folder: its parent must exist and be writable
+    return out
+
+
+def _check_determined(ids: torch.Tensor, mask: torch.Tensor, height: int, width: int) -> None:
+    """Refuse a --size that leaves a material fewer observed values (3 per pixel) than its 10 unknowns: the fit
+    would report it "converged" with values the image does not determine."""
+    seen = ids[mask & (ids >= 0)]
+    if seen.numel() == 0:
+        raise ValueError(f"--size: at {height} x {width} pixels the camera sees no surface; use a larger --size")
+    labels, counts = torch.unique(seen, return_counts=True)
+    short = [(int(i), int(n)) for i, n in zip(labels, counts) if 3 * int(n) < _UNKNOWNS]
+    if short:
+        which = ", ".join(f"id {i}: {n} pixel(s)" for i, n in short)
+        raise ValueError(f"--size: {height} x {width} pixels leave too few values to fit ({which}; 3 values per "
+                         f"pixel for the {_UNKNOWNS} unknowns of a material); use a larger --size")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..fit import fit_material
 
@@ -76,16 +116,18 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--noise: expected a sigma >= 0, got {args.noise}")
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps: expected >= 0, got {args.steps}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # Before any work: the folder and files it writes, and matplotlib for the loss plot.
+    out = _check_out_folder(args.out)
+    require_fit_extra("fit")
     scene = _load_scene(h, w)
     g = scene.gbuffer
+    groups = g.material_id if args.groups == "ids" else "global"
+    _check_determined(g.material_id if args.groups == "ids" else torch.zeros_like(g.material_id), g.mask, h, w)
     with torch.no_grad():
         clean = scene.render(model=args.model)
     generator = torch.Generator(device=clean.device).manual_seed(args.seed)
     noise = torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * args.noise
     observed = torch.where(g.mask, clean + noise, clean)
-    groups = g.material_id if args.groups == "ids" else "global"
     result = fit_material(observed, g.normal, g.position, scene.camera_position, scene.lights,
                           ambient_light=scene.ambient_light, mask=g.mask, model=args.model, groups=groups,
                           loss=args.loss, optimizer=args.optimizer, steps=args.steps,
@@ -114,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
     ax.set_title(f"torchphong fit ({result.init} start, {result.optimizer})")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
+    out.mkdir(exist_ok=True)  # its parent was checked to exist
     fig.savefig(out / "loss.png")
     plt.close(fig)
     with torch.no_grad():
