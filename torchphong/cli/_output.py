@@ -6,42 +6,12 @@ Each raises ``ValueError`` or ``OSError`` with a one-line message naming the opt
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import torch
 
-__all__ = ["check_output_file", "check_device", "check_memory", "available_memory", "require_mesh_extra"]
+from .._paths import check_output_file
 
-
-def check_output_file(path: str | os.PathLike, option: str) -> Path:
-    """The file ``option`` names, once it is known that it can be written; nothing is created.
-
-    Every command refuses a folder that does not exist (none creates folders), so a typo in a path fails
-    before the work, not after it.
-
-    Raises:
-        ValueError: the path is a folder, its folder does not exist or is not a folder, or the file or its
-            folder is not writable.
-
-    Example:
-        >>> import tempfile
-        >>> check_output_file(os.path.join(tempfile.gettempdir(), "x.png"), "--out").name
-        'x.png'
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"{option}: expected a file to write, got the folder {str(path)!r}")
-    folder = path.parent
-    if not folder.exists():
-        raise ValueError(f"{option}: folder {str(folder)!r} does not exist (create it first)")
-    if not folder.is_dir():
-        raise ValueError(f"{option}: expected {str(folder)!r} to be a folder, got a file")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ValueError(f"{option}: file {str(path)!r} is not writable")
-    if not path.exists() and not os.access(folder, os.W_OK | os.X_OK):
-        raise ValueError(f"{option}: folder {str(folder)!r} is not writable")
-    return path
+__all__ = ["check_output_file", "check_device", "check_memory", "available_memory", "require_mesh_extra",
+           "require_fit_extra"]
 
 
 def check_device(text: str, option: str = "--device") -> torch.device:
@@ -99,3 +69,12 @@ def require_mesh_extra(command: str) -> None:
         import trimesh  # noqa: F401
     except ImportError:
         raise OSError(f"{command} needs trimesh, the [mesh] extra: pip install 'torchphong[mesh]'") from None
+
+
+def require_fit_extra(command: str) -> None:
+    """Raise a one-line ``OSError`` naming the ``[fit]`` extra unless matplotlib imports (before the fit, so that
+    a fit is never run only to fail on its plot)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise OSError(f"{command} needs matplotlib, the [fit] extra: pip install 'torchphong[fit]'") from None
