@@ -654,18 +654,22 @@ class TestCheckpointFiles:
         with pytest.raises(ValueError, match=message):
             tp.fit.recover_normals(images, nlights, view, checkpoint=path, progress=False)
 
-    @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes anywhere")
     def test_read_only_folder_is_refused(self, tmp_path, monkeypatch):
+        # Root writes anywhere, so the folder is made read-only for the check itself: os.access is what it asks.
+        import torchphong._paths as paths
+
         folder = tmp_path / "ro"
         folder.mkdir()
-        folder.chmod(0o500)
-        try:
-            g, lights, _, image = sphere_scene(8)
-            _no_work(monkeypatch)
-            with pytest.raises(ValueError, match="checkpoint: folder .* is not writable"):
-                fit(image, g, lights, checkpoint=folder / "ck.pt")
-        finally:
-            folder.chmod(0o700)
+        real_access = os.access
+        monkeypatch.setattr(paths.os, "access",
+                            lambda p, mode: False if str(p) == str(folder) else real_access(p, mode))
+        g, lights, _, image = sphere_scene(8)
+        _no_work(monkeypatch)
+        with pytest.raises(ValueError, match="checkpoint: folder .* is not writable"):
+            fit(image, g, lights, checkpoint=folder / "ck.pt")
+        # The same path in a writable folder passes the check (and the stub then stops the work).
+        with pytest.raises(pytest.fail.Exception, match="work done"):
+            fit(image, g, lights, checkpoint=tmp_path / "ck.pt")
 
     def test_resume_and_type(self, tmp_path, monkeypatch):
         g, lights, _, image = sphere_scene(8)
