@@ -730,6 +730,120 @@ class TestException:
         with pytest.raises(TypeError, match="material.ambient: expected a float or a tensor, got str"):
             tp.Material("red", 0.5, 0.5, 1.0)
 
+    NAN, INF = float("nan"), float("inf")
+
+    @pytest.mark.parametrize("w", [0.5, 2.0, -1.0, NAN, INF])
+    def test_light_w_other_than_0_and_1_is_rejected(self, w):
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [1.0, 1.0, 1.0, w]]])
+        with pytest.raises(ValueError, match=rf"lights.position: expected w = position\[..., 3\] to be 0 .*or 1 "
+                                             rf".*got {w} at index \(0, 1\)"):
+            tp.Lights(position, torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+
+    @pytest.mark.parametrize("att", [(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (1.0, -0.1, 0.0), (1.0, 0.0, -1e-9),
+                                     (NAN, 0.0, 0.0), (1.0, 0.0, NAN)])
+    def test_attenuation_negative_all_zero_or_nan_is_rejected(self, att):
+        one = torch.ones(1, 2, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0]]])
+        with pytest.raises(ValueError, match=r"lights.attenuation: expected coefficients \(c, l, q\) >= 0, not all "
+                                             r"zero .*at index \(0, 1\)"):
+            tp.Lights(position, one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+        with pytest.raises(ValueError, match="lights.attenuation"):
+            tp.Lights.point(position[..., :3], one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+
+    def test_attenuation_accepted_neighbours(self):
+        one = torch.ones(1, 3, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0], [0.0, 0.0, 1.0, 0.0]]])
+        # Any one positive coefficient keeps the denominator positive (q alone: the inverse square law); a
+        # directional light is never attenuated, so zero padding (w = 0, all fields zero) stays valid.
+        att = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 1e-30, 0.0], [0.0, 0.0, 0.0]]])
+        tp.Lights(position, one, one, attenuation=att)
+        tp.Lights(torch.zeros(1, 3, 4), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3),
+                  torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3), torch.zeros(1, 3))
+
+    @pytest.mark.parametrize("cutoff", [1.0 + 1e-6, -1.5, 2.0, NAN, INF, -INF])
+    def test_spot_cos_cutoff_outside_minus_one_one_is_rejected(self, cutoff):
+        one = torch.ones(1, 2, 3)
+        with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected a cosine in \[-1, 1\], got .* at "
+                                             r"index \(0, 1\)"):
+            tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                      spot_cos_cutoff=torch.tensor([[0.5, cutoff]]))
+        # The boundaries are valid cones: a full sphere and a single ray.
+        tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                  spot_cos_cutoff=torch.tensor([[-1.0, 1.0]]))
+
+    @pytest.mark.parametrize("value", [NAN, INF])
+    def test_spot_degrees_and_exponent_must_be_finite(self, value):
+        one = torch.ones(1, 1, 3)
+        with pytest.raises(ValueError, match=f"cutoff_degrees: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, value, 1.0, one, one)
+        with pytest.raises(ValueError, match=f"exponent: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, 30.0, value, one, one)
+        with pytest.raises(ValueError, match="lights.spot_cos_cutoff: .*got nan"):
+            tp.Lights.spot(one, -one, torch.full((1, 1), math.nan), 1.0, one, one)
+
+    def test_light_values_are_not_read_where_that_is_not_free(self, monkeypatch):
+        # Under tracing (and on accelerators) the values are symbolic or far away: nothing is checked there.
+        import torchphong._checks as checks
+
+        monkeypatch.setattr(checks, "_tracing", lambda: True)
+        one = torch.ones(1, 1, 3)
+        tp.Lights(torch.tensor([[[0.0, 0.0, 1.0, 0.5]]]), one, one, attenuation=torch.zeros(1, 1, 3),
+                  spot_cos_cutoff=torch.full((1, 1), 3.0))
+        assert not checks.values_readable(torch.zeros(1, device="meta"))
+
+    @pytest.mark.parametrize("sizes", [(1, 4, 2), (4, 1, 2), (1, 2, 4), (1, 1, 1, 3, 2)])
+    def test_lights_batch_sizes_must_broadcast(self, sizes):
+        names = ["position", "diffuse", "specular", "ambient", "attenuation"]
+        fields = {name: torch.ones(b, 2, 4 if name == "position" else 3) for name, b in zip(names, sizes)}
+        first = next(n for n, b in zip(names, sizes) if b != 1)
+        culprit = [(n, b) for n, b in zip(names, sizes) if b not in (1, fields[first].shape[0])][0]
+        size = fields[first].shape[0]
+        with pytest.raises(ValueError, match=rf"lights.{culprit[0]}: (batch size {culprit[1]} does not broadcast "
+                                             rf"with lights.{first} \(batch size {size}\)|expected shape)"):
+            tp.Lights(**fields)
+
+    @pytest.mark.parametrize("bad", ["no", 1, 0, None, torch.tensor(True)])
+    def test_two_sided_must_be_a_bool(self, bad):
+        n, p, cam, lights, mat = self._args()
+        with pytest.raises(TypeError, match=f"two_sided: expected a bool, got {type(bad).__name__}"):
+            tp.shade(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_terms(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.PhongShading(two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_compiled(n, p, cam, lights, mat, two_sided=bad)  # rejected before anything compiles
+
+    @pytest.mark.parametrize("value", [NAN, INF, -INF])
+    def test_material_numbers_must_be_finite(self, value):
+        with pytest.raises(ValueError, match=f"material.shininess: expected a finite float, got {value}"):
+            tp.Material(0.1, 0.5, 0.5, value)
+        for field in ("ambient", "diffuse", "specular", "emission"):
+            kw = {"ambient": 0.1, "diffuse": 0.5, "specular": 0.5, "shininess": 8.0, field: value}
+            with pytest.raises(ValueError, match=f"material.{field}: expected a finite float, got {value}"):
+                tp.Material(**kw)
+        tp.Material(0.1, 0.5, 0.5, 0.0)  # the neighbours that are valid: shininess 0 and large
+        tp.Material(0.1, 0.5, 0.5, 1e30)
+
+    @pytest.mark.parametrize("value", [0.5, 2.0, -1.0, NAN, INF])
+    def test_mask_values_other_than_0_and_1_are_rejected(self, value):
+        n, p, cam, lights, mat = self._args()
+        for dtype in (torch.float32, torch.float64):
+            mask = torch.ones(2, 1, 3, 4, dtype=dtype)
+            mask[1, 0, 2, 1] = value
+            with pytest.raises(ValueError, match=rf"mask: expected a bool mask or the values 0 and 1, got {value} at "
+                                                 rf"index \(1, 0, 2, 1\)"):
+                tp.shade(n, p, cam, lights, mat, mask=mask)
+            with pytest.raises(ValueError, match="mask: expected a bool mask"):
+                tp.shade_terms(n, p, cam, lights, mat, mask=mask)
+
+    def test_mask_0_1_of_any_dtype_equals_bool(self):
+        n, p, cam, lights, mat = self._args()
+        mask = torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(0)) > 0.4
+        ref = tp.shade(n, p, cam, lights, mat, mask=mask)
+        for dtype in (torch.float32, torch.float64, torch.uint8, torch.int64):
+            torch.testing.assert_close(tp.shade(n, p, cam, lights, mat, mask=mask.to(dtype)), ref, rtol=0, atol=0)
+
     def test_nothing_computed_before_errors(self, monkeypatch):
         import torchphong.shading as shading
 

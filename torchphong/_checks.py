@@ -1,12 +1,15 @@
-"""Shape, dtype and device checks shared by every public entry point.
+"""Shape, dtype and device checks shared by every public entry point, and the value checks that cost no sync.
 
-Every check here looks only at tensor metadata (shape, dtype, device), never at values, so it costs no host
-sync and does not break a ``torch.compile`` graph. Messages always name the argument, the expected layout and
-what was given, in the style of kornia's ``KORNIA_CHECK_SHAPE``.
+The checks of the shading forward look only at tensor metadata (shape, dtype, device), never at values, so they
+cost no host sync and do not break a ``torch.compile`` graph. Tensor *values* are checked only where
+:func:`values_readable` says that reading them is free: on CPU, outside any trace (the policy is written down
+in the README, "Layouts and broadcasting"). Messages always name the argument, the expected layout and what was
+given, in the style of kornia's ``KORNIA_CHECK_SHAPE``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import torch
@@ -20,6 +23,9 @@ __all__ = [
     "check_same_dtype_device",
     "compute_dtype",
     "format_shape",
+    "values_readable",
+    "check_finite_number",
+    "first_bad",
 ]
 
 
@@ -110,3 +116,59 @@ def check_same_dtype_device(tensors: Iterable[tuple[str, Tensor]], reference: st
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:
     """Half precision inputs are computed in float32: the specular power underflows in float16."""
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
+def _tracing() -> bool:
+    return (torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.compiler.is_exporting()
+            or torch.onnx.is_in_onnx_export())
+
+
+def values_readable(t: Tensor) -> bool:
+    """Whether ``t``'s values can be read for a check at no cost to the caller's device pipeline or trace.
+
+    True for a plain CPU tensor outside ``torch.jit`` tracing, ``torch.compile``, ``torch.export`` and ONNX
+    export: reading it is a memory read, not a device sync, and no graph records a data-dependent branch.
+    False on accelerators (reading would wait for the device), under those traces (the value is symbolic, and a
+    constructor runs during export too), and for tensor subclasses and functorch wrappers (fake, functional or
+    batched tensors), whose values are not there to read.
+
+    Example:
+        >>> values_readable(torch.zeros(2)), values_readable(torch.zeros(2, device="meta"))
+        (True, False)
+    """
+    if t.device.type != "cpu" or type(t) not in (Tensor, torch.nn.Parameter) or _tracing():
+        return False
+    wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
+    return not (wrapped is not None and wrapped(t))
+
+
+def check_finite_number(value: float, name: str) -> float:
+    """``float(value)``, or ``ValueError`` naming ``name`` if it is NaN or infinite (Python numbers are always checked).
+
+    Example:
+        >>> check_finite_number(2, "exponent")
+        2.0
+    """
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name}: expected a finite number, got {number}")
+    return number
+
+
+def first_bad(bad: Tensor, values: Tensor) -> str | None:
+    """``None`` if no element of the bool tensor ``bad`` is set, else ``"<value> at index (i, j, ...)"`` of the first.
+
+    ``values`` broadcasts to ``bad``'s shape, possibly with trailing axes of its own (a row per element of
+    ``bad``, shown whole); only for tensors :func:`values_readable` accepts.
+
+    Example:
+        >>> first_bad(torch.tensor([False, True]), torch.tensor([1.0, 0.5]))
+        '0.5 at index (1,)'
+    """
+    if not bool(bad.any()):
+        return None
+    index = tuple(int(i) for i in bad.nonzero()[0])
+    trailing = values.shape[bad.dim():] if values.dim() > bad.dim() else ()
+    value = values.expand(*bad.shape, *trailing)[index]
+    shown = value.tolist() if value.dim() else float(value)
+    return f"{shown} at index {index}"

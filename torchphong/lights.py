@@ -16,7 +16,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import check_same_dtype_device, check_shape, check_tensor
+from ._checks import (
+    check_finite_number,
+    check_same_dtype_device,
+    check_shape,
+    check_tensor,
+    common_batch,
+    first_bad,
+    values_readable,
+)
 
 __all__ = ["Lights"]
 
@@ -40,20 +48,29 @@ class Lights:
     Args:
         position: ``(B, M, 4)`` homogeneous position, world frame. ``w = 1``: a point (or spot) light at
             ``xyz``. ``w = 0``: a directional light; ``xyz`` points from the surface toward the light, as
-            OpenGL's ``GL_POSITION`` with ``w = 0`` (any length; normalised when shading).
+            OpenGL's ``GL_POSITION`` with ``w = 0`` (any length; normalised when shading). Other ``w`` are
+            rejected.
         diffuse: ``(B, M, 3)`` diffuse intensity :math:`i_{m,d}` per RGB channel, linear, usually >= 0.
         specular: ``(B, M, 3)`` specular intensity :math:`i_{m,s}`.
         ambient: ``(B, M, 3)`` the light's own ambient contribution :math:`i_{m,a}`; default 0.
         attenuation: ``(B, M, 3)`` coefficients ``(c, l, q)`` of :math:`f = 1 / (c + l d + q d^2)` with ``d``
-            the distance to the light; default ``(1, 0, 0)``. Not applied to directional lights.
+            the distance to the light; default ``(1, 0, 0)``. Not applied to directional lights. Each ``>= 0``,
+            not all zero for ``w = 1`` (the denominator must stay positive).
         spot_direction: ``(B, M, 3)`` the axis a spot light shines along (any length); default: no spot.
-        spot_cos_cutoff: ``(B, M)`` cosine of the cone's half-angle; outside the cone the light contributes 0.
-            Default -1 (a full sphere: no cone).
+        spot_cos_cutoff: ``(B, M)`` cosine of the cone's half-angle, in ``[-1, 1]``; outside the cone the light
+            contributes 0. Default -1 (a full sphere: no cone).
         spot_exponent: ``(B, M)`` inside the cone the light is scaled by :math:`\max(0, -\hat L \cdot \hat S)^e`;
             default 0. Spot and attenuation apply to lights with ``w = 1`` only.
 
     Every field's batch size is ``B`` or 1. A light whose intensities are all zero contributes nothing, so
     scenes with different light counts batch together by padding with such lights.
+
+    Raises:
+        TypeError, ValueError: bad shapes, dtypes or devices, or batch sizes that do not broadcast (always);
+            ``w`` other than 0 and 1, attenuation coefficients that are negative or NaN or (for ``w = 1``) all
+            zero, or a ``spot_cos_cutoff`` outside ``[-1, 1]`` or NaN, where the values can be read for free
+            (CPU tensors outside a trace: see the README, "Layouts and broadcasting"). Elsewhere such values
+            are not checked and their result is unspecified.
 
     Example:
         >>> pos = torch.tensor([[[0.0, 0.0, 5.0, 1.0], [1.0, 1.0, 1.0, 0.0]]])
@@ -86,6 +103,41 @@ class Lights:
             check_shape(value, f"lights.{name}", ["B", "M", *tail], dict(sizes))
             given.append((f"lights.{name}", value))
         check_same_dtype_device(given, "lights.position", pos.dtype, pos.device)
+        # Each field was checked against position's batch size, which may be 1: the others must also agree
+        # among themselves (1, 4 and 2 do not broadcast), or shade would fail mid-computation.
+        common_batch({name: t.shape[0] for name, t in self.tensors()})
+        self._check_values()
+
+    def _check_values(self) -> None:
+        """Reject values that can only be wrong, where reading them is free (README, "Layouts and broadcasting").
+
+        ``w`` must be 0 or 1; the attenuation of a point light must be ``>= 0`` and not all zero (else its
+        denominator ``c + l d + q d^2`` reaches 0 and the light is scaled by ``1 / eps``); the cone's cosine must
+        be in ``[-1, 1]``. NaN fails every one of these.
+        """
+        pos = self.position
+        if not all(values_readable(t) for _, t in self.tensors()):
+            return
+        with torch.no_grad():
+            w = pos[..., 3]
+            bad = first_bad(~((w == 0) | (w == 1)), w)
+            if bad is not None:
+                raise ValueError(f"lights.position: expected w = position[..., 3] to be 0 (directional) or 1 "
+                                 f"(point or spot), got {bad}")
+            if self.attenuation is not None:
+                att = self.attenuation
+                negative = ~(att >= 0).all(-1)
+                bad = first_bad(negative, att)
+                if bad is None:
+                    bad = first_bad((att == 0).all(-1) & (w != 0), att)
+                if bad is not None:
+                    raise ValueError(f"lights.attenuation: expected coefficients (c, l, q) >= 0, not all zero for "
+                                     f"a point or spot light, got {bad}")
+            if self.spot_cos_cutoff is not None:
+                cut = self.spot_cos_cutoff
+                bad = first_bad(~((cut >= -1) & (cut <= 1)), cut)
+                if bad is not None:
+                    raise ValueError(f"lights.spot_cos_cutoff: expected a cosine in [-1, 1], got {bad}")
 
     # ------------------------------------------------------------------ properties
     @property
@@ -209,11 +261,14 @@ class Lights:
         check_shape(position, "position", ["B", "M", 3])
         b, m = position.shape[:2]
         kw = {"dtype": position.dtype, "device": position.device}
+        if not isinstance(cutoff_degrees, Tensor):
+            check_finite_number(cutoff_degrees, "cutoff_degrees")
         if isinstance(cutoff_degrees, Tensor):
             cos_cutoff = torch.cos(torch.deg2rad(cutoff_degrees))
         else:
             cos_cutoff = torch.full((b, m), math.cos(math.radians(float(cutoff_degrees))), **kw)
         if not isinstance(exponent, Tensor):
+            check_finite_number(exponent, "exponent")
             if float(exponent) < 0:
                 raise ValueError(f"exponent: expected >= 0, got {exponent}")
             exponent = torch.full((b, m), float(exponent), **kw)

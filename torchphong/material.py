@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,6 +32,10 @@ class Material:
     Each colour constant is a float (grey), a ``(3,)`` tensor (one value per RGB channel), or a 4-D tensor
     broadcastable to ``(B, 3, H, W)``: ``(B, 3, 1, 1)`` for one material per batch element, ``(B, 3, H, W)``
     for texture maps. Tensors are kept as given, so gradients reach them.
+
+    Python numbers are checked: NaN and infinite constants, and a negative shininess, raise ``ValueError``.
+    Tensor values are data (a network's prediction, a fit's parameters) and are not checked: NaN in them gives
+    NaN in the pixels they reach, on every path (README, "Layouts and broadcasting").
 
     Example:
         >>> m = Material(0.1, torch.tensor([0.8, 0.2, 0.2]), 0.5, 32.0)
@@ -76,6 +81,8 @@ def _check_value(value: object, name: str, channels: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float, Tensor)):
         raise TypeError(f"{name}: expected a float or a tensor, got {type(value).__name__}")
     if not isinstance(value, Tensor):
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite float, got {value}")
         return
     if not value.is_floating_point():
         raise TypeError(f"{name}: expected a floating point tensor, got dtype {value.dtype}")

@@ -24,7 +24,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_same_dtype_device, check_shape, check_tensor, common_batch, compute_dtype
+from ._checks import (
+    check_same_dtype_device,
+    check_shape,
+    check_tensor,
+    common_batch,
+    compute_dtype,
+    first_bad,
+    values_readable,
+)
 from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
 from .lights import Lights
 from .material import Material, material_to_pixels
@@ -47,6 +55,26 @@ class ShadingTerms(NamedTuple):
     diffuse: Tensor
     specular: Tensor
     emission: Tensor
+
+
+def check_two_sided(two_sided: object) -> None:
+    """``TypeError`` unless ``two_sided`` is a bool (a string such as ``"no"`` would otherwise count as True)."""
+    if not isinstance(two_sided, bool):
+        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+
+
+def check_mask_values(mask: Tensor) -> None:
+    """A mask that is not bool must hold only 0 and 1, where its values can be read for free.
+
+    A soft mask (coverage 0.5) or NaN would otherwise be taken as foreground in full; on accelerators and
+    under tracing the values are not read and every non-zero value counts as foreground (README, "Layouts and
+    broadcasting").
+    """
+    if mask.dtype == torch.bool or not values_readable(mask):
+        return
+    bad = first_bad((mask != 0) & (mask != 1), mask)
+    if bad is not None:
+        raise ValueError(f"mask: expected a bool mask or the values 0 and 1, got {bad}")
 
 
 def check_options(model: str, squarings: int, lambda_form: str) -> None:
@@ -98,8 +126,7 @@ def _prepare(args: _Arguments) -> _Call:
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
      model, squarings, lambda_form, two_sided) = args
     check_options(model, squarings, lambda_form)
-    if not isinstance(two_sided, bool):
-        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+    check_two_sided(two_sided)
     check_tensor(normal, "normal")
     check_shape(normal, "normal", ["B", 3, "H", "W"])
     _, _, height, width = normal.shape
@@ -149,6 +176,7 @@ def _prepare(args: _Arguments) -> _Call:
         check_shape(mask, "mask", ["B", 1, height, width])
         if mask.device != normal.device:
             raise ValueError(f"mask: expected device {normal.device} (the device of normal), got {mask.device}")
+        check_mask_values(mask)
         batches["mask"] = mask.shape[0]
     for name, t in material.tensors():
         if t.dim() == 4:
@@ -268,7 +296,8 @@ def shade(
         lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"``.
         two_sided: flip normals that face away from the viewer.
         mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
-            gradient.
+            gradient. Other values are rejected where they can be read for free (README, "Layouts and
+            broadcasting").
         background: ``(3,)`` or ``(B, 3)`` colour of background pixels; default 0.
 
     Returns:
@@ -312,6 +341,7 @@ class PhongShading(nn.Module):
                  two_sided: bool = False) -> None:
         super().__init__()
         check_options(model, squarings, lambda_form)
+        check_two_sided(two_sided)
         self.model = model
         self.squarings = squarings
         self.lambda_form = lambda_form
