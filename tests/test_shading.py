@@ -451,6 +451,53 @@ class TestShade:
         assert not torch.equal(ref, ref.to(half).float())
 
 
+class TestEmpty:
+    """Empty batches, images and light sets give empty (or light-free) results, never an error."""
+
+    @pytest.mark.parametrize("b,h,w,m", [(0, 4, 5, 2), (0, 0, 0, 0), (0, 300, 600, 9), (2, 0, 5, 2), (2, 4, 0, 2),
+                                         (2, 4, 5, 0), (0, 4, 5, 0)])
+    @pytest.mark.parametrize("light_batch", [0, 1])
+    def test_empty(self, b, h, w, m, light_batch):
+        if light_batch == 0 and b != 0:
+            pytest.skip("a light batch of 0 broadcasts only with B = 0")
+        normal = torch.zeros(b, 3, h, w, dtype=torch.float64, requires_grad=True)
+        position = torch.zeros(b, 3, h, w, dtype=torch.float64)
+        lights = random_lights(light_batch, m)
+        # Per-pixel maps of batch 1 (they broadcast against B = 0) and per-batch constants.
+        kd = torch.rand(1, 3, h, w, dtype=torch.float64, requires_grad=True)
+        mat = tp.Material(0.1, kd, 0.3, torch.full((1, 1, 1, 1), 8.0, dtype=torch.float64))
+        cam = torch.zeros(3, dtype=torch.float64)
+        mask = torch.ones(b, 1, h, w, dtype=torch.bool)
+        for model in tp.MODELS:
+            out = tp.shade(normal, position, cam, lights, mat, model=model, mask=mask)
+            assert out.shape == (b, 3, h, w) and out.dtype == torch.float64
+            out.sum().backward()
+            assert normal.grad.shape == normal.shape and kd.grad.shape == kd.shape
+            if b * h * w == 0:
+                assert torch.equal(kd.grad, torch.zeros_like(kd))  # a map shared by no pixel gets no gradient
+            terms = tp.shade_terms(normal, position, cam, lights, mat, model=model)
+            assert all(t.shape == (b, 3, h, w) for t in terms)
+            sum(terms).sum().backward()
+            with torch.no_grad():
+                assert tp.shade(normal, position, cam, lights, mat, model=model).shape == (b, 3, h, w)
+            normal.grad = kd.grad = None
+
+    def test_empty_batch_with_tiles(self, monkeypatch):
+        # Tiles and light chunks smaller than the call: the plan must not divide by the empty batch.
+        import torchphong._execution as execution
+
+        monkeypatch.setattr(execution, "_TILE_ELEMENTS", 64)
+        monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", 4)
+        monkeypatch.setattr(execution, "_LIGHT_CHUNK", 2)
+        for b in (0, 2):
+            normal, position = random_gbuffer(b, 8, 9) if b else (torch.zeros(0, 3, 8, 9, dtype=torch.float64),) * 2
+            normal = normal.clone().requires_grad_()
+            out = tp.shade(normal, position, torch.zeros(3, dtype=torch.float64), random_lights(1, 5),
+                           random_material(1, 8, 9))
+            out.sum().backward()
+            assert out.shape == (b, 3, 8, 9) and normal.grad.shape == normal.shape
+
+
 class TestModule:
     @pytest.mark.parametrize("model,form,sq", MODEL_CASES[:4], ids=MODEL_IDS[:4])
     def test_module_equals_function(self, model, form, sq, device):

@@ -115,8 +115,9 @@ def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
     """Channel mixing over lights: ``(b, M, 3)`` intensities and ``(B, M, P)`` factors to ``(B, 3, P)``."""
     intensity = intensity.transpose(1, 2)
     if intensity.shape[0] != factor.shape[0]:
-        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view).
-        batch = max(intensity.shape[0], factor.shape[0])
+        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view). The
+        # other batch size is the result's, also when it is 0 (an empty batch), which max() would miss.
+        batch = factor.shape[0] if intensity.shape[0] == 1 else intensity.shape[0]
         intensity, factor = intensity.expand(batch, -1, -1), factor.expand(batch, -1, -1)
     return torch.bmm(intensity, factor)
 
@@ -298,6 +299,9 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
         # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
         return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
     num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
+    if batch * num_pixels == 0:
+        # An empty batch or image: one empty tile (the tile arithmetic below would divide by zero counts).
+        return Plan(None, None, compiled, split_terms, batch)
     on_cpu = pixels.normal.device.type == "cpu"
     tile, chunk = _tiling(batch, num_pixels, num_lights, not on_cpu, compiled=compiled)
     if not compiled:
