@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import collections
 import importlib.util
+import os
 import pickle
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -511,6 +513,46 @@ class TestErrors:
             tponnx.export(tmp_path / "x.onnx", dtype=torch.float64)
         with pytest.raises(TypeError, match="path: expected a str or os.PathLike"):
             tponnx.export(3)
+
+    @pytest.mark.parametrize("tolerances,match", [
+        ({"atol": float("inf")}, "expected finite tolerances"), ({"rtol": float("inf")}, "expected finite"),
+        ({"atol": float("nan")}, "expected >= 0"), ({"rtol": float("nan")}, "expected >= 0"),
+        ({"atol": -1e-9}, r"rtol, atol: expected >= 0, got 0.0001, -1e-09"), ({"rtol": -1.0}, "expected >= 0")])
+    def test_tolerances_must_be_finite_and_non_negative(self, exported, tolerances, match):
+        path = exported(MODELS[0])
+        with pytest.raises(ValueError, match=match):
+            tponnx.validate(path, **tolerances)
+        x = tponnx.example_inputs(1, 2, 3, 1, dtype=torch.float32)
+        with pytest.raises(ValueError, match=match):
+            tponnx.compare(tponnx.ShadingGraph(), path, [x], **{"rtol": 1e-4, "atol": 1e-5, **tolerances})
+        with pytest.raises(TypeError, match="atol: expected a float, got str"):
+            tponnx.validate(path, atol="1e-5")
+        assert tponnx.validate(path, rtol=0, atol=1e-5, shapes=[(1, 2, 3, 1)], threads=1).passed
+
+    def test_two_sided_override_must_be_a_bool(self, exported):
+        with pytest.raises(TypeError, match="two_sided: expected a bool, got str"):
+            tponnx.validate(exported(MODELS[0]), two_sided="no")
+
+    @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+    def test_written_files_follow_the_umask(self, tmp_path, umask):
+        old = os.umask(umask)
+        try:
+            path = tponnx.export(tmp_path / "m.onnx")
+            tponnx.export(path)  # replacing an existing file gives it the same mode
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+        assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # no temporary file left behind
+        assert tponnx.validate(path, shapes=[(1, 2, 3, 1)], threads=1).passed
+
+    def test_failed_export_leaves_nothing(self, tmp_path):
+        class Broken(nn.Module):
+            def forward(self, *x):
+                raise RuntimeError("broken")
+
+        with pytest.raises(RuntimeError, match="broken"):
+            tponnx.export_module(Broken(), tmp_path / "b.onnx", tponnx.example_inputs())
+        assert list(tmp_path.iterdir()) == []
 
     def test_never_unpickles(self, exported, monkeypatch):
         def refuse(*args, **kwargs):

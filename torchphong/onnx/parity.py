@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..shading import MODELS, check_options
+from ..shading import MODELS, check_options, check_two_sided
 from ..testing import example_inputs
 from .exporter import ShadingGraph
 from .interface import META_PREFIX, GraphInfo, check_inputs, check_interface
@@ -108,6 +109,19 @@ class ParityReport:
         return self.table()
 
 
+def _check_tolerances(rtol: object, atol: object) -> tuple[float, float]:
+    """``(rtol, atol)`` as floats; ``ValueError`` unless both are finite and ``>= 0`` (``inf`` would pass anything)."""
+    for name, value in (("rtol", rtol), ("atol", atol)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise TypeError(f"{name}: expected a float, got {type(value).__name__}")
+    rtol, atol = float(rtol), float(atol)
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol, atol: expected >= 0, got {rtol}, {atol}")
+    if not (math.isfinite(rtol) and math.isfinite(atol)):
+        raise ValueError(f"rtol, atol: expected finite tolerances (inf passes every output), got {rtol}, {atol}")
+    return rtol, atol
+
+
 def _describe_shape(inputs: Mapping[str, Tensor]) -> str:
     b, _, h, w = inputs["normal"].shape if "normal" in inputs else next(iter(inputs.values())).shape
     text = f"B={b} H={h} W={w}"
@@ -148,7 +162,7 @@ def compare(
             graph's output order.
         path: the ``.onnx`` file (checked with :func:`load`).
         input_sets: input dicts (name -> tensor) to run, each once per optimization level.
-        rtol, atol: ``allclose`` tolerances.
+        rtol, atol: ``allclose`` tolerances, finite and ``>= 0``.
         optimize: onnxruntime optimization levels (see :func:`session`): by default none, then all.
         case_names: a label per input set (default ``"set 0"``, ...).
         model_name: the model column of the report.
@@ -157,6 +171,7 @@ def compare(
     Returns:
         :class:`ParityReport`, one case per input set and level.
     """
+    rtol, atol = _check_tolerances(rtol, atol)
     proto = load(path)
     opset = {o.domain: o.version for o in proto.opset_import}.get("", 0)
     if case_names is None:
@@ -212,6 +227,7 @@ def _read_options(info: GraphInfo, where: str, overrides: Mapping[str, Any]) -> 
                 raise ValueError(f"{where}: metadata {META_PREFIX}{key} is not valid JSON: {raw!r}") from None
     opts.update({k: v for k, v in overrides.items() if v is not None})
     opts.setdefault("two_sided", False)
+    check_two_sided(opts["two_sided"])
     if "model" not in opts:
         raise ValueError(f"{where}: has no torchphong metadata naming its model; pass model= "
                          f"(and squarings=, lambda_form= for 'phong-fast')")
@@ -255,7 +271,7 @@ def validate(
             B=1 and 3, H != W, M=1 and 8, per-pixel, per-batch and shared (batch-1) materials, shininess up to
             256, masked pixels and the edge cases of :func:`example_inputs`.
         inputs: your own input dicts instead (checked against the interface first).
-        rtol, atol: default from :data:`TOLERANCES` for the graph's dtype.
+        rtol, atol: default from :data:`TOLERANCES` for the graph's dtype; finite and ``>= 0``.
         seed: seed of the random inputs.
         optimize: onnxruntime optimization levels to check.
         model, squarings, lambda_form, two_sided: override the file's metadata.
@@ -275,10 +291,7 @@ def validate(
                          {"model": model, "squarings": squarings, "lambda_form": lambda_form, "two_sided": two_sided})
     dtype = info.dtype
     tol = TOLERANCES[dtype]
-    rtol = tol["rtol"] if rtol is None else float(rtol)
-    atol = tol["atol"] if atol is None else float(atol)
-    if not (rtol >= 0 and atol >= 0):
-        raise ValueError(f"rtol, atol: expected >= 0, got {rtol}, {atol}")
+    rtol, atol = _check_tolerances(tol["rtol"] if rtol is None else rtol, tol["atol"] if atol is None else atol)
     if shapes is not None and inputs is not None:
         raise ValueError("shapes, inputs: expected at most one of them, got both")
     if inputs is not None:
@@ -305,6 +318,6 @@ def validate(
         sets = [example_inputs(b, h, w, m, materials=mat, edge_cases=edge, dtype=dtype, seed=seed + i)
                 for i, (_, b, h, w, m, mat, edge) in enumerate(_CASES)]
         names = [c[0] for c in _CASES]
-    graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], bool(opts["two_sided"]))
+    graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], opts["two_sided"])
     return compare(graph, path, sets, rtol=rtol, atol=atol, optimize=optimize, case_names=names,
                    model_name=_model_label(opts), threads=threads)
