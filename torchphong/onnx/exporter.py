@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -31,7 +31,7 @@ from .. import __version__
 from .._checks import format_shape
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, shade
+from ..shading import check_options, check_two_sided, shade
 from ..testing import example_inputs
 from ._optional import require
 from .interface import (
@@ -75,8 +75,7 @@ class ShadingGraph(nn.Module):
                  two_sided: bool = False) -> None:
         super().__init__()
         check_options(model, squarings, lambda_form)
-        if not isinstance(two_sided, bool):
-            raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+        check_two_sided(two_sided)
         self.model = model
         self.squarings = squarings
         self.lambda_form = lambda_form
@@ -120,6 +119,25 @@ def check_opset(opset: object, what: str = "opset") -> int:
     return opset
 
 
+def _new_temporary_file(path: Path) -> str:
+    """Create an empty file beside ``path`` under a fresh name, for writing and then ``os.replace``-ing onto it.
+
+    Opened with mode ``0o666`` and ``O_EXCL``, so the kernel applies the umask as for any new file (``0o644``
+    under umask 022) and two writers never share a name. ``tempfile.mkstemp`` would make it ``0o600``, a mode
+    the replaced file keeps: a deployment running as another user could not read the graph. Reading the umask
+    to ``chmod`` afterwards would need ``os.umask`` to be set and restored, which is not thread-safe.
+    """
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp.onnx"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            continue
+        os.close(fd)
+        return str(tmp)
+    raise FileExistsError(f"path: could not create a temporary file beside {str(path)!r}")
+
+
 def export_module(
     module: nn.Module,
     path: str | os.PathLike,
@@ -139,8 +157,9 @@ def export_module(
 
     Args:
         module: the network; put into ``eval()`` mode for the trace and restored afterwards.
-        path: the ``.onnx`` file to write (parent folders are created). Written to a temporary file first, so
-            a failed export leaves no partial file.
+        path: the ``.onnx`` file to write (parent folders are created). Written to a temporary file first and
+            moved into place, so a failed export leaves no partial file; the file gets the usual permissions of
+            a new file (``0o666`` less the umask: ``0o644`` under umask 022).
         inputs: example inputs by graph input name, in forward's argument order. Use sizes that are not 1
             (and ``H != W``) for every axis that should stay dynamic, and full-size maps where a size-1 input
             must also be accepted: the trace records the general path, which broadcasts.
@@ -185,8 +204,7 @@ def export_module(
     path.parent.mkdir(parents=True, exist_ok=True)
     args = tuple(t.detach() for t in inputs.values())
     was_training = module.training
-    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=path.parent)
-    os.close(fd)
+    tmp = _new_temporary_file(path)
     try:
         module.eval()
         with torch.no_grad(), warnings.catch_warnings():
