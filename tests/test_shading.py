@@ -706,6 +706,91 @@ class TestDegenerate:
                                lights, tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.2, **kw)), mask=mask)
 
 
+class TestRange:
+    """Finite float32 inputs up to the float range give finite, correct values and gradients (no overflow of
+    squared lengths); below eps, lengths count as zero, as documented."""
+
+    CASES = [("phong", "dot"), ("blinn-phong", "dot")] + [("phong-fast", f) for f in tp.LAMBDA_FORMS]
+
+    @staticmethod
+    def _scene(scale):
+        n, p = random_gbuffer(2, 3, 4, dtype=torch.float32, seed=5)
+        lights = random_lights(2, 3, dtype=torch.float32, seed=6)  # point, directional and spot lights
+        cam = torch.tensor([[0.3, -0.2, 4.0], [0.1, 0.4, 3.0]])
+        xyz = lights.position[..., :3] * scale
+        lights = tp.Lights(torch.cat([xyz, lights.position[..., 3:]], -1), lights.diffuse, lights.specular,
+                           spot_direction=lights.spot_direction, spot_cos_cutoff=lights.spot_cos_cutoff,
+                           spot_exponent=lights.spot_exponent)
+        return n, (p * scale).requires_grad_(), (cam * scale).requires_grad_(), lights
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e18, 1e19, 2e19, 1e30, 1e36])
+    def test_large_coordinates_are_scale_invariant(self, model, form, scale):
+        # Without attenuation, scaling every point, the camera and the lights leaves every unit vector, hence the
+        # image, unchanged; the gradients with respect to positions scale as 1 / scale.
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        outs, grads = [], []
+        for s in (1.0, scale):
+            n, p, cam, lights = self._scene(s)
+            out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+            assert torch.isfinite(out).all()
+            gp, gc = torch.autograd.grad(out.sum(), [p, cam])
+            assert torch.isfinite(gp).all() and torch.isfinite(gc).all()
+            outs.append(out)
+            grads.append((gp.double() * s, gc.double() * s))
+        torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-5)
+        for g, ref in zip(grads[1], grads[0]):
+            torch.testing.assert_close(g, ref, rtol=1e-3, atol=1e-3)
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e9, 2e19])
+    def test_large_distances_match_the_reference(self, model, form, scale):
+        # With attenuation (c, l, q) the far lights' falloff is compared with the float64 reference itself.
+        n, p, cam, lights = self._scene(1.0)
+        p = (p.detach() + torch.tensor([scale, 0.0, 0.0]).view(1, 3, 1, 1)).requires_grad_()
+        cam = (cam.detach() + torch.tensor([scale, 0.0, 0.0])).requires_grad_()
+        att = torch.tensor([1.0, 1.0 / scale, 1.0 / scale ** 2]).expand(2, 3, 3)
+        lights = tp.Lights(lights.position, lights.diffuse, lights.specular, attenuation=att)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+        ref = reference_shade(n.double(), p.detach().double(), cam.detach().double(), lights.to(torch.float64),
+                              mat.to(torch.float64), model=model, lambda_form=form)
+        torch.testing.assert_close(out.detach().double(), torch.from_numpy(ref), rtol=1e-4, atol=1e-4)
+        out.sum().backward()
+        assert torch.isfinite(p.grad).all() and torch.isfinite(cam.grad).all()
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("length", [1e18, 1e19, 2e19, 1e30, 3e38])
+    def test_long_normals_and_view_directions_are_unit(self, model, form, length):
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        unit = n / n.norm(dim=1, keepdim=True)
+        long = (unit * length).requires_grad_()
+        short = unit.clone().requires_grad_()
+        view = torch.tensor([[0.2, 0.1, 1.0]]) * length / 2
+        for vd in (None, view):
+            kw = dict(model=model, lambda_form=form, view_direction=vd)
+            out = tp.shade(long, p.detach(), None if vd is not None else cam.detach(), lights, mat, **kw)
+            ref = tp.shade(short, p.detach(), None if vd is not None else cam.detach(), lights, mat,
+                           **{**kw, "view_direction": None if vd is None else view / length})
+            torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+            (g_long,) = torch.autograd.grad(out.sum(), long)
+            (g_unit,) = torch.autograd.grad(ref.sum(), short)
+            assert torch.isfinite(g_long).all()
+            torch.testing.assert_close(g_long.double() * length, g_unit.double(), rtol=1e-3, atol=1e-4)
+
+    def test_normals_below_eps_count_as_zero_length(self):
+        # The documented floor: lengths below machine epsilon are zero-length (ambient and emission only).
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        tiny = (n / n.norm(dim=1, keepdim=True) * 1e-20).requires_grad_()
+        out = tp.shade(tiny, p.detach(), cam.detach(), lights, mat)
+        torch.testing.assert_close(out, tp.shade(torch.zeros_like(n), p.detach(), cam.detach(), lights, mat),
+                                   rtol=1e-5, atol=1e-6)
+        out.sum().backward()
+        assert torch.isfinite(tiny.grad).all()
+
+
 class TestException:
     def _args(self):
         n, p = random_gbuffer(2, 3, 4)

@@ -93,11 +93,16 @@ class PixelInputs(NamedTuple):
 
 
 class SceneInputs(NamedTuple):
-    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``."""
+    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``.
+
+    ``scale`` ``(b, 1, 1)`` (detached) is :func:`~torchphong.reflection.coordinate_scale` of the whole call, so
+    that every tile divides its points by the same number.
+    """
 
     lights: LightSet
     ambient_light: Tensor
     background: Tensor
+    scale: Tensor
 
 
 class Plan(NamedTuple):
@@ -171,7 +176,7 @@ def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     Returns the image with the mask applied (one tensor), or with ``plan.split_terms`` the four masked terms.
     """
     surf = surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
-                   two_sided=opts.two_sided)
+                   two_sided=opts.two_sided, scale=scene.scale)
     if plan.fused:
         return _fused_output(pixels, scene, surf, opts, plan)
     ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk)

@@ -17,7 +17,8 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["floor_at", "zero_below", "length_floor", "log_floor", "safe_normalize", "safe_pow"]
+__all__ = ["floor_at", "zero_below", "length_floor", "log_floor", "overflow_scale", "safe_normalize",
+           "normalize_floored", "safe_pow"]
 
 
 def floor_at(x: Tensor, floor: float) -> Tensor:
@@ -47,11 +48,40 @@ def length_floor(dtype: torch.dtype) -> float:
     return float(torch.finfo(dtype).eps)
 
 
+# Vectors whose largest component exceeds this are scaled down before their squared length is taken: in float32
+# a squared length overflows from |v| = 1.8e19 on. Below it nothing is scaled, so ordinary inputs give the
+# same bits as without the guard; above it the scaled vector's largest component is this, so its squared length
+# (at most 3 * 2^64) cannot overflow and it is never near the eps floor.
+_SCALE_FROM = 2.0 ** 32
+
+
+def overflow_scale(largest: Tensor, scale_from: float = _SCALE_FROM) -> Tensor:
+    """The divisor that keeps a vector's squared length finite: 1 up to ``scale_from``, ``largest / scale_from`` above.
+
+    ``largest`` is (an upper bound of) the vector's largest absolute component. The scale is detached: every
+    quantity it is used for (a unit vector, a cosine, ``scale * |v / scale|``) is the same function of ``v``
+    for any constant scale, so treating it as a constant gives the exact first and second derivatives, and
+    costs nothing in the backward.
+    """
+    return torch.clamp_min(largest.detach() * (1.0 / scale_from), 1.0)
+
+
 def safe_normalize(v: Tensor, dim: int) -> Tensor:
     """``v / |v|`` along ``dim``; a zero vector maps to a zero vector (finite value and gradient).
 
+    Vectors whose largest component exceeds ``2^32`` are first divided by it over ``2^32``
+    (:func:`overflow_scale`), so that every finite vector up to the float range normalises to a unit vector:
+    ``(0, 0, 2e19)`` would otherwise square to infinity in float32 and normalise to zero. Below ``2^32`` the
+    result is bit for bit :func:`normalize_floored`'s.
+    """
+    return normalize_floored(v / overflow_scale(v.detach().abs().amax(dim, keepdim=True)), dim)
+
+
+def normalize_floored(v: Tensor, dim: int) -> Tensor:
+    """``v / |v|`` along ``dim`` for vectors whose squared length is finite (see :func:`safe_normalize`).
+
     ``sqrt`` has an infinite derivative at 0; flooring its argument at ``eps**2`` makes the derivative finite,
-    and the floor itself passes zero gradient below it.
+    and the floor itself passes zero gradient below it: a zero vector maps to a zero vector.
     """
     eps = length_floor(v.dtype)
     return v / torch.sqrt(floor_at(v.square().sum(dim, keepdim=True), eps * eps))

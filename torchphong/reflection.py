@@ -18,11 +18,21 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._safe_math import floor_at, length_floor, log_floor, safe_normalize, safe_pow, zero_below
+from ._safe_math import (
+    floor_at,
+    length_floor,
+    log_floor,
+    normalize_floored,
+    overflow_scale,
+    safe_normalize,
+    safe_pow,
+    zero_below,
+)
 
 __all__ = [
     "Surface",
     "LightGeometry",
+    "coordinate_scale",
     "surface",
     "light_geometry",
     "attenuation",
@@ -43,7 +53,9 @@ class Surface(NamedTuple):
     """What the model needs of each pixel: unit normal and view vectors, and the point itself.
 
     ``normal`` and ``view`` are ``(B, 3, P)`` unit vectors (zero where the input was zero-length);
-    ``n_dot_v`` is ``(B, 1, P)``; ``view_sq`` ``(B, 1, P)`` is :math:`|\\hat V|^2`, 1 or 0.
+    ``n_dot_v`` is ``(B, 1, P)``; ``view_sq`` ``(B, 1, P)`` is :math:`|\\hat V|^2`, 1 or 0. ``position`` is the
+    points divided by ``scale`` ``(B, 1, 1)`` (detached), as the camera and the lights: see
+    :func:`coordinate_scale`.
     """
 
     normal: Tensor
@@ -51,35 +63,79 @@ class Surface(NamedTuple):
     position: Tensor
     n_dot_v: Tensor
     view_sq: Tensor
+    scale: Tensor
 
 
 class LightGeometry(NamedTuple):
     r"""Where each light is seen from each pixel, every field ``(B, M, P)`` except ``to_light``.
 
-    ``to_light`` ``(B, M, 3, P)`` is the vector L toward the light, not normalised (zero when the light sits on
-    the point); ``inv_distance`` is :math:`1/|L|` (with :math:`|L|` floored at eps); ``distance`` the distance
-    to a point light (meaningless for directional lights); ``n_dot_l`` and ``l_dot_v`` the dot products of the
-    unit vector :math:`\hat L`; ``dist_sq`` is :math:`|L|^2`.
+    ``to_light`` ``(B, M, 3, P)`` is the vector L toward the light divided by ``scale`` (zero when the light sits
+    on the point); ``scale`` (``(B, 1, 1)``, detached) is 1 unless some coordinate of the batch element's points
+    or lights exceeds ``2^60``, where it keeps :math:`|L|^2` from overflowing (see :func:`coordinate_scale`).
+    ``length`` is ``|to_light|`` floored at eps, ``inv_length`` its reciprocal and ``length_sq`` ``|to_light|^2``:
+    what the unit vector :math:`\hat L` needs, free of the scale. ``n_dot_l`` and ``l_dot_v`` are the dot
+    products of :math:`\hat L`. :attr:`distance` is the distance to a point light (meaningless for directional
+    lights).
     """
 
     to_light: Tensor
-    inv_distance: Tensor
-    distance: Tensor
-    dist_sq: Tensor
+    inv_length: Tensor
+    length: Tensor
+    length_sq: Tensor
+    scale: Tensor
     n_dot_l: Tensor
     l_dot_v: Tensor
 
     @property
+    def distance(self) -> Tensor:
+        """:math:`|L|`, with :math:`|L|` floored at eps; ``(B, M, P)``."""
+        return self.length * self.scale
+
+    @property
     def l_sq(self) -> Tensor:
         r""":math:`|\hat L|^2`: 1, or 0 when the light sits on the point."""
-        return self.dist_sq * self.inv_distance.square()
+        return self.length_sq * self.inv_length.square()
 
 
 def _dot(a: Tensor, b: Tensor, dim: int) -> Tensor:
     return (a * b).sum(dim)
 
 
-def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction: bool, two_sided: bool) -> Surface:
+def _largest_abs(t: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """``max |t|`` over ``dims`` (detached), 0 for an empty ``t`` (no lights, an empty tile), where amax raises.
+
+    The branch is on the size, not on values: a traced graph records the reduction, which ONNX defines as the
+    lowest float (harmless beside the other operand of the maximum) over an empty set.
+    """
+    t = t.detach()
+    if t.numel() == 0:
+        return t.new_zeros([n for d, n in enumerate(t.shape) if d not in dims])
+    return torch.maximum(t.amax(dims), -t.amin(dims))  # two reads, where abs() would also write a copy
+
+
+def coordinate_scale(position: Tensor, camera: Tensor | None, light_position: Tensor) -> Tensor:
+    """The number that every point, the camera and every light of a batch element are divided by before a
+    difference of two of them is squared; ``(B, 1, 1)``, detached.
+
+    A squared length overflows float32 from 1.8e19 on. One scale per batch element, from its largest coordinate,
+    costs per-pixel work only, where a scale per light and pixel would cost a pass over ``(B, M, 3, P)``. It is
+    1 (the same bits as without it) up to coordinates of ``2^60``; above, a difference divided by it is at most
+    ``2^61`` and squares finitely, and a light or the camera counts as on the point only when it is closer than
+    about ``1e-25`` times the largest coordinate (README, "Numerics and memory").
+
+    Args:
+        position: ``(B, 3, P)`` the surface points.
+        camera: ``(B, 3, 1)`` the camera position, or ``None`` for a view direction.
+        light_position: ``(B, M, 4)`` the lights (directions too: their ``xyz`` is formed into the same vector).
+    """
+    largest = torch.maximum(_largest_abs(position, (1, 2)), _largest_abs(light_position[..., :3], (1, 2)))
+    if camera is not None:
+        largest = torch.maximum(largest, _largest_abs(camera, (1, 2)))
+    return overflow_scale(largest, 2.0 ** 60)[:, None, None]
+
+
+def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction: bool, two_sided: bool,
+            scale: Tensor | None = None) -> Surface:
     """Unit normal and view vectors of each pixel.
 
     Args:
@@ -88,18 +144,26 @@ def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction
         view: ``(B, 3, 1)`` the camera position, or with ``view_is_direction`` ``(B, 3, 1 or P)`` the
             direction toward the viewer.
         two_sided: flip normals that face away from the viewer, so that both sides of a surface are lit.
+        scale: ``(B, 1, 1)`` :func:`coordinate_scale` of the call's points, camera and lights; default 1.
 
     Returns:
-        :class:`Surface`.
+        :class:`Surface`. Normals and view directions are normalised one by one, safe up to the float range
+        (:func:`~torchphong._safe_math.safe_normalize`); the points and the camera are divided by ``scale``
+        before their difference is formed, as the lights are in :func:`light_geometry`. This runs per tile,
+        where the data is in cache: the same passes over the whole image before tiling cost twice as much.
     """
     n = safe_normalize(normal, dim=1)
-    v = safe_normalize(view if view_is_direction else view - position, dim=1)
+    if scale is None:
+        scale = position.new_ones(1, 1, 1)
+    inv_scale = scale.reciprocal()
+    scaled = position * inv_scale
+    v = safe_normalize(view, dim=1) if view_is_direction else normalize_floored(view * inv_scale - scaled, dim=1)
     n_dot_v = _dot(n, v, 1).unsqueeze(1)
     if two_sided:
         # A 0/1 flip rather than sign(): sign() would give 0 at N.V = 0 and kill the pixel.
         flip = 1.0 - 2.0 * (n_dot_v < 0).to(n_dot_v.dtype)
         n, n_dot_v = n * flip, n_dot_v * flip
-    return Surface(n, v, position, n_dot_v, v.square().sum(1, keepdim=True))
+    return Surface(n, v, scaled, n_dot_v, v.square().sum(1, keepdim=True), scale)
 
 
 def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
@@ -107,7 +171,7 @@ def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
 
     Args:
         light_position: ``(B, M, 4)`` homogeneous: ``w = 1`` a point at ``xyz``, ``w = 0`` a direction.
-        surf: the pixels.
+        surf: the pixels, from :func:`surface` given these lights (or more).
 
     Returns:
         :class:`LightGeometry`. ``L = xyz - w P``: the vector to a point light, or the constant direction,
@@ -115,21 +179,23 @@ def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
         exactly rather than a cancellation residue.
     """
     xyz, w = light_position[..., :3, None], light_position[..., 3:, None]  # (B, M, 3, 1), (B, M, 1, 1)
-    to_light = xyz - w * surf.position[:, None]  # (B, M, 3, P)
-    dist_sq = to_light.square().sum(2)
+    # Points and lights in units of the surface's scale (1 up to coordinates of 2^60: see coordinate_scale).
+    to_light = xyz * surf.scale.reciprocal()[..., None] - w * surf.position[:, None]  # (B, M, 3, P)
+    length_sq = to_light.square().sum(2)
     eps = length_floor(to_light.dtype)
     # Flooring the squared length keeps sqrt's derivative finite; the floor passes zero gradient below it.
-    distance = floor_at(dist_sq, eps * eps).sqrt()
-    inv_distance = distance.reciprocal()
+    length = floor_at(length_sq, eps * eps).sqrt()
+    inv_length = length.reciprocal()
     # Dot products of the unnormalised L, scaled after the sum: one (B, M, P) product instead of a (B, M, 3, P)
     # one to normalise L.
     return LightGeometry(
         to_light=to_light,
-        inv_distance=inv_distance,
-        distance=distance,
-        dist_sq=dist_sq,
-        n_dot_l=_dot(to_light, surf.normal[:, None], 2) * inv_distance,
-        l_dot_v=_dot(to_light, surf.view[:, None], 2) * inv_distance,
+        inv_length=inv_length,
+        length=length,
+        length_sq=length_sq,
+        scale=surf.scale,
+        n_dot_l=_dot(to_light, surf.normal[:, None], 2) * inv_length,
+        l_dot_v=_dot(to_light, surf.view[:, None], 2) * inv_length,
     )
 
 
@@ -149,7 +215,9 @@ def attenuation(coefficients: Tensor, distance: Tensor, is_point: Tensor) -> Ten
     c = point * coefficients[..., 0:1] + (1.0 - point)
     lin = point * coefficients[..., 1:2]
     quad = point * coefficients[..., 2:3]
-    denominator = c + lin * distance + quad * distance.square()
+    # Horner's form, c + (l + q d) d: q d^2 overflows float32 from d = 1.8e19 on even where q d^2 itself is
+    # small (q = 1e-38), and it saves a square.
+    denominator = c + (lin + quad * distance) * distance
     return floor_at(denominator, torch.finfo(distance.dtype).eps).reciprocal()
 
 
@@ -167,9 +235,9 @@ def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, 
     Returns:
         ``(B, M, P)``.
     """
-    point = is_point.to(geometry.distance.dtype)
+    point = is_point.to(geometry.length.dtype)
     s_hat = safe_normalize(direction, dim=-1) * point
-    cos_angle = -_dot(geometry.to_light, s_hat[..., None], 2) * geometry.inv_distance
+    cos_angle = -_dot(geometry.to_light, s_hat[..., None], 2) * geometry.inv_length
     e = torch.relu(exponent[..., None]) * point
     # Directional lights: cutoff -2, so that cos = 0 >= cutoff and 0^0 = 1 leave them unchanged.
     cutoff = point * cos_cutoff[..., None] - 2.0 * (1.0 - point)

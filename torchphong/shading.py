@@ -36,6 +36,7 @@ from ._checks import (
 from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
 from .lights import Lights
 from .material import Material, material_to_pixels
+from .reflection import coordinate_scale
 
 __all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
 
@@ -206,8 +207,12 @@ def _prepare(args: _Arguments) -> _Call:
     options = ShadingOptions(model, squarings, lambda_form, two_sided, view_direction is not None,
                              attenuated=lights.attenuation is not None, spots=lights.spot_direction is not None,
                              light_ambient=lights.ambient is not None)
-    return _Call(PixelInputs(n, flat(position), view, ka, kd, ks, ke, torch.relu(alpha), m),
-                 SceneInputs(_light_set(lights, cdt), constant(ambient_light), constant(background)),
+    light_set = _light_set(lights, cdt)
+    pos = flat(position)
+    # One scale per batch element for the whole call (1 up to coordinates of 2^60), so that tiles agree.
+    scale = coordinate_scale(pos, None if view_direction is not None else view, light_set.position)
+    return _Call(PixelInputs(n, pos, view, ka, kd, ks, ke, torch.relu(alpha), m),
+                 SceneInputs(light_set, constant(ambient_light), constant(background), scale),
                  options, batch, height, width, normal.dtype)
 
 
