@@ -256,6 +256,51 @@ class TestParity:
         assert report.passed and [c.case for c in report.cases] == ["given set 0"] * 2
 
 
+class TestNonFinite:
+    """One rule in torch and onnxruntime: a NaN or Inf input gives NaN (or Inf) in exactly the pixels it reaches,
+    and nowhere else (README, "Numerics and memory")."""
+
+    KEYS = ["material_shininess", "camera_position", "position", "normal", "light_position", "material_specular"]
+
+    @pytest.mark.parametrize("opts", MODELS[:2] + [MODELS[2], MODELS[4], MODELS[6]], ids=_id)
+    def test_nan_and_inf_propagate_alike(self, exported, opts):
+        path = exported(opts)
+        graph = tponnx.ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"])
+        sessions = [tponnx.session(path, optimize=level, threads=1) for level in (False, True)]
+        for key in self.KEYS:
+            for value in (float("nan"), float("inf")):
+                for layout in ("per-pixel", "shared"):
+                    x = tponnx.example_inputs(2, 3, 4, 3, materials=layout, dtype=torch.float32, seed=3)
+                    x[key] = x[key].clone()
+                    x[key].view(-1)[x[key].numel() // 2] = value
+                    with torch.no_grad():
+                        ref = graph(**x)
+                    for sess in sessions:
+                        out = tponnx.run(sess, x)["image"]
+                        assert torch.equal(torch.isnan(out), torch.isnan(ref)), (key, value, layout)
+                        assert torch.equal(torch.isinf(out), torch.isinf(ref)), (key, value, layout)
+                        torch.testing.assert_close(out.nan_to_num(0, 0, 0), ref.nan_to_num(0, 0, 0), **PARITY)
+                    per_pixel = key in ("material_shininess", "position", "normal", "material_specular")
+                    if per_pixel and layout == "per-pixel":
+                        # A per-pixel input reaches its own pixel only (if it is not masked): the others stay finite.
+                        assert int((~torch.isfinite(ref)).any(1).sum()) <= 1, (key, value)
+
+    def test_whole_nan_camera_and_shininess(self, exported):
+        # The cases of the issue: every value NaN, in phong-fast with each lambda form.
+        for opts in MODELS[2::2]:
+            path = exported(opts)
+            graph = tponnx.ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"])
+            for key in ("material_shininess", "camera_position"):
+                x = tponnx.example_inputs(2, 3, 4, 3, dtype=torch.float32)
+                x[key] = torch.full_like(x[key], float("nan"))
+                with torch.no_grad():
+                    ref = graph(**x)
+                out = tponnx.run(tponnx.session(path, optimize=True, threads=1), x)["image"]
+                fg = x["mask"].bool().expand_as(ref)
+                assert torch.isnan(ref[fg]).all() and torch.isnan(out[fg]).all(), (opts, key)
+                assert torch.equal(torch.isnan(out), torch.isnan(ref))
+
+
 class TestReference:
     """onnxruntime against the independent float64 reference, not against torchphong itself."""
 

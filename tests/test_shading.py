@@ -779,6 +779,24 @@ class TestRange:
             assert torch.isfinite(g_long).all()
             torch.testing.assert_close(g_long.double() * length, g_unit.double(), rtol=1e-3, atol=1e-4)
 
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+    @pytest.mark.parametrize("key", ["position", "normal"])
+    def test_a_non_finite_pixel_stays_local(self, key, value):
+        # The coordinate scale is shared by a batch element: a NaN or Inf pixel must not set it for the others,
+        # beside a huge coordinate too.
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        p = p.detach().clone()
+        ref = tp.shade(n, p, cam.detach(), lights, mat)
+        x = {"position": p, "normal": n.clone()}
+        x[key][0, :, 1, 2] = value
+        out = tp.shade(x["normal"], x["position"], cam.detach(), lights, mat)
+        bad = ~torch.isfinite(out)
+        assert not bad[1].any() and not bad[0, :, [0, 2], :].any()
+        keep = torch.ones_like(out, dtype=torch.bool)
+        keep[0, :, 1, 2] = False
+        torch.testing.assert_close(out[keep], ref[keep])
+
     def test_normals_below_eps_count_as_zero_length(self):
         # The documented floor: lengths below machine epsilon are zero-length (ambient and emission only).
         n, p, cam, lights = self._scene(1.0)

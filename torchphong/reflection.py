@@ -131,6 +131,8 @@ def coordinate_scale(position: Tensor, camera: Tensor | None, light_position: Te
     largest = torch.maximum(_largest_abs(position, (1, 2)), _largest_abs(light_position[..., :3], (1, 2)))
     if camera is not None:
         largest = torch.maximum(largest, _largest_abs(camera, (1, 2)))
+    # A NaN or Inf coordinate is left to make its own pixels NaN: it must not set the scale of the others.
+    largest = torch.where(torch.isfinite(largest), largest, torch.zeros_like(largest))
     return overflow_scale(largest, 2.0 ** 60)[:, None, None]
 
 
