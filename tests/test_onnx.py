@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import collections
 import importlib.util
+import os
 import pickle
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -252,6 +254,51 @@ class TestParity:
         x = tponnx.example_inputs(2, 3, 4, 5, seed=7)
         report = tponnx.validate(exported(MODELS[0]), inputs=[x], threads=1)
         assert report.passed and [c.case for c in report.cases] == ["given set 0"] * 2
+
+
+class TestNonFinite:
+    """One rule in torch and onnxruntime: a NaN or Inf input gives NaN (or Inf) in exactly the pixels it reaches,
+    and nowhere else (README, "Layouts and broadcasting")."""
+
+    KEYS = ["material_shininess", "camera_position", "position", "normal", "light_position", "material_specular"]
+
+    @pytest.mark.parametrize("opts", MODELS[:2] + [MODELS[2], MODELS[4], MODELS[6]], ids=_id)
+    def test_nan_and_inf_propagate_alike(self, exported, opts):
+        path = exported(opts)
+        graph = tponnx.ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"])
+        sessions = [tponnx.session(path, optimize=level, threads=1) for level in (False, True)]
+        for key in self.KEYS:
+            for value in (float("nan"), float("inf")):
+                for layout in ("per-pixel", "shared"):
+                    x = tponnx.example_inputs(2, 3, 4, 3, materials=layout, dtype=torch.float32, seed=3)
+                    x[key] = x[key].clone()
+                    x[key].view(-1)[x[key].numel() // 2] = value
+                    with torch.no_grad():
+                        ref = graph(**x)
+                    for sess in sessions:
+                        out = tponnx.run(sess, x)["image"]
+                        assert torch.equal(torch.isnan(out), torch.isnan(ref)), (key, value, layout)
+                        assert torch.equal(torch.isinf(out), torch.isinf(ref)), (key, value, layout)
+                        torch.testing.assert_close(out.nan_to_num(0, 0, 0), ref.nan_to_num(0, 0, 0), **PARITY)
+                    per_pixel = key in ("material_shininess", "position", "normal", "material_specular")
+                    if per_pixel and layout == "per-pixel":
+                        # A per-pixel input reaches its own pixel only (if it is not masked): the others stay finite.
+                        assert int((~torch.isfinite(ref)).any(1).sum()) <= 1, (key, value)
+
+    def test_whole_nan_camera_and_shininess(self, exported):
+        # The cases of the issue: every value NaN, in phong-fast with each lambda form.
+        for opts in MODELS[2::2]:
+            path = exported(opts)
+            graph = tponnx.ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"])
+            for key in ("material_shininess", "camera_position"):
+                x = tponnx.example_inputs(2, 3, 4, 3, dtype=torch.float32)
+                x[key] = torch.full_like(x[key], float("nan"))
+                with torch.no_grad():
+                    ref = graph(**x)
+                out = tponnx.run(tponnx.session(path, optimize=True, threads=1), x)["image"]
+                fg = x["mask"].bool().expand_as(ref)
+                assert torch.isnan(ref[fg]).all() and torch.isnan(out[fg]).all(), (opts, key)
+                assert torch.equal(torch.isnan(out), torch.isnan(ref))
 
 
 class TestReference:
@@ -511,6 +558,46 @@ class TestErrors:
             tponnx.export(tmp_path / "x.onnx", dtype=torch.float64)
         with pytest.raises(TypeError, match="path: expected a str or os.PathLike"):
             tponnx.export(3)
+
+    @pytest.mark.parametrize("tolerances,match", [
+        ({"atol": float("inf")}, "expected finite tolerances"), ({"rtol": float("inf")}, "expected finite"),
+        ({"atol": float("nan")}, "expected >= 0"), ({"rtol": float("nan")}, "expected >= 0"),
+        ({"atol": -1e-9}, r"rtol, atol: expected >= 0, got 0.0001, -1e-09"), ({"rtol": -1.0}, "expected >= 0")])
+    def test_tolerances_must_be_finite_and_non_negative(self, exported, tolerances, match):
+        path = exported(MODELS[0])
+        with pytest.raises(ValueError, match=match):
+            tponnx.validate(path, **tolerances)
+        x = tponnx.example_inputs(1, 2, 3, 1, dtype=torch.float32)
+        with pytest.raises(ValueError, match=match):
+            tponnx.compare(tponnx.ShadingGraph(), path, [x], **{"rtol": 1e-4, "atol": 1e-5, **tolerances})
+        with pytest.raises(TypeError, match="atol: expected a float, got str"):
+            tponnx.validate(path, atol="1e-5")
+        assert tponnx.validate(path, rtol=0, atol=1e-5, shapes=[(1, 2, 3, 1)], threads=1).passed
+
+    def test_two_sided_override_must_be_a_bool(self, exported):
+        with pytest.raises(TypeError, match="two_sided: expected a bool, got str"):
+            tponnx.validate(exported(MODELS[0]), two_sided="no")
+
+    @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+    def test_written_files_follow_the_umask(self, tmp_path, umask):
+        old = os.umask(umask)
+        try:
+            path = tponnx.export(tmp_path / "m.onnx")
+            tponnx.export(path)  # replacing an existing file gives it the same mode
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+        assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # no temporary file left behind
+        assert tponnx.validate(path, shapes=[(1, 2, 3, 1)], threads=1).passed
+
+    def test_failed_export_leaves_nothing(self, tmp_path):
+        class Broken(nn.Module):
+            def forward(self, *x):
+                raise RuntimeError("broken")
+
+        with pytest.raises(RuntimeError, match="broken"):
+            tponnx.export_module(Broken(), tmp_path / "b.onnx", tponnx.example_inputs())
+        assert list(tmp_path.iterdir()) == []
 
     def test_never_unpickles(self, exported, monkeypatch):
         def refuse(*args, **kwargs):

@@ -451,6 +451,53 @@ class TestShade:
         assert not torch.equal(ref, ref.to(half).float())
 
 
+class TestEmpty:
+    """Empty batches, images and light sets give empty (or light-free) results, never an error."""
+
+    @pytest.mark.parametrize("b,h,w,m", [(0, 4, 5, 2), (0, 0, 0, 0), (0, 300, 600, 9), (2, 0, 5, 2), (2, 4, 0, 2),
+                                         (2, 4, 5, 0), (0, 4, 5, 0)])
+    @pytest.mark.parametrize("light_batch", [0, 1])
+    def test_empty(self, b, h, w, m, light_batch):
+        if light_batch == 0 and b != 0:
+            pytest.skip("a light batch of 0 broadcasts only with B = 0")
+        normal = torch.zeros(b, 3, h, w, dtype=torch.float64, requires_grad=True)
+        position = torch.zeros(b, 3, h, w, dtype=torch.float64)
+        lights = random_lights(light_batch, m)
+        # Per-pixel maps of batch 1 (they broadcast against B = 0) and per-batch constants.
+        kd = torch.rand(1, 3, h, w, dtype=torch.float64, requires_grad=True)
+        mat = tp.Material(0.1, kd, 0.3, torch.full((1, 1, 1, 1), 8.0, dtype=torch.float64))
+        cam = torch.zeros(3, dtype=torch.float64)
+        mask = torch.ones(b, 1, h, w, dtype=torch.bool)
+        for model in tp.MODELS:
+            out = tp.shade(normal, position, cam, lights, mat, model=model, mask=mask)
+            assert out.shape == (b, 3, h, w) and out.dtype == torch.float64
+            out.sum().backward()
+            assert normal.grad.shape == normal.shape and kd.grad.shape == kd.shape
+            if b * h * w == 0:
+                assert torch.equal(kd.grad, torch.zeros_like(kd))  # a map shared by no pixel gets no gradient
+            terms = tp.shade_terms(normal, position, cam, lights, mat, model=model)
+            assert all(t.shape == (b, 3, h, w) for t in terms)
+            sum(terms).sum().backward()
+            with torch.no_grad():
+                assert tp.shade(normal, position, cam, lights, mat, model=model).shape == (b, 3, h, w)
+            normal.grad = kd.grad = None
+
+    def test_empty_batch_with_tiles(self, monkeypatch):
+        # Tiles and light chunks smaller than the call: the plan must not divide by the empty batch.
+        import torchphong._execution as execution
+
+        monkeypatch.setattr(execution, "_TILE_ELEMENTS", 64)
+        monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", 4)
+        monkeypatch.setattr(execution, "_LIGHT_CHUNK", 2)
+        for b in (0, 2):
+            normal, position = random_gbuffer(b, 8, 9) if b else (torch.zeros(0, 3, 8, 9, dtype=torch.float64),) * 2
+            normal = normal.clone().requires_grad_()
+            out = tp.shade(normal, position, torch.zeros(3, dtype=torch.float64), random_lights(1, 5),
+                           random_material(1, 8, 9))
+            out.sum().backward()
+            assert out.shape == (b, 3, 8, 9) and normal.grad.shape == normal.shape
+
+
 class TestModule:
     @pytest.mark.parametrize("model,form,sq", MODEL_CASES[:4], ids=MODEL_IDS[:4])
     def test_module_equals_function(self, model, form, sq, device):
@@ -659,6 +706,109 @@ class TestDegenerate:
                                lights, tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.2, **kw)), mask=mask)
 
 
+class TestRange:
+    """Finite float32 inputs up to the float range give finite, correct values and gradients (no overflow of
+    squared lengths); below eps, lengths count as zero, as documented."""
+
+    CASES = [("phong", "dot"), ("blinn-phong", "dot")] + [("phong-fast", f) for f in tp.LAMBDA_FORMS]
+
+    @staticmethod
+    def _scene(scale):
+        n, p = random_gbuffer(2, 3, 4, dtype=torch.float32, seed=5)
+        lights = random_lights(2, 3, dtype=torch.float32, seed=6)  # point, directional and spot lights
+        cam = torch.tensor([[0.3, -0.2, 4.0], [0.1, 0.4, 3.0]])
+        xyz = lights.position[..., :3] * scale
+        lights = tp.Lights(torch.cat([xyz, lights.position[..., 3:]], -1), lights.diffuse, lights.specular,
+                           spot_direction=lights.spot_direction, spot_cos_cutoff=lights.spot_cos_cutoff,
+                           spot_exponent=lights.spot_exponent)
+        return n, (p * scale).requires_grad_(), (cam * scale).requires_grad_(), lights
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e18, 1e19, 2e19, 1e30, 1e36])
+    def test_large_coordinates_are_scale_invariant(self, model, form, scale):
+        # Without attenuation, scaling every point, the camera and the lights leaves every unit vector, hence the
+        # image, unchanged; the gradients with respect to positions scale as 1 / scale.
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        outs, grads = [], []
+        for s in (1.0, scale):
+            n, p, cam, lights = self._scene(s)
+            out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+            assert torch.isfinite(out).all()
+            gp, gc = torch.autograd.grad(out.sum(), [p, cam])
+            assert torch.isfinite(gp).all() and torch.isfinite(gc).all()
+            outs.append(out)
+            grads.append((gp.double() * s, gc.double() * s))
+        torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-5)
+        for g, ref in zip(grads[1], grads[0]):
+            torch.testing.assert_close(g, ref, rtol=1e-3, atol=1e-3)
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e9, 2e19])
+    def test_large_distances_match_the_reference(self, model, form, scale):
+        # With attenuation (c, l, q) the far lights' falloff is compared with the float64 reference itself.
+        n, p, cam, lights = self._scene(1.0)
+        p = (p.detach() + torch.tensor([scale, 0.0, 0.0]).view(1, 3, 1, 1)).requires_grad_()
+        cam = (cam.detach() + torch.tensor([scale, 0.0, 0.0])).requires_grad_()
+        att = torch.tensor([1.0, 1.0 / scale, 1.0 / scale ** 2]).expand(2, 3, 3)
+        lights = tp.Lights(lights.position, lights.diffuse, lights.specular, attenuation=att)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+        ref = reference_shade(n.double(), p.detach().double(), cam.detach().double(), lights.to(torch.float64),
+                              mat.to(torch.float64), model=model, lambda_form=form)
+        torch.testing.assert_close(out.detach().double(), torch.from_numpy(ref), rtol=1e-4, atol=1e-4)
+        out.sum().backward()
+        assert torch.isfinite(p.grad).all() and torch.isfinite(cam.grad).all()
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("length", [1e18, 1e19, 2e19, 1e30, 3e38])
+    def test_long_normals_and_view_directions_are_unit(self, model, form, length):
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        unit = n / n.norm(dim=1, keepdim=True)
+        long = (unit * length).requires_grad_()
+        short = unit.clone().requires_grad_()
+        view = torch.tensor([[0.2, 0.1, 1.0]]) * length / 2
+        for vd in (None, view):
+            kw = dict(model=model, lambda_form=form, view_direction=vd)
+            out = tp.shade(long, p.detach(), None if vd is not None else cam.detach(), lights, mat, **kw)
+            ref = tp.shade(short, p.detach(), None if vd is not None else cam.detach(), lights, mat,
+                           **{**kw, "view_direction": None if vd is None else view / length})
+            torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+            (g_long,) = torch.autograd.grad(out.sum(), long)
+            (g_unit,) = torch.autograd.grad(ref.sum(), short)
+            assert torch.isfinite(g_long).all()
+            torch.testing.assert_close(g_long.double() * length, g_unit.double(), rtol=1e-3, atol=1e-4)
+
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+    @pytest.mark.parametrize("key", ["position", "normal"])
+    def test_a_non_finite_pixel_stays_local(self, key, value):
+        # The coordinate scale is shared by a batch element: a NaN or Inf pixel must not set it for the others,
+        # beside a huge coordinate too.
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        p = p.detach().clone()
+        ref = tp.shade(n, p, cam.detach(), lights, mat)
+        x = {"position": p, "normal": n.clone()}
+        x[key][0, :, 1, 2] = value
+        out = tp.shade(x["normal"], x["position"], cam.detach(), lights, mat)
+        bad = ~torch.isfinite(out)
+        assert not bad[1].any() and not bad[0, :, [0, 2], :].any()
+        keep = torch.ones_like(out, dtype=torch.bool)
+        keep[0, :, 1, 2] = False
+        torch.testing.assert_close(out[keep], ref[keep])
+
+    def test_normals_below_eps_count_as_zero_length(self):
+        # The documented floor: lengths below machine epsilon are zero-length (ambient and emission only).
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        tiny = (n / n.norm(dim=1, keepdim=True) * 1e-20).requires_grad_()
+        out = tp.shade(tiny, p.detach(), cam.detach(), lights, mat)
+        torch.testing.assert_close(out, tp.shade(torch.zeros_like(n), p.detach(), cam.detach(), lights, mat),
+                                   rtol=1e-5, atol=1e-6)
+        out.sum().backward()
+        assert torch.isfinite(tiny.grad).all()
+
+
 class TestException:
     def _args(self):
         n, p = random_gbuffer(2, 3, 4)
@@ -729,6 +879,120 @@ class TestException:
             tp.Material(0.1, 0.5, 0.5, torch.ones(1, 3, 1, 1))
         with pytest.raises(TypeError, match="material.ambient: expected a float or a tensor, got str"):
             tp.Material("red", 0.5, 0.5, 1.0)
+
+    NAN, INF = float("nan"), float("inf")
+
+    @pytest.mark.parametrize("w", [0.5, 2.0, -1.0, NAN, INF])
+    def test_light_w_other_than_0_and_1_is_rejected(self, w):
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [1.0, 1.0, 1.0, w]]])
+        with pytest.raises(ValueError, match=rf"lights.position: expected w = position\[..., 3\] to be 0 .*or 1 "
+                                             rf".*got {w} at index \(0, 1\)"):
+            tp.Lights(position, torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+
+    @pytest.mark.parametrize("att", [(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (1.0, -0.1, 0.0), (1.0, 0.0, -1e-9),
+                                     (NAN, 0.0, 0.0), (1.0, 0.0, NAN)])
+    def test_attenuation_negative_all_zero_or_nan_is_rejected(self, att):
+        one = torch.ones(1, 2, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0]]])
+        with pytest.raises(ValueError, match=r"lights.attenuation: expected coefficients \(c, l, q\) >= 0, not all "
+                                             r"zero .*at index \(0, 1\)"):
+            tp.Lights(position, one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+        with pytest.raises(ValueError, match="lights.attenuation"):
+            tp.Lights.point(position[..., :3], one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+
+    def test_attenuation_accepted_neighbours(self):
+        one = torch.ones(1, 3, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0], [0.0, 0.0, 1.0, 0.0]]])
+        # Any one positive coefficient keeps the denominator positive (q alone: the inverse square law); a
+        # directional light is never attenuated, so zero padding (w = 0, all fields zero) stays valid.
+        att = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 1e-30, 0.0], [0.0, 0.0, 0.0]]])
+        tp.Lights(position, one, one, attenuation=att)
+        tp.Lights(torch.zeros(1, 3, 4), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3),
+                  torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3), torch.zeros(1, 3))
+
+    @pytest.mark.parametrize("cutoff", [1.0 + 1e-6, -1.5, 2.0, NAN, INF, -INF])
+    def test_spot_cos_cutoff_outside_minus_one_one_is_rejected(self, cutoff):
+        one = torch.ones(1, 2, 3)
+        with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected a cosine in \[-1, 1\], got .* at "
+                                             r"index \(0, 1\)"):
+            tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                      spot_cos_cutoff=torch.tensor([[0.5, cutoff]]))
+        # The boundaries are valid cones: a full sphere and a single ray.
+        tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                  spot_cos_cutoff=torch.tensor([[-1.0, 1.0]]))
+
+    @pytest.mark.parametrize("value", [NAN, INF])
+    def test_spot_degrees_and_exponent_must_be_finite(self, value):
+        one = torch.ones(1, 1, 3)
+        with pytest.raises(ValueError, match=f"cutoff_degrees: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, value, 1.0, one, one)
+        with pytest.raises(ValueError, match=f"exponent: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, 30.0, value, one, one)
+        with pytest.raises(ValueError, match="lights.spot_cos_cutoff: .*got nan"):
+            tp.Lights.spot(one, -one, torch.full((1, 1), math.nan), 1.0, one, one)
+
+    def test_light_values_are_not_read_where_that_is_not_free(self, monkeypatch):
+        # Under tracing (and on accelerators) the values are symbolic or far away: nothing is checked there.
+        import torchphong._checks as checks
+
+        monkeypatch.setattr(checks, "_tracing", lambda: True)
+        one = torch.ones(1, 1, 3)
+        tp.Lights(torch.tensor([[[0.0, 0.0, 1.0, 0.5]]]), one, one, attenuation=torch.zeros(1, 1, 3),
+                  spot_cos_cutoff=torch.full((1, 1), 3.0))
+        assert not checks.values_readable(torch.zeros(1, device="meta"))
+
+    @pytest.mark.parametrize("sizes", [(1, 4, 2), (4, 1, 2), (1, 2, 4), (1, 1, 1, 3, 2)])
+    def test_lights_batch_sizes_must_broadcast(self, sizes):
+        names = ["position", "diffuse", "specular", "ambient", "attenuation"]
+        fields = {name: torch.ones(b, 2, 4 if name == "position" else 3) for name, b in zip(names, sizes)}
+        first = next(n for n, b in zip(names, sizes) if b != 1)
+        culprit = [(n, b) for n, b in zip(names, sizes) if b not in (1, fields[first].shape[0])][0]
+        size = fields[first].shape[0]
+        with pytest.raises(ValueError, match=rf"lights.{culprit[0]}: (batch size {culprit[1]} does not broadcast "
+                                             rf"with lights.{first} \(batch size {size}\)|expected shape)"):
+            tp.Lights(**fields)
+
+    @pytest.mark.parametrize("bad", ["no", 1, 0, None, torch.tensor(True)])
+    def test_two_sided_must_be_a_bool(self, bad):
+        n, p, cam, lights, mat = self._args()
+        with pytest.raises(TypeError, match=f"two_sided: expected a bool, got {type(bad).__name__}"):
+            tp.shade(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_terms(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.PhongShading(two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_compiled(n, p, cam, lights, mat, two_sided=bad)  # rejected before anything compiles
+
+    @pytest.mark.parametrize("value", [NAN, INF, -INF])
+    def test_material_numbers_must_be_finite(self, value):
+        with pytest.raises(ValueError, match=f"material.shininess: expected a finite float, got {value}"):
+            tp.Material(0.1, 0.5, 0.5, value)
+        for field in ("ambient", "diffuse", "specular", "emission"):
+            kw = {"ambient": 0.1, "diffuse": 0.5, "specular": 0.5, "shininess": 8.0, field: value}
+            with pytest.raises(ValueError, match=f"material.{field}: expected a finite float, got {value}"):
+                tp.Material(**kw)
+        tp.Material(0.1, 0.5, 0.5, 0.0)  # the neighbours that are valid: shininess 0 and large
+        tp.Material(0.1, 0.5, 0.5, 1e30)
+
+    @pytest.mark.parametrize("value", [0.5, 2.0, -1.0, NAN, INF])
+    def test_mask_values_other_than_0_and_1_are_rejected(self, value):
+        n, p, cam, lights, mat = self._args()
+        for dtype in (torch.float32, torch.float64):
+            mask = torch.ones(2, 1, 3, 4, dtype=dtype)
+            mask[1, 0, 2, 1] = value
+            with pytest.raises(ValueError, match=rf"mask: expected a bool mask or the values 0 and 1, got {value} at "
+                                                 rf"index \(1, 0, 2, 1\)"):
+                tp.shade(n, p, cam, lights, mat, mask=mask)
+            with pytest.raises(ValueError, match="mask: expected a bool mask"):
+                tp.shade_terms(n, p, cam, lights, mat, mask=mask)
+
+    def test_mask_0_1_of_any_dtype_equals_bool(self):
+        n, p, cam, lights, mat = self._args()
+        mask = torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(0)) > 0.4
+        ref = tp.shade(n, p, cam, lights, mat, mask=mask)
+        for dtype in (torch.float32, torch.float64, torch.uint8, torch.int64):
+            torch.testing.assert_close(tp.shade(n, p, cam, lights, mat, mask=mask.to(dtype)), ref, rtol=0, atol=0)
 
     def test_nothing_computed_before_errors(self, monkeypatch):
         import torchphong.shading as shading

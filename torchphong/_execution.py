@@ -94,11 +94,16 @@ class PixelInputs(NamedTuple):
 
 
 class SceneInputs(NamedTuple):
-    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``."""
+    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``.
+
+    ``scale`` ``(b, 1, 1)`` (detached) is :func:`~torchphong.reflection.coordinate_scale` of the whole call, so
+    that every tile divides its points by the same number.
+    """
 
     lights: LightSet
     ambient_light: Tensor
     background: Tensor
+    scale: Tensor
 
 
 class Plan(NamedTuple):
@@ -116,8 +121,9 @@ def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
     """Channel mixing over lights: ``(b, M, 3)`` intensities and ``(B, M, P)`` factors to ``(B, 3, P)``."""
     intensity = intensity.transpose(1, 2)
     if intensity.shape[0] != factor.shape[0]:
-        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view).
-        batch = max(intensity.shape[0], factor.shape[0])
+        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view). The
+        # other batch size is the result's, also when it is 0 (an empty batch), which max() would miss.
+        batch = factor.shape[0] if intensity.shape[0] == 1 else intensity.shape[0]
         intensity, factor = intensity.expand(batch, -1, -1), factor.expand(batch, -1, -1)
     return torch.bmm(intensity, factor)
 
@@ -171,7 +177,7 @@ def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     Returns the image with the mask applied (one tensor), or with ``plan.split_terms`` the four masked terms.
     """
     surf = surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
-                   two_sided=opts.two_sided)
+                   two_sided=opts.two_sided, scale=scene.scale)
     if plan.fused:
         return _fused_output(pixels, scene, surf, opts, plan)
     ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk)
@@ -317,6 +323,9 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
         # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
         return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
     num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
+    if batch * num_pixels == 0:
+        # An empty batch or image: one empty tile (the tile arithmetic below would divide by zero counts).
+        return Plan(None, None, compiled, split_terms, batch)
     on_cpu = pixels.normal.device.type == "cpu"
     tile, chunk = _tiling(batch, num_pixels, num_lights, not on_cpu, compiled=compiled)
     if not compiled:

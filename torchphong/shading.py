@@ -24,10 +24,19 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_same_dtype_device, check_shape, check_tensor, common_batch, compute_dtype
+from ._checks import (
+    check_same_dtype_device,
+    check_shape,
+    check_tensor,
+    common_batch,
+    compute_dtype,
+    first_bad,
+    values_readable,
+)
 from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
 from .lights import Lights
 from .material import Material, material_to_pixels
+from .reflection import coordinate_scale
 
 __all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
 
@@ -47,6 +56,26 @@ class ShadingTerms(NamedTuple):
     diffuse: Tensor
     specular: Tensor
     emission: Tensor
+
+
+def check_two_sided(two_sided: object) -> None:
+    """``TypeError`` unless ``two_sided`` is a bool (a string such as ``"no"`` would otherwise count as True)."""
+    if not isinstance(two_sided, bool):
+        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+
+
+def check_mask_values(mask: Tensor) -> None:
+    """A mask that is not bool must hold only 0 and 1, where its values can be read for free.
+
+    A soft mask (coverage 0.5) or NaN would otherwise be taken as foreground in full; on accelerators and
+    under tracing the values are not read and every non-zero value counts as foreground (README, "Layouts and
+    broadcasting").
+    """
+    if mask.dtype == torch.bool or not values_readable(mask):
+        return
+    bad = first_bad((mask != 0) & (mask != 1), mask)
+    if bad is not None:
+        raise ValueError(f"mask: expected a bool mask or the values 0 and 1, got {bad}")
 
 
 def check_options(model: str, squarings: int, lambda_form: str) -> None:
@@ -98,8 +127,7 @@ def _prepare(args: _Arguments) -> _Call:
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
      model, squarings, lambda_form, two_sided) = args
     check_options(model, squarings, lambda_form)
-    if not isinstance(two_sided, bool):
-        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+    check_two_sided(two_sided)
     check_tensor(normal, "normal")
     check_shape(normal, "normal", ["B", 3, "H", "W"])
     _, _, height, width = normal.shape
@@ -149,6 +177,7 @@ def _prepare(args: _Arguments) -> _Call:
         check_shape(mask, "mask", ["B", 1, height, width])
         if mask.device != normal.device:
             raise ValueError(f"mask: expected device {normal.device} (the device of normal), got {mask.device}")
+        check_mask_values(mask)
         batches["mask"] = mask.shape[0]
     for name, t in material.tensors():
         if t.dim() == 4:
@@ -178,8 +207,12 @@ def _prepare(args: _Arguments) -> _Call:
     options = ShadingOptions(model, squarings, lambda_form, two_sided, view_direction is not None,
                              attenuated=lights.attenuation is not None, spots=lights.spot_direction is not None,
                              light_ambient=lights.ambient is not None)
-    return _Call(PixelInputs(n, flat(position), view, ka, kd, ks, ke, torch.relu(alpha), m),
-                 SceneInputs(_light_set(lights, cdt), constant(ambient_light), constant(background)),
+    light_set = _light_set(lights, cdt)
+    pos = flat(position)
+    # One scale per batch element for the whole call (1 up to coordinates of 2^60), so that tiles agree.
+    scale = coordinate_scale(pos, None if view_direction is not None else view, light_set.position)
+    return _Call(PixelInputs(n, pos, view, ka, kd, ks, ke, torch.relu(alpha), m),
+                 SceneInputs(light_set, constant(ambient_light), constant(background), scale),
                  options, batch, height, width, normal.dtype)
 
 
@@ -268,7 +301,8 @@ def shade(
         lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"``.
         two_sided: flip normals that face away from the viewer.
         mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
-            gradient.
+            gradient. Other values are rejected where they can be read for free (README, "Layouts and
+            broadcasting").
         background: ``(3,)`` or ``(B, 3)`` colour of background pixels; default 0.
 
     Returns:
@@ -312,6 +346,7 @@ class PhongShading(nn.Module):
                  two_sided: bool = False) -> None:
         super().__init__()
         check_options(model, squarings, lambda_form)
+        check_two_sided(two_sided)
         self.model = model
         self.squarings = squarings
         self.lambda_form = lambda_form
