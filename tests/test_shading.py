@@ -454,12 +454,12 @@ class TestShade:
 class TestEmpty:
     """Empty batches, images and light sets give empty (or light-free) results, never an error."""
 
-    @pytest.mark.parametrize("b,h,w,m", [(0, 4, 5, 2), (0, 0, 0, 0), (0, 300, 600, 9), (2, 0, 5, 2), (2, 4, 0, 2),
-                                         (2, 4, 5, 0), (0, 4, 5, 0)])
-    @pytest.mark.parametrize("light_batch", [0, 1])
+    # A light batch of 0 broadcasts only with B = 0, so it is paired with those cases only.
+    @pytest.mark.parametrize("b,h,w,m,light_batch", [
+        (b, h, w, m, lb) for b, h, w, m in [(0, 4, 5, 2), (0, 0, 0, 0), (0, 300, 600, 9), (2, 0, 5, 2), (2, 4, 0, 2),
+                                            (2, 4, 5, 0), (0, 4, 5, 0)]
+        for lb in (0, 1) if lb == 1 or b == 0])
     def test_empty(self, b, h, w, m, light_batch):
-        if light_batch == 0 and b != 0:
-            pytest.skip("a light batch of 0 broadcasts only with B = 0")
         normal = torch.zeros(b, 3, h, w, dtype=torch.float64, requires_grad=True)
         position = torch.zeros(b, 3, h, w, dtype=torch.float64)
         lights = random_lights(light_batch, m)
