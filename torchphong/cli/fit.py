@@ -1,7 +1,10 @@
 """``torchphong fit``: render the default scene with known materials, fit them back, and report the errors.
 
-Prints a table of true and fitted values per material id, and writes ``loss.png`` (the loss curve) and
-``images.png`` (observed, fitted, and 10x the absolute error, side by side) to ``--out``.
+Prints a table of true and fitted values per material id with their standard errors and whether the images
+determine them, and writes ``loss.png`` (the loss curve, log scale) and ``images.png`` (observed, fitted and the
+absolute error on the fitted pixels, per view) to ``--out``. ``--views N`` renders the scene from N cameras around
+it and fits all views at once: values one view leaves undetermined (a highlight that one camera does not see)
+become determined.
 """
 
 from __future__ import annotations
@@ -9,9 +12,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import math
+
 import torch
 
-from ..color import save_png
+from ..color import to_srgb
 from ..shading import MODELS, shade
 from ._output import check_output_file, require_fit_extra, require_mesh_extra
 
@@ -27,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loss", choices=("l2", "l1", "huber"), default="l2")
     p.add_argument("--optimizer", choices=("auto", "lbfgs", "adam"), default="auto")
     p.add_argument("--steps", type=int, default=None, help="refinement iterations (default: the optimizer's)")
+    p.add_argument("--views", type=int, default=1, metavar="N",
+                   help="fit from N views of the scene at once (cameras orbiting it, 30 degrees apart)")
     p.add_argument("--out", default="torchphong-fit",
                    help="folder for loss.png and images.png (created if missing; its parent must exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -42,6 +49,37 @@ def _load_scene(height: int, width: int):
     return default_scene(height, width)
 
 
+# The extra views orbit the scene's target about the vertical, alternately left and right, this far apart.
+_VIEW_STEP_DEGREES = 30.0
+
+
+def _views(scene, height: int, width: int, count: int):
+    """``count`` views of the scene: its own camera, then cameras turned about the vertical through the target.
+
+    Returns ``(gbuffers, camera_positions)``: lists of one G-buffer and one ``(1, 3)`` eye per view."""
+    gbuffers, eyes = [scene.gbuffer], [scene.camera_position.reshape(1, 3)]
+    if count == 1:
+        return gbuffers, eyes
+    if not getattr(scene, "meshes", None):
+        raise ValueError("--views: this scene has no meshes to render other views from")
+    from ..camera import camera_position, look_at
+    from ..gbuffer import from_mesh
+    from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET
+
+    g0 = scene.gbuffer
+    for k in range(1, count):
+        angle = math.radians(_VIEW_STEP_DEGREES * ((k + 1) // 2) * (1 if k % 2 else -1))
+        dx, dz = DEFAULT_EYE[0] - DEFAULT_TARGET[0], DEFAULT_EYE[2] - DEFAULT_TARGET[2]
+        eye = (DEFAULT_TARGET[0] + dx * math.cos(angle) + dz * math.sin(angle), DEFAULT_EYE[1],
+               DEFAULT_TARGET[2] - dx * math.sin(angle) + dz * math.cos(angle))
+        camera = look_at(eye, DEFAULT_TARGET, height=height, width=width, fov_degrees=DEFAULT_FOV,
+                         dtype=torch.float64)
+        gbuffers.append(from_mesh(scene.meshes, camera, materials=scene.materials, normals="auto",
+                                  device=g0.position.device, dtype=g0.position.dtype))
+        eyes.append(camera_position(camera).to(g0.position))
+    return gbuffers, eyes
+
+
 def _fields(material) -> list[tuple[str, list[float]]]:
     out = []
     for name in ("ambient", "diffuse", "specular", "shininess"):
@@ -53,20 +91,27 @@ def _fields(material) -> list[tuple[str, list[float]]]:
     return out
 
 
-def _table(truth: list, fitted: list, ids: list[int]) -> list[str]:
-    """Rows ``truth[k]``, ``fitted[k]`` of material id ``ids[k]``."""
-    lines = [f"{'id':>3} {'quantity':<10} {'channel':<7} {'true':>10} {'fitted':>10} {'error':>10}"]
-    for i, t, f in zip(ids, truth, fitted):
+def _table(truth: list, fitted: list, ids: list[int], sigma: dict | None = None,
+           determined: dict | None = None) -> list[str]:
+    """Rows ``truth[k]``, ``fitted[k]`` of material id ``ids[k]`` (row ``k`` of ``sigma[quantity]`` and
+    ``determined[quantity]``, the fit's standard errors and flags): 8 columns, id, quantity, channel, true, fitted,
+    error, +-sigma and determined ("yes" or "NO")."""
+    lines = [f"{'id':>3} {'quantity':<10} {'channel':<7} {'true':>10} {'fitted':>10} {'error':>10} "
+             f"{'+-sigma':>10} {'determined':>10}"]
+    for k, (i, t, f) in enumerate(zip(ids, truth, fitted)):
         if f is None:
             continue
         for (name, tv), (_, fv) in zip(_fields(t) if t is not None else _fields(f), _fields(f)):
             for c, (a, b) in enumerate(zip(tv, fv)):
                 channel = "RGB"[c] if name != "shininess" else "-"
+                sd = float(sigma[name][k, c]) if sigma else math.nan
+                ok = ("yes" if bool(determined[name][k, c]) else "NO") if determined else "?"
+                tail = f"{'+-' + format(sd, '.1e'):>10} {ok:>10}"
                 if t is None:
-                    lines.append(f"{i:>3} {name:<10} {channel:<7} {'?':>10} {b:>10.4f} {'':>10}")
+                    lines.append(f"{i:>3} {name:<10} {channel:<7} {'?':>10} {b:>10.4f} {'-':>10} {tail}")
                     continue
                 err = f"{abs(b - a) / abs(a) * 100:9.3f}%" if name == "shininess" and a else f"{abs(b - a):10.2e}"
-                lines.append(f"{i:>3} {name:<10} {channel:<7} {a:>10.4f} {b:>10.4f} {err:>10}")
+                lines.append(f"{i:>3} {name:<10} {channel:<7} {a:>10.4f} {b:>10.4f} {err:>10} {tail}")
     return lines
 
 
@@ -106,6 +151,83 @@ def _check_determined(ids: torch.Tensor, mask: torch.Tensor, height: int, width:
                          f"pixel for the {_UNKNOWNS} unknowns of a material); use a larger --size")
 
 
+def _panels(observed: torch.Tensor, fitted: torch.Tensor, mask: torch.Tensor):
+    """One view's pictures as ``(H, W, 3)`` sRGB arrays in [0, 1] (observed, fitted) and the ``(H, W)`` absolute
+    error, mean over RGB in linear radiance; NaN on the background, which is not fitted (the observed render
+    has a sky there, the fitted one nothing: comparing them would paint a fit error where there is none)."""
+    import numpy as np
+
+    inside = mask[0].cpu().numpy().astype(bool)
+    pictures = []
+    for image in (observed, fitted):
+        rgb = to_srgb(image[None].clamp_min(0))[0].permute(1, 2, 0).cpu().double().numpy()
+        rgb[~inside] = np.nan
+        pictures.append(rgb)
+    error = (fitted - observed).abs().mean(0).cpu().double().numpy()
+    error[~inside] = np.nan
+    return pictures[0], pictures[1], error
+
+
+def _save_pictures(path: Path, observed: torch.Tensor, fitted: torch.Tensor, mask: torch.Tensor, plt) -> None:
+    """``images.png``: per view a row of observed, fitted and error panels, each labelled, upscaled without
+    smoothing to at least 256 pixels, the background a flat grey; the error in a colour map with its bar."""
+    import numpy as np
+
+    views, _, height, width = observed.shape
+    errors = [_panels(observed[v], fitted[v], mask[v])[2] for v in range(views)]
+    finite = np.concatenate([e[np.isfinite(e)] for e in errors])
+    top = float(finite.max()) if finite.size and finite.max() > 0 else 1e-6
+    scale = max(1.0, 256.0 / max(height, width))
+    panel_w, panel_h = width * scale / 100, height * scale / 100
+    fig, axes = plt.subplots(views, 3, figsize=(3 * panel_w + 1.6, views * (panel_h + 0.5)), dpi=100,
+                             squeeze=False)
+    cmap = plt.get_cmap("magma").copy()
+    cmap.set_bad((0.8, 0.8, 0.8))  # background: a neutral grey the colour map does not contain, said in the title
+    # The background of the photographs: a light checkerboard, which no shaded surface looks like.
+    rows, cols = np.indices((height, width))
+    checker = np.where(((rows // 4 + cols // 4) % 2)[..., None] == 0, 0.9, 0.75) * np.ones(3)
+    for v in range(views):
+        obs, fit, err = _panels(observed[v], fitted[v], mask[v])
+        for ax, picture, label in ((axes[v, 0], obs, "observed"), (axes[v, 1], fit, "fitted")):
+            picture = np.where(np.isnan(picture), checker, picture)
+            ax.imshow(picture, interpolation="nearest")
+            ax.set_title(f"{label}" + (f" (view {v + 1})" if views > 1 else ""), fontsize=9)
+        shown = axes[v, 2].imshow(np.ma.masked_invalid(err), cmap=cmap, vmin=0.0, vmax=top, interpolation="nearest")
+        axes[v, 2].set_title("|fitted - observed|, mean RGB", fontsize=9)
+        bar = fig.colorbar(shown, ax=axes[v, 2], fraction=0.046, pad=0.03)
+        bar.set_label("linear radiance", fontsize=8)
+        bar.ax.tick_params(labelsize=7)
+        for ax in axes[v]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle(f"checkerboard / grey: background (not fitted); error scale 0 to {top:.2e} (linear)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _save_loss(path: Path, history: list[float], final: float, title: str, ylabel: str, plt) -> None:
+    """``loss.png``: the loss at every iteration and the final one, log scale, integer iteration ticks and
+    markers large enough to read for a 1-iteration fit."""
+    from matplotlib.ticker import MaxNLocator
+
+    values = [*history, final] if history else [final]
+    positive = [v for v in values if v > 0 and math.isfinite(v)]
+    floor = min(positive) / 10 if positive else 1e-30
+    values = [v if v > 0 else floor for v in values]  # a loss of exactly 0 has no place on a log axis
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.semilogy(range(len(values)), values, marker="o", markersize=5, linewidth=1.2)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlim(-0.5, max(len(values) - 1, 1) + 0.5)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..fit import fit_material
 
@@ -116,31 +238,46 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--noise: expected a sigma >= 0, got {args.noise}")
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps: expected >= 0, got {args.steps}")
+    if args.views < 1:
+        raise ValueError(f"--views: expected N >= 1, got {args.views}")
     # Before any work: the folder and files it writes, and matplotlib for the loss plot.
     out = _check_out_folder(args.out)
     require_fit_extra("fit")
     scene = _load_scene(h, w)
-    g = scene.gbuffer
-    groups = g.material_id if args.groups == "ids" else "global"
-    _check_determined(g.material_id if args.groups == "ids" else torch.zeros_like(g.material_id), g.mask, h, w)
+    gbuffers, eyes = _views(scene, h, w, args.views)
+    normal = torch.cat([g.normal for g in gbuffers])
+    position = torch.cat([g.position for g in gbuffers])
+    material_id = torch.cat([g.material_id for g in gbuffers])
+    mask = torch.cat([g.mask for g in gbuffers])
+    eye = torch.cat(eyes)
+    groups = material_id if args.groups == "ids" else "global"
+    _check_determined(material_id if args.groups == "ids" else torch.zeros_like(material_id), mask, h, w)
     with torch.no_grad():
-        clean = scene.render(model=args.model)
+        clean = torch.cat([scene.render(model=args.model)] + [
+            g.shade(e, scene.lights, ambient_light=scene.ambient_light, model=args.model)
+            for g, e in zip(gbuffers[1:], eyes[1:])])
     generator = torch.Generator(device=clean.device).manual_seed(args.seed)
     noise = torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * args.noise
-    observed = torch.where(g.mask, clean + noise, clean)
-    result = fit_material(observed, g.normal, g.position, scene.camera_position, scene.lights,
-                          ambient_light=scene.ambient_light, mask=g.mask, model=args.model, groups=groups,
+    observed = torch.where(mask, clean + noise, clean)
+    result = fit_material(observed, normal, position, eye, scene.lights,
+                          ambient_light=scene.ambient_light, mask=mask, model=args.model, groups=groups,
                           loss=args.loss, optimizer=args.optimizer, steps=args.steps,
                           progress=not args.no_progress)
     # The fit's rows are the ids that occur (some may not at a small --size), in result.ids.
     ids = result.ids.tolist() if result.ids is not None else [0]
     truth = [scene.materials[i] for i in ids] if args.groups == "ids" else (
         list(scene.materials)[:1] if len(scene.materials) == 1 else [None])
-    print(f"fit {w}x{h}, {args.model}, noise {args.noise:g}, groups {args.groups}: start {result.init}, "
+    views = f", {args.views} views" if args.views > 1 else ""
+    print(f"fit {w}x{h}{views}, {args.model}, noise {args.noise:g}, groups {args.groups}: start {result.init}, "
           f"{result.optimizer} {result.iterations} iterations, {result.seconds:.2f} s, final loss "
           f"{result.final_loss:.3e} ({result.status})")
-    for line in _table(truth, result.materials, ids):
+    for line in _table(truth, result.materials, ids, result.uncertainty, result.determined):
         print(line)
+    total = sum(int(d.numel()) for d in result.determined.values())
+    undetermined = total - sum(int(d.sum()) for d in result.determined.values())
+    print(f"determined: {total - undetermined} of {total} values ({undetermined} not pinned down by "
+          f"{'this view' if args.views == 1 else f'these {args.views} views'}; try more --views or less --noise)"
+          if undetermined else f"determined: all {total} values")
     for note in result.notes:
         print(f"note: {note}")
 
@@ -149,20 +286,12 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
-    ax.semilogy(range(len(result.loss_history)), result.loss_history, marker=".")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel(f"{args.loss} loss")
-    ax.set_title(f"torchphong fit ({result.init} start, {result.optimizer})")
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
     out.mkdir(exist_ok=True)  # its parent was checked to exist
-    fig.savefig(out / "loss.png")
-    plt.close(fig)
+    _save_loss(out / "loss.png", result.loss_history, result.final_loss,
+               f"torchphong fit ({result.init} start, {result.optimizer})", f"{args.loss} loss", plt)
     with torch.no_grad():
-        fitted = shade(g.normal, g.position, scene.camera_position, scene.lights, result.material,
-                       ambient_light=scene.ambient_light, mask=g.mask, model=args.model)
-    error = 10 * (fitted - observed).abs()
-    save_png(torch.cat([observed, fitted, error]), out / "images.png", columns=3)
+        fitted = shade(normal, position, eye, scene.lights, result.material,
+                       ambient_light=scene.ambient_light, mask=mask, model=args.model)
+    _save_pictures(out / "images.png", observed, fitted, mask, plt)
     print(f"wrote {out / 'loss.png'} and {out / 'images.png'}")
     return 0

@@ -8,6 +8,7 @@ chosen loss with L-BFGS or Adam (:mod:`.optimization`), optionally with the ligh
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from .optimization import (
 )
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
+from .uncertainty import gauss_newton_uncertainty
 
 __all__ = ["MaterialFit", "fit_material", "QUANTITIES"]
 
@@ -80,6 +82,23 @@ class MaterialFit:
         ids: ``(G,)`` int64 for a material-id fit: the distinct ids >= 0 of the map (over all processes),
             ascending, one per entry of ``materials`` and row of ``tables``; else ``None``. For ids ``0..K-1``
             that all occur, entry ``i`` is id ``i``; sparse ids cost what their number does, not their value.
+        uncertainty: quantity -> 1-sigma standard errors in the layout of ``tables[quantity]``, from the
+            Gauss-Newton approximation at the solution (:mod:`.uncertainty`): ``s^2 (J^T J)^-1`` with ``J`` the
+            Jacobian of the residuals through :func:`torchphong.shade` with respect to the fitted values in their
+            natural units (k and alpha, by autograd over per-pixel material maps; not the softplus / log
+            parameters the optimiser moves) and ``s^2`` the residual variance ``RSS / (n - p)``, as
+            :func:`scipy.optimize.curve_fit` does. The residuals are those of an L2 fit (also for ``"l1"`` and
+            ``"huber"``); with ``fit_lights`` the errors are conditional on the fitted lights, and per-pixel
+            errors with ``shared`` quantities on the shared values. 0 for quantities given in ``fixed``,
+            ``inf`` for a value the images do not determine at all (a flat direction, k_a without ambient light).
+        determined: quantity -> bool, the layout of ``tables[quantity]``: False where the images do not pin the
+            value down: it takes part in a near-singular direction of the scale-normalised ``J^T J`` (relative
+            eigenvalue below 1e-9, e.g. k_s and alpha without a visible highlight), or its standard error exceeds
+            2.5% of the value (so that 4 sigma stay within 10%). Noise-free data (``s ~ 0``) are judged at the
+            noise of an 8-bit image, ``1 / 255 / sqrt(12)``, so that a weakly determined value is not reported
+            determined because the residual happens to vanish. ``status`` says nothing about this; it is about
+            the optimisation only.
+        residual_variance: ``s^2 = RSS / (n - p)`` of the linear (or sRGB, with ``srgb``) residuals.
     """
 
     material: Material
@@ -101,11 +120,37 @@ class MaterialFit:
     notes: list[str] = field(default_factory=list)
     resumed_from: int | None = None
     ids: Tensor | None = None
+    uncertainty: dict[str, Tensor] = field(default_factory=dict)
+    determined: dict[str, Tensor] = field(default_factory=dict)
+    residual_variance: float = math.nan
 
     def __repr__(self) -> str:
         return (f"MaterialFit(groups={self.groups!r}, init={self.init!r}, optimizer={self.optimizer!r}, "
                 f"iterations={self.iterations}, final_loss={self.final_loss:.3e}, seconds={self.seconds:.2f}, "
                 f"status={self.status!r})")
+
+    def __str__(self) -> str:
+        """The one-line summary, then the fitted values ``value +- sigma`` per row and channel; ``?`` marks the
+        values the images do not determine (``determined`` False). Per-pixel fits list a summary only."""
+        lines = [repr(self)]
+        if not self.uncertainty:
+            return lines[0]
+        if self.groups == "pixel":
+            for q in QUANTITIES:
+                d = self.determined[q]
+                lines.append(f"{q}: {int(d.sum())} of {d.numel()} values determined")
+            return "\n".join(lines + [f"note: {n}" for n in self.notes])
+        names = self.ids.tolist() if self.ids is not None else [0]
+        for q in QUANTITIES:
+            table, sd, ok = self.tables[q], self.uncertainty[q], self.determined[q]
+            for row in range(table.shape[0]):
+                cells = [f"{float(v):.4f} +- {float(e):.1e}{'' if bool(k) else ' ?'}"
+                         for v, e, k in zip(table[row], sd[row], ok[row])]
+                label = "all" if table.shape[0] == 1 and len(names) > 1 else names[row]
+                lines.append(f"{label!s:>4} {q:<10} " + ", ".join(cells))
+        if not all(bool(d.all()) for d in self.determined.values()):
+            lines.append("?: not determined by the images (see MaterialFit.determined)")
+        return "\n".join(lines + [f"note: {n}" for n in self.notes])
 
 
 def _groupings(groups: object, shared: Sequence[str], batch: int, bg: int, height: int, width: int,
@@ -291,7 +336,9 @@ def fit_material(
               problem)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(objective, run, job)
-    return _result(objective.values(), px, seen, params, start, outcome, (setup_seconds, init_seconds))
+    fit = _result(objective.values(), px, seen, params, start, outcome, (setup_seconds, init_seconds))
+    _add_uncertainty(fit, scene, px, seen, params, objective.values(), request)
+    return fit
 
 
 # The phases of fit_material, in order, and the small structures they hand on.
@@ -564,6 +611,30 @@ def _result(final: dict[str, Tensor], px: _Pixels, seen: _Seen, params: _Paramet
         seconds=setup_seconds + outcome.seconds, init=start.name, init_seconds=init_seconds,
         init_material=init_material, optimizer=outcome.optimizer, status=outcome.status, message=outcome.message,
         groups=px.kind, lit=seen.lit, notes=seen.notes, resumed_from=outcome.resumed_from, ids=px.main.labels)
+
+
+def _add_uncertainty(fit: MaterialFit, scene: _Scene, px: _Pixels, seen: _Seen, params: _Parameters,
+                     final: dict[str, Tensor], request: _Request) -> None:
+    """Fill ``fit.uncertainty`` and ``fit.determined`` (:func:`~.uncertainty.gauss_newton_uncertainty`): the
+    fitted quantities from the Jacobian at the solution, the held ones known (sigma 0) when the user gave them
+    and undetermined (sigma inf) when the images could not show them (k_a without ambient light)."""
+    with torch.no_grad():
+        lights = params.lights_of(final).detach() if "light_diffuse" in final else scene.lights
+    tables64 = {q: t.to(torch.float64) for q, t in fit.tables.items()}
+    sigma, determined, s2 = gauss_newton_uncertainty(
+        lambda material: scene.render(lights, material), tables64, seen.fitted, px.held, px.grouping, px.main,
+        px.target, px.weight, px.count, px.sync, srgb=request.srgb)
+    given = set(request.fixed or {})
+    for q in QUANTITIES:
+        if q in sigma:
+            continue
+        known = q in given
+        shape = fit.tables[q].shape
+        sigma[q] = torch.full(shape, 0.0 if known else math.inf, dtype=torch.float64, device=px.target.device)
+        determined[q] = torch.full(shape, known, dtype=torch.bool, device=px.target.device)
+    fit.uncertainty = {q: sigma[q].to(fit.tables[q].dtype) for q in QUANTITIES}
+    fit.determined = {q: determined[q] for q in QUANTITIES}
+    fit.residual_variance = s2
 
 
 def _check_fixed(fixed, batch: int, height: int, width: int, dtype: torch.dtype,
