@@ -883,6 +883,78 @@ class TestSparseIds:
         assert fit(image, g, lights, steps=0).ids is None
 
 
+# ---------------------------------------------------------------------------------------------- uncertainty
+def default_scene_fit(size, noise, seed):
+    sc = tp.scene.default_scene(*size)
+    g = sc.gbuffer
+    clean = sc.render()
+    gen = torch.Generator().manual_seed(seed)
+    observed = torch.where(g.mask, clean + noise * torch.randn(clean.shape, generator=gen), clean)
+    r = tp.fit.fit_material(observed, g.normal, g.position, sc.camera_position, sc.lights,
+                            ambient_light=sc.ambient_light, mask=g.mask, groups=g.material_id, progress=False)
+    truth = {q: torch.stack([as3(getattr(sc.materials[i], q)).double()[: r.tables[q].shape[1]]
+                             for i in r.ids.tolist()]) for q in tp.fit.material_fit.QUANTITIES}
+    return r, truth
+
+
+class TestUncertainty:
+    def test_layout_and_held_quantities(self):
+        g, lights, true, image = sphere_scene(24, noise=0.01)
+        r = fit(image, g, lights, fixed={"ambient": 0.15}, steps=5)
+        for q in tp.fit.material_fit.QUANTITIES:
+            assert r.uncertainty[q].shape == r.tables[q].shape and r.determined[q].shape == r.tables[q].shape
+        assert (r.uncertainty["ambient"] == 0).all() and r.determined["ambient"].all()  # given: known
+        assert r.determined["diffuse"].all() and (r.uncertainty["diffuse"] > 0).all()
+        r = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, mask=g.mask, progress=False, steps=5)
+        assert torch.isinf(r.uncertainty["ambient"]).all() and not r.determined["ambient"].any()  # no ambient
+        assert "+-" in str(r) and " ?" in str(r) and str(r).startswith(repr(r))
+
+    def test_per_pixel_maps(self):
+        g, lights, true, _ = sphere_scene(16)
+        lights = four_lights(per_image=True)
+        image = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        r = fit(image, g, lights, groups="pixel", fixed={"ambient": true.ambient, "specular": true.specular,
+                                                         "shininess": 35.0}, steps=5)
+        pixels = 16 * 16
+        assert r.uncertainty["diffuse"].shape == (pixels, 3) and r.determined["diffuse"].shape == (pixels, 3)
+        lit = r.lit.any(0).flatten()
+        # Lit pixels seen in 4 images pin k_d down; background pixels (no data) never count as determined.
+        assert r.determined["diffuse"][lit].float().mean() > 0.9 and not r.determined["diffuse"][~lit].any()
+
+    def test_sigma_matches_the_scatter_over_seeds(self):
+        # The standard error of k_d of the global sphere fit is the spread of the fits over noise draws.
+        g, lights, true, clean = sphere_scene(16)
+        fits = [fit(clean + 0.02 * torch.randn(clean.shape, generator=torch.Generator().manual_seed(s)), g, lights,
+                    steps=20) for s in range(10)]
+        spread = torch.stack([f.tables["diffuse"][0] for f in fits]).std(0)
+        sigma = torch.stack([f.uncertainty["diffuse"][0] for f in fits]).mean(0)
+        assert ((spread / sigma - 1).abs() < 0.6).all(), (spread, sigma)  # 10 draws: the std is +-25% itself
+
+    def test_calibration_noisy_default_scene(self):
+        pytest.importorskip("trimesh")
+        count = 0
+        for seed in range(3):
+            r, truth = default_scene_fit((48, 64), 0.01, seed)
+            for q in truth:
+                ok, error = r.determined[q], (r.tables[q].double() - truth[q]).abs()
+                z = error / r.uncertainty[q].double()
+                assert (z[ok] < 4).all(), (seed, q, z)  # measured max 3.2 sigma over 3 seeds at 128 x 128
+                assert (error[ok] <= 0.1 * truth[q][ok]).all(), (seed, q)
+                count += int(ok.sum())
+        assert count >= 30  # most k_d, k_a and the red sphere's highlight are determined
+
+    def test_noise_free_default_scene(self):
+        pytest.importorskip("trimesh")
+        r, truth = default_scene_fit((64, 64), 0.0, 0)
+        for q in truth:
+            ok, error = r.determined[q], (r.tables[q].double() - truth[q]).abs()
+            bound = 0.01 * truth[q] if q == "shininess" else torch.full_like(error, 1e-3)
+            assert (error[ok] <= bound[ok]).all(), q
+        # The blue box's k_s stops near 0.375 for 0.4 at a loss of 1e-15: reported, but not as determined.
+        assert not r.determined["specular"][2].any() and (r.tables["specular"][2] - 0.4).abs().max() > 5e-3
+        assert r.status == "converged"  # about the optimisation only
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 @dataclasses.dataclass
 class StandInScene:
@@ -928,15 +1000,18 @@ class TestCommandLine:
             loss_plot = np.asarray(im.convert("L"))
         assert len(np.unique(loss_plot)) > 10  # axes, labels and a curve, not a blank canvas
         with Image.open(tmp_path / "out" / "images.png") as im:
-            assert im.size == (3 * 48 + 2 * 2, 48)  # observed | fitted | 10 x error, 2-pixel gaps, for --size 48 48
-            panels = np.asarray(im.convert("RGB")).astype(int)
-        observed, fitted, error = panels[:, :48], panels[:, 50:98], panels[:, 100:148]
+            # Labelled panels upscaled to 256 pixels (item 4 of issue 12), no longer the raw 48-pixel strip.
+            assert im.size[0] >= 3 * 256 and im.size[1] >= 256
+            assert len(np.unique(np.asarray(im.convert("L")))) > 50
+        # The panels it shows: the same checks of the pixels as before, on the arrays that are drawn.
         g = stand_in_scene(48, 48).gbuffer
+        image = g.shade(torch.zeros(1, 3), four_lights(), ambient_light=AMBIENT)
+        observed, fitted, error = fit_cli._panels(image[0], image[0] + 1e-4, g.mask[0])
         inside, outside = g.mask[0, 0].numpy(), ~g.mask[0, 0].numpy()
-        assert observed[outside].max() == 0 and observed[inside].min() > 0  # the spheres on a black background
-        assert len(np.unique(observed[inside].reshape(-1, 3), axis=0)) > 100  # shaded, not flat
-        assert np.abs(fitted - observed).max() <= 1  # the noise-free fit reproduces the image (8-bit)
-        assert error.max() <= 3  # 10 x |fitted - observed| is black to within rounding
+        assert np.isnan(observed[outside]).all() and observed[inside].min() > 0  # background masked
+        assert np.isnan(error[outside]).all() and np.isfinite(error[inside]).all()  # error on fitted pixels only
+        assert len(np.unique((observed[inside] * 255).round().reshape(-1, 3), axis=0)) > 100  # shaded, not flat
+        assert np.abs(fitted[inside] - observed[inside]).max() <= 1 / 255 and error[inside].max() < 2e-4
 
     def test_fit_command_default_scene(self, tmp_path, capsys):
         # The real built-in mesh scene (trimesh primitives, four material ids), noise-free.
@@ -946,9 +1021,9 @@ class TestCommandLine:
         rc = main(["fit", "--size", "48", "64", "--out", str(tmp_path), "--no-progress"])
         out = capsys.readouterr().out
         assert rc == 0
-        rows = [line.split() for line in out.splitlines() if len(line.split()) == 6 and line.split()[1] == "diffuse"]
+        rows = [line.split() for line in out.splitlines() if len(line.split()) == 8 and line.split()[1] == "diffuse"]
         assert len(rows) == 3 * len(tp.scene.default_scene(8, 8).materials)
-        for row in rows:  # id, field, channel, true, fitted, |error|
+        for row in rows:  # id, field, channel, true, fitted, |error|, +-sigma, determined
             assert abs(float(row[3]) - float(row[4])) < 1e-3, row
 
     def test_fit_command_noise(self, monkeypatch, tmp_path, capsys):
@@ -972,9 +1047,9 @@ class TestCommandLine:
         # The loss is the noise variance (sigma^2 = 1e-4, measured 0.996e-4): the noise was added, and fitted.
         assert f"final loss {r.final_loss:.3e}" in out and r.final_loss == pytest.approx(1e-4, rel=0.1)
         truth = stand_in_scene(8, 8).materials
-        rows = [line.split() for line in out.splitlines() if len(line.split()) == 6 and line.split()[0].isdigit()]
+        rows = [line.split() for line in out.splitlines() if len(line.split()) == 8 and line.split()[0].isdigit()]
         assert len(rows) == 3 * 10  # 3 ids x (3 constants x RGB + alpha)
-        for row in rows:  # id, field, channel, true, fitted, error: the printed values are the returned ones
+        for row in rows:  # id, field, channel, true, fitted, error, sigma, determined: the returned values
             i, q, c = int(row[0]), row[1], "RGB".find(row[2])
             fitted = r.materials[i].shininess if q == "shininess" else float(getattr(r.materials[i], q)[c])
             true = float(truth[i].shininess) if q == "shininess" else float(getattr(truth[i], q)[c])
@@ -1021,6 +1096,39 @@ class TestCommandLine:
         err = capsys.readouterr().err
         assert err.startswith(f"torchphong fit: error: {message}") and err.count("\n") == 1
         assert "Errno" not in err and not (tmp_path / "missing").exists()
+
+    def test_more_views_determine_more(self, tmp_path, capsys):
+        pytest.importorskip("trimesh")
+        from torchphong.cli import main
+
+        def table(views):
+            assert main(["fit", "--size", "32", "48", "--noise", "0.01", "--views", str(views), "--out",
+                         str(tmp_path / str(views)), "--no-progress"]) == 0
+            out = capsys.readouterr().out
+            rows = [r.split() for r in out.splitlines() if len(r.split()) == 8 and r.split()[0].isdigit()]
+            return out, {(r[0], r[1], r[2]): (float(r[6][2:]), r[7] == "yes") for r in rows}
+
+        one, rows1 = table(1)
+        two, rows2 = table(2)
+        assert "2 views" in two and "determined:" in one
+        assert sum(d for _, d in rows2.values()) > sum(d for _, d in rows1.values())
+        # The red sphere's highlight: alpha and k_s better determined from two cameras than from one.
+        for key in (("0", "shininess", "-"), ("0", "specular", "R")):
+            assert rows2[key][0] < rows1[key][0]
+        with Image.open(tmp_path / "2" / "images.png") as im:
+            assert im.size[1] >= 2 * 32 * 256 / 48  # a row of panels per view, upscaled to 256 pixels wide
+
+    def test_loss_plot_for_one_iteration(self, tmp_path):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from torchphong.cli import fit as fit_cli
+
+        fit_cli._save_loss(tmp_path / "loss.png", [1e-3], 1e-4, "t", "l2 loss", plt)
+        with Image.open(tmp_path / "loss.png") as im:
+            assert im.size == (500, 320) and len(np.unique(np.asarray(im.convert("L")))) > 10
 
     @pytest.mark.parametrize("module,extra", [("matplotlib", "[fit]"), ("trimesh", "[mesh]")])
     def test_missing_extra_is_one_line_before_the_fit(self, monkeypatch, tmp_path, capsys, module, extra):

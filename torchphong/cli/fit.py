@@ -10,9 +10,8 @@ become determined.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
 import math
+from pathlib import Path
 
 import torch
 
@@ -181,8 +180,8 @@ def _save_pictures(path: Path, observed: torch.Tensor, fitted: torch.Tensor, mas
     panel_w, panel_h = width * scale / 100, height * scale / 100
     fig, axes = plt.subplots(views, 3, figsize=(3 * panel_w + 1.6, views * (panel_h + 0.5)), dpi=100,
                              squeeze=False)
-    cmap = plt.get_cmap("magma").copy()
-    cmap.set_bad((0.8, 0.8, 0.8))  # background: a neutral grey the colour map does not contain, said in the title
+    # Background: a neutral grey the colour map does not contain, said in the title.
+    cmap = plt.get_cmap("magma").with_extremes(bad=(0.8, 0.8, 0.8))
     # The background of the photographs: a light checkerboard, which no shaded surface looks like.
     rows, cols = np.indices((height, width))
     checker = np.where(((rows // 4 + cols // 4) % 2)[..., None] == 0, 0.9, 0.75) * np.ones(3)
