@@ -13,6 +13,8 @@ The package, one concept per module:
 - :mod:`~torchphong.onnx.interface`: the spec of the inputs and output, and the checks derived from it;
 - :mod:`~torchphong.onnx.exporter`: :class:`ShadingGraph`, :func:`export_module`, :func:`export`, opsets;
 - :mod:`~torchphong.onnx.runtime`: :func:`load`, :func:`session`, :func:`run`;
+- :mod:`~torchphong.onnx.feed`: :func:`inputs` (the graph's inputs from ``Lights``, ``Material`` and G-buffer
+  tensors), :func:`save_inputs` and :func:`load_inputs` (a ``.npz`` of them);
 - :mod:`~torchphong.onnx.parity`: :func:`compare`, :func:`validate`, :class:`ParityReport`, :data:`TOLERANCES`.
 
 :func:`example_inputs` is :func:`torchphong.testing.example_inputs`, re-exported here. The release set with its
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 from ..testing import example_inputs
 from .exporter import ShadingGraph, export, export_module
+from .feed import inputs, load_inputs, save_inputs
 from .interface import (
     DEFAULT_OPSET,
     DYNAMIC_AXES,
@@ -54,6 +57,9 @@ from .interface import (
 from .parity import TOLERANCES, ParityCase, ParityReport, compare, validate
 from .runtime import load, run, session
 
+graph_inputs = inputs
+"""Another name of :func:`inputs`."""
+
 __all__ = [
     "INPUT_NAMES",
     "OUTPUT_NAMES",
@@ -67,6 +73,10 @@ __all__ = [
     "TOLERANCES",
     "ShadingGraph",
     "example_inputs",
+    "inputs",
+    "graph_inputs",
+    "save_inputs",
+    "load_inputs",
     "export",
     "export_module",
     "load",

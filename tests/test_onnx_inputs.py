@@ -1,0 +1,101 @@
+"""``tp.onnx.inputs``: the graph's input dict from Lights, Material and G-buffer tensors equals ``tp.shade``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchphong as tp
+import torchphong.onnx as tponnx
+from torchphong.synthetic import sphere_gbuffer
+
+pytest.importorskip("onnxruntime")
+
+B, H, W = 2, 6, 7
+
+
+@pytest.fixture(scope="module")
+def sess(tmp_path_factory):
+    path = tponnx.export(str(tmp_path_factory.mktemp("onnx") / "phong.onnx"), model="phong")
+    return tponnx.session(path, optimize=True)
+
+
+def _gbuffer() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    normal = torch.randn(B, 3, H, W, generator=g)
+    normal[:, 2] = normal[:, 2].abs() + 0.2  # mostly toward the camera, so that the specular term is exercised
+    position = torch.rand(B, 3, H, W, generator=g) - 0.5
+    mask = torch.rand(B, 1, H, W, generator=g) > 0.2
+    return normal, position, mask
+
+
+def _lights(optional: bool) -> tp.Lights:
+    point = tp.Lights.point(torch.tensor([[[1.0, 2.0, 3.0]]]), torch.full((1, 1, 3), 0.9), torch.ones(1, 1, 3))
+    sun = tp.Lights.directional(torch.tensor([[[-1.0, 1.0, 1.0]]]), torch.full((1, 1, 3), 0.4),
+                                torch.full((1, 1, 3), 0.2))
+    if not optional:
+        return tp.Lights.cat([point, sun])  # the constructors leave ambient, attenuation and spot fields unset
+    spot = tp.Lights.spot(torch.tensor([[[0.0, 0.0, 3.0]]]), torch.tensor([[[0.0, 0.0, -1.0]]]), 30.0, 4.0,
+                          torch.full((1, 1, 3), 0.8), torch.ones(1, 1, 3))
+    both = tp.Lights.cat([point, sun, spot]).resolved()
+    return tp.Lights(both.position.expand(B, -1, -1), both.diffuse, both.specular,
+                     ambient=torch.full((1, 3, 3), 0.05), attenuation=torch.tensor([[[1.0, 0.1, 0.02]] * 3]),
+                     spot_direction=both.spot_direction, spot_cos_cutoff=both.spot_cos_cutoff,
+                     spot_exponent=both.spot_exponent)
+
+
+MATERIALS = {
+    "floats": lambda: tp.Material(0.1, 0.7, 0.4, 24.0),
+    "rgb": lambda: tp.Material(torch.tensor([0.1, 0.05, 0.0]), torch.tensor([0.8, 0.3, 0.2]),
+                               torch.tensor([0.5, 0.5, 0.6]), 12.0, emission=torch.tensor([0.0, 0.02, 0.0])),
+    "maps": lambda: tp.Material(torch.rand(B, 3, 1, 1), torch.rand(B, 3, H, W), torch.rand(1, 1, H, W),
+                                torch.rand(B, 1, H, W) * 40, emission=0.01),
+}
+
+
+@pytest.mark.parametrize("optional", [False, True], ids=["lights-bare", "lights-all-fields"])
+@pytest.mark.parametrize("material", list(MATERIALS))
+@pytest.mark.parametrize("extras", [False, True], ids=["no-mask-no-ambient", "mask-and-ambient"])
+def test_run_on_inputs_equals_shade(sess, optional, material, extras):
+    normal, position, mask = _gbuffer()
+    lights, mat = _lights(optional), MATERIALS[material]()
+    camera = torch.tensor([0.2, 0.1, 4.0])  # (3,): expanded to (B, 3) for the graph
+    kw = {"ambient_light": torch.tensor([0.1, 0.1, 0.12]), "mask": mask} if extras else {}
+    x = tponnx.inputs(normal, position, camera, lights, mat, **kw)
+    assert list(x) == list(tponnx.INPUT_NAMES)
+    image = tponnx.run(sess, x)["image"]
+    expected = tp.shade(normal, position, camera, lights, mat, model="phong", **kw)
+    torch.testing.assert_close(image, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_gbuffer_and_alias(sess):
+    g = sphere_gbuffer(9, 11)
+    g = tp.GBuffer(g.position, g.normal, g.mask, material=tp.Material(0.1, torch.rand(1, 3, 9, 11), 0.3, 20.0))
+    lights = _lights(False)
+    camera = torch.tensor([[0.0, 0.0, 5.0]])
+    x = tponnx.graph_inputs(g, camera_position=camera, lights=lights, ambient_light=torch.full((3,), 0.2))
+    expected = g.shade(camera, lights, ambient_light=torch.full((3,), 0.2))
+    torch.testing.assert_close(tponnx.run(sess, x)["image"], expected, rtol=1e-4, atol=1e-5)
+    with pytest.raises(TypeError, match="by keyword"):
+        tponnx.inputs(g, camera, lights)
+
+
+def test_float16_and_npz_round_trip(tmp_path):
+    normal, position, mask = _gbuffer()
+    x = tponnx.inputs(normal, position, torch.zeros(3), _lights(True), MATERIALS["rgb"](), mask=mask,
+                      dtype=torch.float16)
+    assert all(v.dtype == torch.float16 for v in x.values())
+    path = tponnx.save_inputs(tmp_path / "g", x)
+    assert path.endswith(".npz")
+    back = tponnx.load_inputs(path)
+    assert list(back) == list(tponnx.INPUT_NAMES)
+    assert all(torch.equal(back[n], x[n]) for n in x)
+
+
+def test_bad_arguments():
+    normal, position, _ = _gbuffer()
+    with pytest.raises(TypeError, match="lights"):
+        tponnx.inputs(normal, position, torch.zeros(3), None, tp.Material(0.1, 0.5, 0.5, 1.0))
+    with pytest.raises(ValueError, match="float32 or torch.float16"):
+        tponnx.inputs(normal, position, torch.zeros(3), _lights(False), tp.Material(0.1, 0.5, 0.5, 1.0),
+                      dtype=torch.float64)

@@ -1,0 +1,211 @@
+r"""The graph's input dict from the library's own objects: G-buffer tensors, ``Lights`` and ``Material``.
+
+:func:`inputs` fills every default the way :func:`torchphong.shade` does (unset light fields, float materials,
+no mask, no ambient light) and shapes each tensor as :data:`~torchphong.onnx.INPUTS` says, so
+``tp.onnx.run(sess, tp.onnx.inputs(...))["image"]`` is ``tp.shade(...)`` on the same arguments.
+:func:`save_inputs` and :func:`load_inputs` keep such a dict in a ``.npz`` file, one float array per input name:
+the layout ``export/run_numpy.py`` reads without torch.
+
+Example:
+    >>> import torch
+    >>> import torchphong as tp
+    >>> normal = torch.randn(2, 3, 4, 5)
+    >>> lights = tp.Lights.point(torch.tensor([[[0.0, 1.0, 3.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+    >>> camera, material = torch.tensor([0.0, 0.0, 4.0]), tp.Material(0.1, 0.7, 0.3, 16.0)
+    >>> x = inputs(normal, torch.rand(2, 3, 4, 5), camera, lights, material)
+    >>> x["camera_position"].shape, x["light_attenuation"][0, 0], x["material_diffuse"].shape
+    (torch.Size([2, 3]), tensor([1., 0., 0.]), torch.Size([1, 1, 1, 1]))
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..gbuffer import GBuffer
+from ..lights import Lights
+from ..material import Material
+from .interface import INPUT_NAMES, INPUTS, Port, check_inputs, dtype_name
+
+__all__ = ["inputs", "save_inputs", "load_inputs"]
+
+
+def _as_tensor(value: Any, name: str) -> Tensor:
+    if isinstance(value, Tensor):
+        return value.detach()
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return torch.tensor(float(value))
+    raise TypeError(f"{name}: expected a tensor or a float, got {type(value).__name__}")
+
+
+def _four_d(value: Tensor, port: Port) -> Tensor:
+    """A material value as the graph's ``(b, c, h, w)``: a 0-d or ``(3,)`` tensor becomes ``(1, C, 1, 1)``."""
+    if value.dim() == 0:
+        return value.reshape(1, 1, 1, 1)
+    if value.dim() == 1:
+        return value.reshape(1, -1, 1, 1)
+    if value.dim() != 4:
+        raise ValueError(f"{port.name}: expected a float, a (3,) tensor or a 4-D tensor, got shape "
+                         f"{tuple(value.shape)}")
+    return value
+
+
+def _shared(value: Tensor, port: Port, sizes: Mapping[str, int]) -> Tensor:
+    """A value with shared axes only (``B``, ``M``, ``H``, ``W``, fixed sizes), broadcast to the graph's shape.
+
+    The graph's shared axes are exactly sized (``tp.shade`` broadcasts a batch of 1, the graph does not), so a
+    ``(3,)`` camera or a light batch of 1 is expanded to ``B`` here.
+    """
+    shape = [sizes[s] if isinstance(s, str) else s for s in port.shape]
+    if value.dim() < len(shape):
+        value = value.reshape((1,) * (len(shape) - value.dim()) + tuple(value.shape))
+    return value.expand(shape)
+
+
+def inputs(
+    normal: Tensor | GBuffer,
+    position: Tensor | None = None,
+    camera_position: Tensor | None = None,
+    lights: Lights | None = None,
+    material: Material | None = None,
+    *,
+    ambient_light: Tensor | None = None,
+    mask: Tensor | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> dict[str, Tensor]:
+    r"""The shading graph's 18 inputs from the arguments of :func:`torchphong.shade`, every default filled.
+
+    Unset :class:`~torchphong.Lights` fields get their neutral values (no ambient, attenuation ``(1, 0, 0)``, no
+    spot); float and ``(3,)`` material values become ``(1, C, 1, 1)`` tensors (4-D ones are kept);
+    ``emission=None`` becomes 0; a missing ``ambient_light`` 0 and a missing ``mask`` all foreground. Batch sizes
+    of 1 (a ``(3,)`` camera, a light batch of 1) are expanded to ``B``, as the graph's shared axes require.
+    The result is checked against the interface (:mod:`torchphong.onnx.interface`).
+
+    Args:
+        normal: ``(B, 3, H, W)``; or a :class:`~torchphong.gbuffer.GBuffer`, which supplies ``position``,
+            ``mask`` and (unless ``material`` is given) its material maps. With a G-buffer pass
+            ``camera_position=`` and ``lights=`` by keyword.
+        position: ``(B, 3, H, W)``.
+        camera_position: ``(B, 3)`` or ``(3,)``. The graph has no ``view_direction`` input (orthographic views
+            are not part of the interface).
+        lights: the scene's lights.
+        material: constants, ``(3,)`` tensors or maps, as :func:`~torchphong.shade` takes them.
+        ambient_light: ``(B, 3)`` or ``(3,)``; default 0.
+        mask: ``(B, 1, H, W)`` bool or 0/1; default all foreground. ``shade``'s ``background`` is not a graph
+            input: the graph writes 0 outside the mask.
+        dtype: the graph's dtype, float32 or float16.
+
+    Returns:
+        Input name -> detached tensor, in :data:`~torchphong.onnx.INPUT_NAMES` order, ready for
+        :func:`~torchphong.onnx.run` and :class:`~torchphong.onnx.ShadingGraph`.
+
+    Raises:
+        TypeError: a missing argument, or one of the wrong kind.
+        ValueError: shapes the graph cannot take.
+
+    Example:
+        >>> import torch
+        >>> import torchphong as tp
+        >>> from torchphong.synthetic import sphere_gbuffer
+        >>> g = sphere_gbuffer(8, 8)
+        >>> lights = tp.Lights.directional(torch.tensor([[[1.0, 1.0, 1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        >>> x = inputs(g.normal, g.position, torch.tensor([0.0, 0.0, 5.0]), lights, tp.Material(0.1, 0.8, 0.3, 20.0),
+        ...            mask=g.mask)
+        >>> image = tp.onnx.ShadingGraph("phong")(**x)
+        >>> ref = tp.shade(g.normal, g.position, torch.tensor([0.0, 0.0, 5.0]), lights,
+        ...                tp.Material(0.1, 0.8, 0.3, 20.0), mask=g.mask)
+        >>> torch.allclose(image, ref)
+        True
+    """
+    dtype_name(dtype)
+    if isinstance(normal, GBuffer):
+        if position is not None:
+            raise TypeError("inputs: with a GBuffer, pass camera_position= and lights= by keyword")
+        material = material if material is not None else normal.material
+        mask = mask if mask is not None else normal.mask
+        normal, position = normal.normal, normal.position
+    for name, value, kind in (("normal", normal, Tensor), ("position", position, Tensor),
+                              ("camera_position", camera_position, Tensor), ("lights", lights, Lights),
+                              ("material", material, Material)):
+        if not isinstance(value, kind):
+            raise TypeError(f"{name}: expected a {kind.__name__}, got {type(value).__name__}")
+    if normal.dim() != 4 or position.dim() != 4:
+        raise ValueError(f"normal, position: expected (B, 3, H, W), got {tuple(normal.shape)} and "
+                         f"{tuple(position.shape)}")
+    full = lights.resolved()
+    batch = max(normal.shape[0], position.shape[0], full.batch_size,
+                camera_position.shape[0] if camera_position.dim() == 2 else 1,
+                ambient_light.shape[0] if isinstance(ambient_light, Tensor) and ambient_light.dim() == 2 else 1)
+    sizes = {"B": batch, "H": normal.shape[2], "W": normal.shape[3], "M": full.num_lights}
+    raw: dict[str, Any] = {
+        "normal": normal, "position": position, "camera_position": camera_position,
+        **{f"light_{name}": getattr(full, name) for name in ("position", "diffuse", "specular", "ambient",
+                                                                 "attenuation", "spot_direction",
+                                                                 "spot_cos_cutoff", "spot_exponent")},
+        **{f"material_{name}": getattr(material, name) for name in ("ambient", "diffuse", "specular", "emission",
+                                                                      "shininess")},
+        "ambient_light": ambient_light if ambient_light is not None else 0.0,
+        "mask": mask if mask is not None else torch.ones(1, 1, sizes["H"], sizes["W"]),
+    }
+    if raw["material_emission"] is None:
+        raw["material_emission"] = 0.0
+    out: dict[str, Tensor] = {}
+    # One rule per kind of port, read from the spec: ports with own axes (materials, mask) keep their
+    # broadcastable shape, the others are expanded to the shared sizes.
+    for port in INPUTS:
+        value = _as_tensor(raw[port.name], port.name)
+        if port.name == "mask":
+            value = value.to(torch.bool)
+        value = _four_d(value, port) if port.broadcasts else _shared(value, port, sizes)
+        out[port.name] = value.to(dtype)
+    check_inputs(out, dtype, "inputs")
+    return out
+
+
+def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.ndarray]) -> str:
+    """Write graph inputs to a ``.npz`` file: one C-contiguous array per name of :data:`~torchphong.onnx.INPUT_NAMES`.
+
+    This is the file ``export/run_numpy.py`` reads (with numpy alone) and ``torchphong render --save-gbuffer``
+    writes.
+
+    Args:
+        path: the file; numpy appends ``.npz`` if the name lacks it.
+        graph_inputs: from :func:`inputs`.
+
+    Returns:
+        The path written.
+
+    Example:
+        >>> import os, tempfile
+        >>> from torchphong.testing import example_inputs
+        >>> path = save_inputs(os.path.join(tempfile.mkdtemp(), "g.npz"), example_inputs(1, 2, 3, 1))
+        >>> sorted(load_inputs(path)) == sorted(INPUT_NAMES)
+        True
+    """
+    missing = [n for n in INPUT_NAMES if n not in graph_inputs]
+    if missing:
+        raise ValueError(f"graph_inputs: missing {', '.join(missing)}")
+    arrays = {n: np.ascontiguousarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v))
+              for n, v in graph_inputs.items() if n in INPUT_NAMES}
+    path = os.fspath(path)
+    path = path if path.endswith(".npz") else path + ".npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def load_inputs(path: str | os.PathLike) -> dict[str, Tensor]:
+    """Read a file written by :func:`save_inputs` as tensors in :data:`~torchphong.onnx.INPUT_NAMES` order.
+
+    Raises:
+        ValueError: the file lacks one of the inputs.
+    """
+    with np.load(os.fspath(path), allow_pickle=False) as data:
+        missing = [n for n in INPUT_NAMES if n not in data.files]
+        if missing:
+            raise ValueError(f"{os.fspath(path)}: not a graph input file: missing {', '.join(missing)}")
+        return {n: torch.from_numpy(data[n].copy()) for n in INPUT_NAMES}
