@@ -85,8 +85,7 @@ def test_float16_and_npz_round_trip(tmp_path):
     x = tponnx.inputs(normal, position, torch.zeros(3), _lights(True), MATERIALS["rgb"](), mask=mask,
                       dtype=torch.float16)
     assert all(v.dtype == torch.float16 for v in x.values())
-    path = tponnx.save_inputs(tmp_path / "g", x)
-    assert path.endswith(".npz")
+    path = tponnx.save_inputs(tmp_path / "g.npz", x)
     back = tponnx.load_inputs(path)
     assert list(back) == list(tponnx.INPUT_NAMES)
     assert all(torch.equal(back[n], x[n]) for n in x)

@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from kornia.color import linear_rgb_to_rgb, rgb_to_linear_rgb
-from PIL import Image
+from PIL import Image, ImageDraw
 from torch import Tensor
 
 from ._checks import check_shape, check_tensor
 
-__all__ = ["to_srgb", "from_srgb", "to_uint8", "image_grid", "difference_image", "save_png", "load_png"]
+__all__ = ["to_srgb", "from_srgb", "to_uint8", "image_grid", "difference_image", "colormap", "annotate_grid",
+           "save_png", "load_png"]
 
 
 def to_srgb(image: Tensor, exposure: float = 1.0) -> Tensor:
@@ -69,6 +70,77 @@ def difference_image(a: Tensor, b: Tensor, gain: float = 1.0) -> Tensor:
     if not (math.isfinite(gain) and gain > 0):
         raise ValueError(f"gain: expected a positive finite number, got {gain!r}")
     return ((a - b).abs().amax(dim=1, keepdim=True) * gain).clamp(0.0, 1.0).expand(-1, 3, -1, -1)
+
+
+# Control points of a perceptually ordered dark-to-bright colour map (sampled from matplotlib's "inferno"), so that
+# small differences stay visible against black and the order of values reads without a legend.
+_INFERNO = torch.tensor([[0.001, 0.000, 0.014], [0.258, 0.039, 0.406], [0.578, 0.148, 0.404],
+                         [0.865, 0.317, 0.226], [0.988, 0.645, 0.040], [0.988, 0.998, 0.645]])
+
+
+def colormap(values: Tensor) -> Tensor:
+    """Map ``(B, 1, H, W)`` values in ``[0, 1]`` (clamped) to ``(B, 3, H, W)`` display colours, dark to bright.
+
+    Args:
+        values: e.g. a difference image's one channel.
+
+    Returns:
+        Display (sRGB) values in ``[0, 1]``, piecewise linear through an "inferno"-like colour map.
+
+    Example:
+        >>> colormap(torch.tensor([0.0, 1.0]).view(1, 1, 1, 2))[0, :, 0, 1]
+        tensor([0.9880, 0.9980, 0.6450])
+    """
+    check_tensor(values, "values")
+    check_shape(values, "values", ["B", 1, "H", "W"])
+    stops = _INFERNO.to(device=values.device, dtype=torch.float32)
+    x = values.float().clamp(0, 1)[:, 0] * (len(stops) - 1)
+    i = x.floor().long().clamp(max=len(stops) - 2)
+    t = (x - i)[..., None]
+    return (stops[i] * (1 - t) + stops[i + 1] * t).permute(0, 3, 1, 2).to(values.dtype)
+
+
+def annotate_grid(grid: Tensor, labels: list[str], panel_width: int, *, pad: int = 2,
+                  scale: tuple[float, float] | None = None) -> Tensor:
+    """Add a row of column labels above an :func:`image_grid`, and a colour bar of :func:`colormap` below it.
+
+    Args:
+        grid: ``(3, H, W)`` display values, columns ``panel_width`` wide with ``pad`` pixels between.
+        labels: one per column, drawn with Pillow's default font.
+        panel_width: width of one column.
+        pad: the grid's padding.
+        scale: ``(low, high)``: the values the colour map's ends stand for, written at the bar's ends under the
+            last column; ``None``: no bar.
+
+    Returns:
+        ``(3, H', W)``, the grid with a label strip on top (and the bar strip at the bottom).
+
+    Example:
+        >>> out = annotate_grid(torch.zeros(3, 20, 42), ["a", "b"], panel_width=20, scale=(0.0, 0.25))
+        >>> out.shape[0], out.shape[2], out.shape[1] > 20
+        (3, 42, True)
+    """
+    check_shape(grid, "grid", [3, "H", "W"])
+    _, h, w = grid.shape
+    strip = 14
+    top = Image.new("RGB", (w, strip), (255, 255, 255))
+    draw = ImageDraw.Draw(top)
+    for c, text in enumerate(labels):
+        draw.text((c * (panel_width + pad) + 2, 2), text, fill=(0, 0, 0))
+    rows = [torch.from_numpy(np.asarray(top, dtype=np.float32) / 255).permute(2, 0, 1), grid.float().cpu()]
+    if scale is not None:
+        x0 = (len(labels) - 1) * (panel_width + pad)
+        bar = Image.new("RGB", (w, 2 * strip), (255, 255, 255))
+        ramp = colormap(torch.linspace(0, 1, panel_width).view(1, 1, 1, -1))[0]
+        ramp = (ramp.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+        bar.paste(Image.fromarray(np.repeat(ramp, strip // 2, axis=0)), (x0, 1))
+        draw = ImageDraw.Draw(bar)
+        draw.text((x0, strip // 2 + 2), f"{scale[0]:.3g}", fill=(0, 0, 0))
+        high = f"{scale[1]:.3g}"
+        draw.text((x0 + panel_width - 6 * len(high) - 1, strip // 2 + 2), high, fill=(0, 0, 0))
+        draw.text((2, strip // 2 + 2), "colour bar: |difference| in sRGB", fill=(0, 0, 0))
+        rows.append(torch.from_numpy(np.asarray(bar, dtype=np.float32) / 255).permute(2, 0, 1))
+    return torch.cat(rows, dim=1).to(device=grid.device, dtype=grid.dtype)
 
 
 def to_uint8(image: Tensor) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Sequence
 
@@ -28,7 +29,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name in _COMMANDS:
         importlib.import_module(f"{__name__}.{name}").register(sub)
+    # The sub-commands take their descriptions from module docstrings, written in RST: --help is plain text.
+    for command in sub.choices.values():
+        command.description = _plain(command.description)
+        command.epilog = _plain(command.epilog)
+        for action in command._actions:
+            action.help = _plain(action.help)
     return parser
+
+
+def _plain(text: str | None) -> str | None:
+    """RST inline markup as plain text: ``x`` and :func:`x` become x."""
+    if text is None:
+        return None
+    return re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", text).replace("``", "")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

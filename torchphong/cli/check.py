@@ -32,13 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="random scenes to run instead of the default cases")
     p.add_argument("--rtol", type=float, help="relative tolerance (default: by dtype, 1e-4 for float32)")
     p.add_argument("--atol", type=float, help="absolute tolerance (default: by dtype, 1e-5 for float32)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the random test inputs (default: %(default)s)")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
     p.add_argument("--json", metavar="OUT", help="also write the report as JSON")
     g = p.add_argument_group("model options", "for files without torchphong metadata (override it otherwise)")
-    g.add_argument("--model", choices=MODELS)
-    g.add_argument("--squarings", type=int)
-    g.add_argument("--lambda-form", choices=LAMBDA_FORMS)
+    g.add_argument("--model", choices=MODELS, help="the reflection model the graph computes")
+    g.add_argument("--squarings", type=int, help="n of phong-fast")
+    g.add_argument("--lambda-form", choices=LAMBDA_FORMS, help="lambda of phong-fast")
     p.set_defaults(run=run)
 
 

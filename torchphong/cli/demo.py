@@ -20,8 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     p.add_argument("--out", default="torchphong-demo.png", help="PNG file to write (default: %(default)s)")
     p.add_argument("--size", type=int, nargs=2, default=(256, 384), metavar=("H", "W"), help="image size")
-    p.add_argument("--model", choices=MODELS, default="phong")
-    p.add_argument("--exposure", type=float, default=1.0)
+    p.add_argument("--model", choices=MODELS, default="phong", help="reflection model (default: %(default)s)")
+    p.add_argument("--exposure", type=float, default=1.0,
+                   help="multiplies the linear image before sRGB encoding (default: %(default)s)")
     p.set_defaults(run=run)
 
 

@@ -18,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("export", help="export the shading layer to ONNX", description=__doc__)
     p.add_argument("out", help="the .onnx file to write (its folder must exist)")
-    p.add_argument("--model", choices=MODELS, default="phong")
+    p.add_argument("--model", choices=MODELS, default="phong", help="reflection model baked into the graph "
+                   "(default: %(default)s)")
     p.add_argument("--squarings", type=int, default=3, help=f"n for phong-fast, 0..{MAX_SQUARINGS} (default: 3)")
     p.add_argument("--lambda-form", choices=LAMBDA_FORMS, default="dot", help="lambda for phong-fast")
     p.add_argument("--two-sided", action="store_true", help="flip normals that face away from the viewer")

@@ -2,7 +2,10 @@
 
 With no MESH it renders the default scene: a sphere, a torus and a box on a ground plane under three coloured
 lights. Each stage's time is printed; ``--views N`` renders an orbit of N cameras as one batch (with a progress
-bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image.
+bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image
+(``--annotate``: labelled columns, a colour-mapped difference and a colour bar with its scale). Shading shows a
+progress bar too when there is more than one image to shade. ``--save-gbuffer FILE.npz`` writes the scene as the
+ONNX graph's inputs for ``export/run_numpy.py``.
 """
 
 from __future__ import annotations
@@ -19,10 +22,11 @@ import numpy as np
 import torch
 
 from ..camera import camera_position, look_at
-from ..color import difference_image, image_grid, save_png, to_srgb
-from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, available_backends, from_mesh, load_meshes
+from ..color import annotate_grid, colormap, difference_image, image_grid, save_png, to_srgb
+from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, GBuffer, available_backends, from_mesh, load_meshes
 from ..lights import Lights
 from ..material import Material
+from ..onnx.feed import inputs, save_inputs
 from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET, default_lights, default_materials, default_meshes
 from ..shading import MODELS
 from ._output import check_device, check_memory, check_output_file, require_mesh_extra
@@ -50,16 +54,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     cam = p.add_argument_group("camera (default: framing the meshes from the front, slightly above)")
     cam.add_argument("--eye", type=float, nargs=3, metavar=("X", "Y", "Z"), help="camera centre, world frame")
     cam.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="point looked at")
-    cam.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"))
+    cam.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),
+                     help="world direction that is up in the picture, not parallel to the view (default: 0 1 0)")
     cam.add_argument("--fov", type=float, default=DEFAULT_FOV, help="vertical field of view, degrees")
     cam.add_argument("--focal", type=float, help="focal length in pixels (instead of --fov)")
     cam.add_argument("--views", type=int, default=1, help="N cameras orbiting the target, one batch")
     lit = p.add_argument_group("lights (default: a warm point, a cool directional and a green spot light)")
     lit.add_argument("--light", action="append", default=[], metavar="SPEC", help="KIND:X,Y,Z[:R,G,B]; repeatable")
     lit.add_argument("--lights", type=int, metavar="N", help="N lights of --light-kind on a ring above the scene")
-    lit.add_argument("--light-kind", choices=("point", "directional", "spot"), default="point")
+    lit.add_argument("--light-kind", choices=("point", "directional", "spot"), default="point",
+                     help="kind of the --lights ring (default: %(default)s)")
     lit.add_argument("--light-color", default="1,1,1", metavar="R,G,B", help="colour of the --lights ring")
-    lit.add_argument("--ambient-light", default="0.1,0.1,0.12", metavar="R,G,B")
+    lit.add_argument("--ambient-light", default="0.1,0.1,0.12", metavar="R,G,B",
+                     help="global ambient intensity, linear (default: %(default)s)")
     mat = p.add_argument_group("material (applies to every mesh; default: the mesh colours, or the scene's)")
     mat.add_argument("--diffuse", metavar="R,G,B", help="k_d, one value or three")
     mat.add_argument("--specular", metavar="R,G,B", help="k_s")
@@ -70,14 +77,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                          help="flat face normals (default: smooth, sharp at edges over 30 degrees)")
     normals.add_argument("--smooth", action="store_const", const="smooth", dest="normals",
                          help="smooth vertex normals everywhere, as stored in the mesh")
-    p.add_argument("--model", choices=MODELS, default="phong")
+    p.add_argument("--model", choices=MODELS, default="phong",
+                   help="reflection model; phong-fast is the squaring approximation (default: %(default)s)")
     p.add_argument("--compare", action="store_true", help="phong, blinn-phong, phong-fast and |phong - phong-fast|")
-    p.add_argument("--diff-gain", type=float, default=4.0, help="gain of the --compare difference image")
-    p.add_argument("--exposure", type=float, default=1.0)
-    p.add_argument("--background", default="0.02,0.022,0.03", metavar="R,G,B")
+    p.add_argument("--diff-gain", default="4", metavar="GAIN",
+                   help="the --compare difference image shows GAIN x |phong - phong-fast| in sRGB, clamped to 1; "
+                        "auto: the largest difference maps to 1 (default: %(default)s)")
+    p.add_argument("--annotate", action="store_true",
+                   help="label the --compare columns, colour-map the difference and add a colour bar with its scale")
+    p.add_argument("--exposure", type=float, default=1.0,
+                   help="multiplies the linear image before sRGB encoding (default: %(default)s)")
+    p.add_argument("--background", default="0.02,0.022,0.03", metavar="R,G,B",
+                   help="colour of pixels no surface covers, linear (not sRGB), one value or three "
+                        "(default: %(default)s)")
     p.add_argument("--backend", choices=BACKENDS, default="auto", help="ray casting: embree, numpy or auto")
-    p.add_argument("--device", default="cpu", help="torch device for shading (default: %(default)s)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or timings")
+    p.add_argument("--device", default="cpu",
+                   help="torch device for shading: cpu, cuda, cuda:1, mps, ... (default: %(default)s)")
+    p.add_argument("--save-gbuffer", metavar="FILE.npz",
+                   help="also write the G-buffer, materials, camera and lights as the ONNX graph's 18 inputs "
+                        "(one array each), for export/run_numpy.py; background and two-sided shading are not "
+                        "inputs: the graph writes 0 outside the mask")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or timings")
     p.set_defaults(run=run)
 
 
@@ -229,8 +249,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
     if not (math.isfinite(args.exposure) and args.exposure > 0):
         raise ValueError(f"--exposure: expected a positive number, got {args.exposure}")
-    if not (math.isfinite(args.diff_gain) and args.diff_gain > 0):
-        raise ValueError(f"--diff-gain: expected a positive number, got {args.diff_gain}")
+    args.diff_gain = _gain(args.diff_gain)
+    save_gbuffer = check_output_file(args.save_gbuffer, "--save-gbuffer") if args.save_gbuffer else None
     background = _colour(args.background, "--background")
     ambient_light = _colour(args.ambient_light, "--ambient-light")
     overrides = _material_overrides(args)
@@ -289,8 +309,12 @@ def run(args: argparse.Namespace) -> int:
     kw = {"ambient_light": ambient_light.to(device), "background": background.to(device), "two_sided": True}
     models = MODELS if args.compare else (args.model,)
     with torch.no_grad():
-        images = {m: g.shade(eye_t, lights, model=m, **kw) for m in models}
+        images = _shade_all(g, eye_t, lights, models, kw, progress=not args.quiet and len(models) * args.views > 1)
     timings.append(("shading", time.perf_counter() - t0, ", ".join(models)))
+    if save_gbuffer is not None:
+        t0 = time.perf_counter()
+        graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device))
+        timings.append(("G-buffer npz", time.perf_counter() - t0, str(save_inputs(save_gbuffer, graph_inputs))))
 
     # Stage 4: encoding and writing.
     t0 = time.perf_counter()
@@ -313,19 +337,66 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gain(text: str) -> float | str:
+    """``--diff-gain``: a positive number, or ``"auto"``."""
+    if text == "auto":
+        return text
+    try:
+        gain = float(text)
+    except ValueError:
+        gain = math.nan
+    if not (math.isfinite(gain) and gain > 0):
+        raise ValueError(f"--diff-gain: expected a positive number or auto, got {text}")
+    return gain
+
+
+def _shade_all(g: GBuffer, eye: torch.Tensor, lights: Lights, models: Sequence[str], kw: dict,
+               progress: bool) -> dict[str, torch.Tensor]:
+    """Every model's image, one view at a time under a progress bar (shading is per pixel: the same values as
+    one batched call), since shading an orbit in three models is the longest stage."""
+    batch = g.shape[0]
+    if batch <= 1:
+        views = [(g, eye, lights)]
+    else:
+        def part(i: int):
+            return lambda t: t[i:i + 1] if t.dim() > 0 and t.shape[0] == batch else t
+        views = [(g.apply(part(i)), part(i)(eye), lights.apply(part(i))) for i in range(batch)]
+    from tqdm.auto import tqdm
+
+    images = {}
+    with tqdm(total=len(models) * len(views), desc="shading", unit="image", disable=not progress) as bar:
+        for m in models:
+            parts = []
+            for gi, ei, li in views:
+                parts.append(gi.shade(ei, li, model=m, **kw))
+                bar.update()
+            images[m] = torch.cat(parts) if len(parts) > 1 else parts[0]
+    return images
+
+
 def _write(args: argparse.Namespace, images: dict[str, torch.Tensor], models: Sequence[str],
            out: Path) -> tuple[Path, str]:
     """Encode and write the PNG: the picture, or the --compare grid; return the path and a note to print."""
     if not args.compare:
         return save_png(images[args.model], out, exposure=args.exposure), ""
     srgb = {m: to_srgb(images[m], args.exposure) for m in models}
-    diff = difference_image(srgb["phong"], srgb["phong-fast"], gain=args.diff_gain)
+    delta = (srgb["phong"] - srgb["phong-fast"]).abs()
+    largest = float(delta.max())
+    # auto: the largest difference is full scale (a gain of 1 when the images are equal).
+    gain = (1.0 / largest if largest > 0 else 1.0) if args.diff_gain == "auto" else args.diff_gain
+    diff = difference_image(srgb["phong"], srgb["phong-fast"], gain=gain)
+    if args.annotate:
+        diff = colormap(diff[:, :1])
     panels = torch.stack([srgb["phong"], srgb["blinn-phong"], srgb["phong-fast"], diff], dim=1)  # (B, 4, 3..)
     grid = image_grid(panels.flatten(0, 1), columns=4)
+    label = f"|phong - phong-fast| x {gain:.3g}"
+    if args.annotate:
+        grid = annotate_grid(grid, ["phong", "blinn-phong", "phong-fast", label], panel_width=panels.shape[-1],
+                             scale=(0.0, 1.0 / gain))
     path = save_png(grid, out, linear=False)
-    delta = (srgb["phong"] - srgb["phong-fast"]).abs()
-    note = f"panels: phong | blinn-phong | phong-fast | {args.diff_gain:g} x |phong - phong-fast| " \
-           f"(max {float(delta.max()):.3f}, mean {float(delta.mean()):.4f} in sRGB)"
+    note = f"panels: phong | blinn-phong | phong-fast | {label} " \
+           f"(gain {gain:.3g}: full scale is a difference of {min(1.0, 1.0 / gain):.3g}; " \
+           f"max {largest:.3f}, mean {float(delta.mean()):.4f} in sRGB)"
     return path, note
 
 

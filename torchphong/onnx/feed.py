@@ -174,7 +174,7 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
     writes.
 
     Args:
-        path: the file; numpy appends ``.npz`` if the name lacks it.
+        path: the file, written as named (``.npz`` by convention).
         graph_inputs: from :func:`inputs`.
 
     Returns:
@@ -193,8 +193,8 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
     arrays = {n: np.ascontiguousarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v))
               for n, v in graph_inputs.items() if n in INPUT_NAMES}
     path = os.fspath(path)
-    path = path if path.endswith(".npz") else path + ".npz"
-    np.savez(path, **arrays)
+    with open(path, "wb") as f:  # a file object: numpy would append ".npz" to a name without it
+        np.savez(f, **arrays)
     return path
 
 

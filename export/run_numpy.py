@@ -1,0 +1,115 @@
+"""Deployment without torch: shade a G-buffer with an exported graph in onnxruntime, numpy and Pillow only.
+
+This is what a deployed service does. It never imports torch or torchphong; it needs ``onnxruntime``,
+``numpy`` and ``Pillow``::
+
+    python export/run_numpy.py phong.onnx                       # a built-in analytic sphere
+    python export/run_numpy.py phong.onnx --gbuffer scene.npz --out scene.png
+
+``--gbuffer`` reads a ``.npz`` with one float32 array per graph input (the 18 names of the interface, see the
+README's ONNX section): ``torchphong render --save-gbuffer scene.npz`` writes one for a mesh scene, and
+``tp.onnx.save_inputs(path, tp.onnx.inputs(...))`` for any. Without it the script builds an analytic sphere
+G-buffer with numpy: normals, positions, a mask, per-pixel material maps, a camera and two lights. The output is
+the graph's linear ``image`` encoded to 8-bit sRGB (a batch side by side), written with Pillow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+
+# The graph's inputs, in its argument order (torchphong.onnx.INPUT_NAMES; a test checks this copy).
+INPUT_NAMES = (
+    "normal", "position", "camera_position",
+    "light_position", "light_diffuse", "light_specular", "light_ambient", "light_attenuation",
+    "light_spot_direction", "light_spot_cos_cutoff", "light_spot_exponent",
+    "material_ambient", "material_diffuse", "material_specular", "material_emission", "material_shininess",
+    "ambient_light", "mask",
+)
+
+
+def sphere_gbuffer(height: int = 96, width: int = 128) -> dict[str, np.ndarray]:
+    """The graph's inputs for a unit sphere at the origin seen from ``z = 5``, built with numpy alone.
+
+    The G-buffer is orthographic (one ray per pixel along ``-z``), which is all a deployed shader needs to be
+    tested on; the shading itself is perspective, from the camera at ``(0, 0, 5)``.
+    """
+    aspect = width / height
+    y, x = np.meshgrid(np.linspace(1.2, -1.2, height), np.linspace(-1.2 * aspect, 1.2 * aspect, width),
+                       indexing="ij")
+    r2 = x * x + y * y
+    mask = r2 <= 1.0
+    z = np.sqrt(np.clip(1.0 - r2, 0.0, None))
+    normal = np.where(mask, np.stack([x, y, z]), 0.0)  # a unit sphere's normal is its point
+    diffuse = np.stack([0.75 + 0.0 * x, 0.25 + 0.5 * (y + 1.2) / 2.4, 0.2 + 0.0 * x])  # a vertical gradient
+    f32 = np.float32
+    return {
+        "normal": normal[None].astype(f32),
+        "position": normal[None].astype(f32),
+        "camera_position": np.array([[0.0, 0.0, 5.0]], f32),
+        "light_position": np.array([[[2.0, 2.5, 4.0, 1.0], [-1.0, 0.5, 1.0, 0.0]]], f32),  # a point, a sun
+        "light_diffuse": np.array([[[1.0, 0.95, 0.9], [0.25, 0.3, 0.4]]], f32),
+        "light_specular": np.array([[[1.0, 1.0, 1.0], [0.2, 0.2, 0.2]]], f32),
+        "light_ambient": np.zeros((1, 2, 3), f32),
+        "light_attenuation": np.array([[[1.0, 0.0, 0.0]] * 2], f32),  # (c, l, q) = (1, 0, 0): none
+        "light_spot_direction": np.zeros((1, 2, 3), f32),  # zero: not a spot light
+        "light_spot_cos_cutoff": np.full((1, 2), -1.0, f32),  # -1: no cone
+        "light_spot_exponent": np.zeros((1, 2), f32),
+        "material_ambient": np.full((1, 1, 1, 1), 0.2, f32),
+        "material_diffuse": diffuse[None].astype(f32),
+        "material_specular": np.full((1, 1, 1, 1), 0.5, f32),
+        "material_emission": np.zeros((1, 1, 1, 1), f32),
+        "material_shininess": np.full((1, 1, 1, 1), 32.0, f32),
+        "ambient_light": np.array([[0.1, 0.1, 0.12]], f32),
+        "mask": mask[None, None].astype(f32),
+    }
+
+
+def load_gbuffer(path: str) -> dict[str, np.ndarray]:
+    """The graph's inputs from a ``.npz`` (``torchphong render --save-gbuffer``, ``tp.onnx.save_inputs``)."""
+    with np.load(path, allow_pickle=False) as data:
+        missing = [n for n in INPUT_NAMES if n not in data.files]
+        if missing:
+            raise ValueError(f"{path}: not a G-buffer for the shading graph: missing {', '.join(missing)}")
+        return {n: np.ascontiguousarray(data[n]) for n in INPUT_NAMES}
+
+
+def to_srgb8(image: np.ndarray, exposure: float = 1.0) -> np.ndarray:
+    """Linear ``(B, 3, H, W)`` radiance to one ``(H, B * W, 3)`` uint8 sRGB picture (IEC 61966-2-1), clamped."""
+    x = np.clip(image.astype(np.float64) * exposure, 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    tiles = np.concatenate(list(srgb.transpose(0, 2, 3, 1)), axis=1)  # the batch side by side
+    return (tiles * 255 + 0.5).astype(np.uint8)
+
+
+def shade(model: str, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """Run the exported graph on CPU; the inputs are cast to the graph's dtype (float32 or float16)."""
+    sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+    feed = {}
+    for meta in sess.get_inputs():
+        dtype = np.float16 if meta.type == "tensor(float16)" else np.float32
+        feed[meta.name] = np.ascontiguousarray(inputs[meta.name], dtype=dtype)
+    return sess.run(["image"], feed)[0].astype(np.float32)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("model", help="an exported shading graph (torchphong export, tp.onnx.export)")
+    p.add_argument("--gbuffer", help="a .npz of the 18 graph inputs (default: a built-in analytic sphere)")
+    p.add_argument("--out", default="image.png", help="PNG file to write (default: %(default)s)")
+    p.add_argument("--exposure", type=float, default=1.0, help="multiplies the linear image before sRGB encoding")
+    args = p.parse_args(argv)
+    inputs = load_gbuffer(args.gbuffer) if args.gbuffer else sphere_gbuffer()
+    image = shade(args.model, inputs)
+    Image.fromarray(to_srgb8(image, args.exposure)).save(args.out)
+    b, _, h, w = image.shape
+    print(f"wrote {args.out}: {b} image{'s' if b > 1 else ''} of {w}x{h}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
