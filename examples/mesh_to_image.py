@@ -2,7 +2,9 @@
 
     python examples/mesh_to_image.py [MESH] [--out mesh.png] [--size 384 512] [--model blinn-phong]
 
-Without MESH it writes a small OBJ (a capsule and a box, with face colours on the box) and uses that file.
+Without MESH it writes a small GLB scene to a temporary folder and renders that: an uncoloured capsule and a box
+whose faces all carry one blue face colour, so the box is blue and the capsule takes the material's own diffuse
+constant. The picture goes to ``--out`` (a PNG); the GLB is removed afterwards.
 """
 
 from __future__ import annotations
@@ -30,9 +32,9 @@ def example_mesh(folder: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("mesh", nargs="?", help="a mesh file trimesh reads")
-    parser.add_argument("--out", default="mesh.png")
-    parser.add_argument("--size", type=int, nargs=2, default=(384, 512), metavar=("H", "W"))
-    parser.add_argument("--model", choices=tp.MODELS, default="phong")
+    parser.add_argument("--out", default="mesh.png", help="PNG file to write (default: %(default)s)")
+    parser.add_argument("--size", type=int, nargs=2, default=(384, 512), metavar=("H", "W"), help="image size")
+    parser.add_argument("--model", choices=tp.MODELS, default="phong", help="reflection model")
     args = parser.parse_args()
     h, w = args.size
 
