@@ -85,7 +85,7 @@ def test_render_gbuffer_end_to_end(tmp_path, model):
 
 def test_annotated_compare_and_auto_gain(tmp_path, capsys):
     out = tmp_path / "compare.png"
-    assert main(["render", "--size", "48", "64", "--compare", "--views", "2", "--annotate", "--diff-gain", "auto",
+    assert main(["render", "--size", "48", "64", "--compare", "--views", "2", "--diff-gain", "auto",
                  "--out", str(out)]) == 0
     captured = capsys.readouterr()
     assert "shading" in captured.err  # the progress bar over the six images

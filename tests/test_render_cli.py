@@ -74,7 +74,8 @@ class TestRender:
 
     def test_compare_and_views(self, tmp_path, capsys):
         out = tmp_path / "compare.png"
-        assert main(["render", "--out", str(out), *SIZE, "--compare", "--views", "2"]) == 0
+        args = ["--compare", "--views", "2", "--plain", "--diff-gain", "4"]
+        assert main(["render", "--out", str(out), *SIZE, *args]) == 0
         image = png(out)
         assert image.shape == (2 * 24 + 2, 4 * 32 + 3 * 2, 3)
         phong, fast, diff = image[:24, :32], image[:24, 68:100], image[:24, 102:134]

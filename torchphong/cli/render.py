@@ -3,9 +3,9 @@
 With no MESH it renders the default scene: a sphere, a torus and a box on a ground plane under three coloured
 lights. Each stage's time is printed; ``--views N`` renders an orbit of N cameras as one batch (with a progress
 bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image
-(``--annotate``: labelled columns, a colour-mapped difference and a colour bar with its scale). Shading shows a
-progress bar too when there is more than one image to shade. ``--save-gbuffer FILE.npz`` writes the scene as the
-ONNX graph's inputs for ``export/run_numpy.py``.
+(labelled columns, a colour-mapped difference and a colour bar with its scale; ``--plain`` for the bare
+panels). Shading shows a progress bar too when there is more than one image to shade. ``--save-gbuffer
+FILE.npz`` writes the scene as the ONNX graph's inputs for ``export/run_numpy.py``.
 """
 
 from __future__ import annotations
@@ -80,11 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", choices=MODELS, default="phong",
                    help="reflection model; phong-fast is the squaring approximation (default: %(default)s)")
     p.add_argument("--compare", action="store_true", help="phong, blinn-phong, phong-fast and |phong - phong-fast|")
-    p.add_argument("--diff-gain", default="4", metavar="GAIN",
+    p.add_argument("--diff-gain", default="auto", metavar="GAIN",
                    help="the --compare difference image shows GAIN x |phong - phong-fast| in sRGB, clamped to 1; "
                         "auto: the largest difference maps to 1 (default: %(default)s)")
-    p.add_argument("--annotate", action="store_true",
-                   help="label the --compare columns, colour-map the difference and add a colour bar with its scale")
+    p.add_argument("--plain", dest="annotate", action="store_false",
+                   help="the --compare grid without column labels, colour map and colour bar: the bare panels, "
+                        "the difference in grey")
     p.add_argument("--exposure", type=float, default=1.0,
                    help="multiplies the linear image before sRGB encoding (default: %(default)s)")
     p.add_argument("--background", default="0.02,0.022,0.03", metavar="R,G,B",
