@@ -9,6 +9,7 @@ Lambertian solve reads as extra diffuse light and turns the normals toward, are 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -90,6 +91,7 @@ def recover_normals(
     lambda_form: str = "dot",
     alpha_range: tuple[float, float] = (0.5, 1000.0),
     shadow_threshold: float = 0.02,
+    polish: int = 20,
     options: FitOptions | None = None,
     optimizer: str | Unset = UNSET,
     steps: int | None | Unset = UNSET,
@@ -174,6 +176,11 @@ def recover_normals(
         resume_state = load_checkpoint(run.resume, "normals", signature, problem, {"theta": theta})
     if resume_state is None:
         theta = _specular_start(views, obs, lamb, alpha_range)
+        if polish:
+            # k_s and alpha from the Lambertian normals are biased by them: once the normals are restarted and
+            # polished pixel by pixel, the specular start is made again from those.
+            normal, diffuse = _restart_start(views, obs, lamb, theta, polish)
+            theta = _specular_start(views, obs, lamb._replace(normal=normal, diffuse=diffuse), alpha_range)
     else:
         theta = {k: v.to(observed.device) for k, v in resume_state["theta"].items()}
     init_seconds = time.perf_counter() - t_init
@@ -213,6 +220,7 @@ class _Lambertian(NamedTuple):
 
     normal: Tensor
     diffuse: Tensor
+    candidates: Tensor  # (B, C, 3, H, W) other unit normals to restart a pixel from
 
 
 class _Views(NamedTuple):
@@ -298,7 +306,7 @@ def _lambertian_start(obs: _Observations, lights: Lights,
     direction = safe_normalize(res[..., :3], dim=-1)  # (B, K, 3)
     intensity = lights.diffuse.expand(batch, k_images, 3)
     with torch.no_grad():
-        normal, kd, solved = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
+        normal, kd, solved, candidates = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
                                          obs.valid.reshape(batch, k_images, 1, height, width),
                                          direction, intensity, shadow_threshold, obs.sync)
     valid_px = obs.pixels & solved
@@ -311,7 +319,7 @@ def _lambertian_start(obs: _Observations, lights: Lights,
     if unsolved:
         notes.append(f"{unsolved} pixel(s) have fewer than 3 lit observations and are left at 0")
     narrowed = obs._replace(weight=valid_obs.to(obs.target.dtype), valid=valid_obs, pixels=valid_px, count=count)
-    return narrowed, _Lambertian(normal, kd), notes
+    return narrowed, _Lambertian(normal, kd, candidates), notes
 
 
 def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str]) -> _Views:
@@ -365,6 +373,126 @@ def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
     }
 
 
+class _PixelModel:
+    """The Phong model of every pixel on its own, ``k_s`` and alpha held: for a normal, the best ``k_d`` in closed
+    form (the render is linear in it) and the residuals left, in float64.
+
+    ``C`` normals per pixel are evaluated at once, laid side by side along the width (``(B, 3, H, C * W)``), so
+    that candidates cost one render each and every pixel's problem stays its own.
+    """
+
+    def __init__(self, views: _Views, obs: _Observations, theta: Mapping[str, Tensor], columns: int,
+                 only: Tensor | None = None):
+        n_obs, _, height, width = obs.target.shape
+        self.batch, self.k, self.columns = n_obs // obs.k_images, obs.k_images, columns
+        f64 = torch.float64
+        self.target = obs.target.to(f64).repeat(1, 1, 1, columns)
+        self.weight = obs.weight.to(f64).repeat(1, 1, 1, columns)
+        self.lights = views.per_image.to(f64)
+        self.position = torch.zeros(1, 3, height, width * columns, dtype=f64, device=obs.target.device)
+        valid = obs.valid.repeat(1, 1, 1, columns)
+        if only is not None:  # (B, H, C * W) bool: the pixels to evaluate, the others are left unrendered
+            valid = valid & only[:, None].repeat_interleave(self.k, 0)
+            self.weight = self.weight * valid
+        self.kw = {**views.shade_kw, "mask": valid,
+                   "view_direction": views.shade_kw["view_direction"].to(f64)}
+        self.alpha = views.per_view.gather(to_alpha(theta["shininess"]).to(f64))
+        self.specular = views.per_view.gather(to_positive(theta["specular"]).to(f64))
+        self.sync = obs.sync
+
+    def __call__(self, normal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(B, 3, H, C * W)`` unit normals -> residuals ``(B, K, 3, H, C * W)``, cost ``(B, H, C * W)`` (their
+        sum of squares over all processes) and ``k_d`` ``(B, 3, H, C * W)``."""
+        b, k = self.batch, self.k
+        terms = shade_terms(normal.repeat_interleave(k, 0), self.position, None, self.lights,
+                            Material(0.0, 1.0, 1.0, self.alpha), **self.kw)
+        diffuse = terms.diffuse.unflatten(0, (b, k))
+        rest = ((self.target - self.specular * terms.specular) * self.weight).unflatten(0, (b, k))
+        diffuse = diffuse * self.weight.unflatten(0, (b, k))
+        num, den = self.sync((rest * diffuse).sum(1)), self.sync((diffuse ** 2).sum(1))
+        kd = torch.where(den > 0, num / den.clamp_min(1e-300), 0.0).clamp_min(0)
+        residual = rest - kd[:, None] * diffuse
+        return residual, self.sync((residual ** 2).sum((1, 2))), kd
+
+
+def _tangents(normal: Tensor) -> tuple[Tensor, Tensor]:
+    """Two unit vectors orthogonal to the unit ``normal`` ``(B, 3, ...)`` and to each other."""
+    axis = torch.zeros_like(normal)
+    use_x = normal[:, 0:1].abs() < 0.9
+    axis[:, 0:1] = use_x.to(normal.dtype)
+    axis[:, 1:2] = (~use_x).to(normal.dtype)
+    t1 = safe_normalize(axis - (axis * normal).sum(1, keepdim=True) * normal, dim=1)
+    return t1, torch.linalg.cross(normal, t1, dim=1)
+
+
+def _levenberg_marquardt(model: _PixelModel, normal: Tensor, iterations: int,
+                         step: float = 1e-6) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-pixel Levenberg-Marquardt on the normal (2 degrees of freedom, in the tangent plane), all pixels at
+    once; ``k_d`` is re-solved in closed form at every evaluation (variable projection).
+
+    The Jacobian is taken by forward differences in float64 (2 renders): exact enough for the steps, whose
+    acceptance is judged on the cost itself, so the fixed point is that of the model. Returns the normals, their
+    cost and ``k_d``.
+    """
+    residual, cost, kd = model(normal)
+    damping = torch.full_like(cost, 1e-3)
+    for _ in range(iterations):
+        t1, t2 = _tangents(normal)
+        ju = (model(safe_normalize(normal + step * t1, dim=1))[0] - residual) / step
+        jv = (model(safe_normalize(normal + step * t2, dim=1))[0] - residual) / step
+        a11, a12, a22 = (model.sync((x * y).sum((1, 2))) for x, y in ((ju, ju), (ju, jv), (jv, jv)))
+        b1, b2 = model.sync((ju * residual).sum((1, 2))), model.sync((jv * residual).sum((1, 2)))
+        a11d, a22d = a11 * (1 + damping) + 1e-18, a22 * (1 + damping) + 1e-18
+        det = a11d * a22d - a12 ** 2
+        du = -(a22d * b1 - a12 * b2) / det
+        dv = -(a11d * b2 - a12 * b1) / det
+        # Steps of more than 0.3 rad are cut: the model is far from linear over such turns.
+        length = torch.sqrt(du ** 2 + dv ** 2)
+        scale = (0.3 / length.clamp_min(1e-300)).clamp_max(1.0)
+        trial = safe_normalize(normal + (scale * du)[:, None] * t1 + (scale * dv)[:, None] * t2, dim=1)
+        r_new, c_new, kd_new = model(trial)
+        better = c_new < cost
+        normal = torch.where(better[:, None], trial, normal)
+        residual = torch.where(better[:, None, None], r_new, residual)
+        kd = torch.where(better[:, None], kd_new, kd)
+        cost = torch.where(better, c_new, cost)
+        damping = torch.where(better, damping * 0.3, damping * 10).clamp(1e-9, 1e9)
+    return normal, cost, kd
+
+
+def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+                   iterations: int) -> tuple[Tensor, Tensor]:
+    """The normal each pixel starts the refinement from: among the Lambertian candidates the one the Phong model
+    (``k_s`` and alpha of ``theta`` held) explains best, then polished by :func:`_levenberg_marquardt`.
+
+    Returns ``(normal, diffuse)`` ``(B, 3, H, W)``, in the images' dtype.
+    """
+    dtype = obs.target.dtype
+    b, c, _, h, w = lamb.candidates.shape
+    with torch.no_grad():
+        normal, cost, kd = _levenberg_marquardt(_PixelModel(views, obs, theta, 1), lamb.candidates[:, 0].double(),
+                                                iterations)
+        # A pixel left far from its data (its cost far above the typical one: a basin of the highlight) is
+        # restarted from every candidate, all of them polished side by side, and keeps the best. The costs are
+        # summed over processes, so every process restarts the same pixels.
+        inside = obs.pixels[:, 0]
+        typical = cost[inside].median() if bool(inside.any()) else cost.new_zeros(())
+        signal = obs.sync((obs.target.double() ** 2).unflatten(0, (b, -1)).sum((1, 2)))
+        stuck = inside & (cost > 9 * typical + 1e-6 * signal)
+        if bool(stuck.any()):
+            side_by_side = lamb.candidates.double().permute(0, 2, 3, 1, 4).reshape(b, 3, h, c * w)
+            side_by_side[..., :w] = normal
+            model = _PixelModel(views, obs, theta, c, stuck.repeat(1, 1, c))
+            tried, tried_cost, tried_kd = _levenberg_marquardt(model, side_by_side, iterations)
+            tried_cost = torch.where(stuck.repeat(1, 1, c), tried_cost, math.inf).reshape(b, h, c, w)
+            best = tried_cost.argmin(2)  # (B, H, W)
+            pick = best[:, None, :, None].expand(b, 3, h, 1, w)
+            normal = torch.where(stuck[:, None], tried.reshape(b, 3, h, c, w).gather(3, pick)[:, :, :, 0], normal)
+            kd = torch.where(stuck[:, None], tried_kd.reshape(b, 3, h, c, w).gather(3, pick)[:, :, :, 0], kd)
+        normal = torch.where(obs.pixels, normal, 0.0)
+    return normal.to(dtype), kd.to(dtype)
+
+
 def _objective(views: _Views, obs: _Observations, theta: dict[str, Tensor]) -> Objective:
     """The parameters to refine and the squared error of their render."""
 
@@ -402,7 +530,7 @@ def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _
 
 
 def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: Tensor, threshold: float,
-                sync) -> tuple[Tensor, Tensor, Tensor]:
+                sync, trim: int = 2, trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-pixel least squares ``I_k / i_k = rho L_k . N`` on the lit observations.
 
     Args:
@@ -419,17 +547,24 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     ratio = torch.where(lit_channels, y / torch.where(lit_channels, inten, 1.0), 0.0)
     grey = ratio.sum(2) / lit_channels.sum(2).clamp_min(1)  # (B, K, H, W): rho L.N, rho the mean albedo
     use = valid[:, :, 0] & (grey > threshold * grey.amax(1, keepdim=True)) & (grey > 0)
-    wk = use.double()
     d = direction.double()  # (B, K, 3)
-    outer = d[..., :, None] * d[..., None, :]  # (B, K, 3, 3)
-    a = sync(torch.einsum("bkhw,bkij->bhwij", wk, outer))
-    rhs = sync(torch.einsum("bkhw,bki->bhwi", wk * grey, d))
-    solved = sync(wk.sum(1)) >= 3
-    # A tiny ridge keeps the solve finite where fewer than 3 lights (or coplanar ones) are lit; those pixels are
-    # reported as not solved.
-    eye = torch.eye(3, dtype=torch.float64, device=a.device)
-    g = torch.linalg.solve(a + 1e-9 * eye, rhs[..., None])[..., 0]  # (B, H, W, 3)
-    solved = solved & (g.norm(dim=-1) > 0)
+    g, solved = _weighted_solve(use, grey, d, sync)
+    # Other starts for the refinement to choose from where the trimmed one is far from the data: the solve of
+    # all lit observations, and each solve that leaves one of them out (a highlight the trimming missed).
+    others = [g] + [_weighted_solve(use & (torch.arange(k, device=use.device) != j)[None, :, None, None], grey, d,
+                                    sync)[0] for j in range(k)]
+    for _ in range(trim):
+        # A highlight adds light a Lambertian surface cannot send: the observation brightest above the fit, when
+        # it is more than ``trim_threshold`` of the albedo above it, is left out as shadows are, and the rest
+        # solved again (down to 3 observations, the fewest that still determine a normal).
+        above = torch.where(use, grey - torch.einsum("bhwi,bki->bkhw", g, d), -math.inf)
+        worst, k_worst = above.max(1, keepdim=True)
+        drop = (worst > trim_threshold * g.norm(dim=-1)[:, None]) & (sync(use.sum(1, keepdim=True)) > 3)
+        if not bool(sync(drop.any().to(torch.int64))):
+            break
+        use = use & ~(drop & (torch.arange(k, device=use.device)[None, :, None, None] == k_worst))
+        g_new, solved_new = _weighted_solve(use, grey, d, sync)
+        g, solved = torch.where(drop[:, 0, ..., None], g_new, g), torch.where(drop[:, 0], solved_new, solved)
     normal = safe_normalize(g.permute(0, 3, 1, 2), dim=1)
     shading = (d[..., None, None] * normal[:, None]).sum(2).clamp_min(0)  # (B, K, H, W)
     num = sync((use[:, :, None] * ratio * shading[:, :, None]).sum(1))
@@ -437,4 +572,20 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     kd = torch.where(den > 0, num / den.clamp_min(1e-300), 0.0)
     solved = solved[:, None]
     normal = torch.where(solved, normal, 0.0)
-    return normal.to(observed.dtype), kd.clamp_min(0).to(observed.dtype), solved
+    candidates = torch.stack([normal] + [safe_normalize(c.permute(0, 3, 1, 2), dim=1) for c in others], 1)
+    return (normal.to(observed.dtype), kd.clamp_min(0).to(observed.dtype), solved,
+            torch.where(solved[:, None], candidates, 0.0).to(observed.dtype))
+
+
+def _weighted_solve(use: Tensor, grey: Tensor, d: Tensor, sync) -> tuple[Tensor, Tensor]:
+    """Per-pixel least squares ``grey_k = g . d_k`` over the observations ``use`` ``(B, K, H, W)``: ``g``
+    ``(B, H, W, 3)`` (albedo times normal) and ``(B, H, W)`` bool, the pixels with 3 or more of them."""
+    wk = use.double()
+    outer = d[..., :, None] * d[..., None, :]  # (B, K, 3, 3)
+    a = sync(torch.einsum("bkhw,bkij->bhwij", wk, outer))
+    rhs = sync(torch.einsum("bkhw,bki->bhwi", wk * grey, d))
+    # A tiny ridge keeps the solve finite where fewer than 3 lights (or coplanar ones) are lit; those pixels are
+    # reported as not solved.
+    eye = torch.eye(3, dtype=torch.float64, device=a.device)
+    g = torch.linalg.solve(a + 1e-9 * eye, rhs[..., None])[..., 0]
+    return g, (sync(wk.sum(1)) >= 3) & (g.norm(dim=-1) > 0)
