@@ -2,10 +2,10 @@
 
 Eight images of two overlapping spheres (shininess 50, k_s 0.5), each lit by one directional light, are turned
 back into normals: first the Lambertian least-squares solve, then the Phong refinement through the shading
-layer. The mean angular errors of both are printed, and ``--out`` writes the normal maps side by side
-(true, Lambertian, Phong) as a PNG.
+layer. The mean angular errors of both are printed; by default ``--out`` writes the normal maps side by side
+(true, Lambertian, Phong) and ``--error-out`` the angular-error maps (Lambertian, Phong) as PNGs.
 
-    python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--out normals.png]
+    python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--out normals.png] [--error-out err.png]
 """
 
 from __future__ import annotations
@@ -30,7 +30,10 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--lights", type=int, default=8)
-    parser.add_argument("--out", default=None, help="PNG of the normal maps (true, Lambertian, Phong)")
+    parser.add_argument("--out", default="photometric_stereo_normals.png",
+                        help="PNG of the normal maps (true, Lambertian, Phong); '' to skip")
+    parser.add_argument("--error-out", default="photometric_stereo_error.png",
+                        help="PNG of the angular error (Lambertian, Phong), white = 5 degrees or more; '' to skip")
     args = parser.parse_args()
 
     g = sphere_gbuffer(args.size, args.size, centers=((-0.45, 0.1, -3.2), (0.5, -0.2, -3.6)), radii=(0.75, 0.8))
@@ -61,6 +64,14 @@ def main() -> None:
         maps = torch.cat([g.normal, fit.lambertian_normal, fit.normal]) * 0.5 + 0.5
         save_png(maps * g.mask, args.out, linear=False, columns=3)
         print(f"wrote {args.out}")
+    if args.error_out:
+        def error_map(n: torch.Tensor) -> torch.Tensor:
+            deg = torch.rad2deg(torch.acos((n * g.normal).sum(1, keepdim=True).clamp(-1, 1)))
+            return (deg / 5.0).clamp(0, 1).expand(-1, 3, -1, -1) * g.mask  # grey: 0 (black) to 5 degrees (white)
+
+        save_png(torch.cat([error_map(fit.lambertian_normal), error_map(fit.normal)]), args.error_out, linear=False,
+                 columns=2)
+        print(f"wrote {args.error_out}")
 
 
 if __name__ == "__main__":
