@@ -472,6 +472,31 @@ class TestRecoverNormals:
         assert float(kd_err.max()) < 3e-3
         assert r.final_loss < 5e-7
 
+    @pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_random_lights_no_stuck_pixels(self, seed, optimizer):
+        # Issue 12: 8 directional lights at random directions (seeded, not chosen), alpha 50, k_s 0.5, noise-free.
+        # Seeds 0 and 1 left single pixels 8-12 degrees off before the restarts from rings of candidates (the
+        # issue's 96x96 case: p99 29.8, max 39.9 degrees). Targets: mean < 0.3, p99 < 2, max < 5 degrees.
+        gen = torch.Generator().manual_seed(seed)
+        az = torch.rand(8, generator=gen, dtype=torch.float64) * 2 * math.pi
+        el = torch.deg2rad(30 + 45 * torch.rand(8, generator=gen, dtype=torch.float64))
+        dirs = torch.stack([torch.cos(az) * torch.cos(el), torch.sin(az) * torch.cos(el), torch.sin(el)], -1)
+        dirs = dirs[None].float()
+        g = sphere_gbuffer(64, 64)
+        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+        view = torch.tensor([[0.0, 0.0, 1.0]])
+        images = torch.stack([tp.shade(g.normal, g.position, None, tp.Lights.directional(
+            dirs[:, i:i + 1], torch.ones(1, 1, 3), torch.ones(1, 1, 3)), true, view_direction=view, mask=g.mask)
+            for i in range(8)], 1)
+        lights = tp.Lights.directional(dirs, torch.ones(1, 8, 3), torch.ones(1, 8, 3))
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer=optimizer)
+        err = torch.rad2deg(torch.acos((r.normal * g.normal).sum(1).clamp(-1, 1)))[r.solved[:, 0]].double()
+        mean, p99, worst = float(err.mean()), float(torch.quantile(err, 0.99)), float(err.max())
+        # measured: mean <= 0.005, p99 <= 0.028, max <= 0.12 degrees (adam and lbfgs)
+        assert mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)
+        assert angular_error(r.lambertian_normal, g.normal, r.solved) > 1.5  # the classic solve: measured 1.93-1.98
+
     def test_lambertian_exact_without_highlights(self):
         g, lights, view, images = stereo_scene(32)
         matte = dataclasses.replace(lights, specular=torch.zeros_like(lights.specular))

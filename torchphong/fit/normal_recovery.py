@@ -4,7 +4,9 @@ r"""Normal recovery: photometric stereo with the Phong model.
 least-squares solve per pixel (Woodham 1980): :math:`I_k / i_k = \rho\, \hat L_k \cdot \hat N` on the lit
 observations; then the full Phong model is fitted through :func:`torchphong.shade` (per-pixel normal and
 :math:`k_d`, one :math:`k_s` and :math:`\alpha` per view), so that specular highlights, which the
-Lambertian solve reads as extra diffuse light and turns the normals toward, are explained instead.
+Lambertian solve reads as extra diffuse light and turns the normals toward, are explained instead. The
+refinement starts from a highlight-trimmed Lambertian solve, polished per pixel, with the pixels left far from
+their data restarted from other candidates (see :func:`recover_normals`, ``polish``).
 """
 
 from __future__ import annotations
@@ -52,8 +54,11 @@ class NormalFit:
             the light directions.
         material: :class:`~torchphong.Material`: ``diffuse`` ``(B, 3, H, W)``, ``specular`` ``(B, 3, 1, 1)``,
             ``shininess`` ``(B, 1, 1, 1)``, ``ambient`` 0.
-        lambertian_normal: ``(B, 3, H, W)`` the Lambertian least-squares normals the refinement started from.
-        lambertian_diffuse: ``(B, 3, H, W)`` the Lambertian albedo.
+        lambertian_normal: ``(B, 3, H, W)`` the classic Lambertian least-squares normals (Woodham, all lit
+            observations, shadows left out, highlights not): the baseline the refinement is measured against.
+        lambertian_diffuse: ``(B, 3, H, W)`` their albedo.
+        start_normal: ``(B, 3, H, W)`` the normals the refinement started from: the highlight-trimmed Lambertian
+            solve after the per-pixel polish and restarts (or those of the checkpoint resumed from).
         solved: ``(B, 1, H, W)`` bool, pixels with at least 3 lit observations (the others are left at 0).
         loss_history, final_loss, iterations, seconds, init_seconds, optimizer, status, message, notes,
         resumed_from: as in :class:`~torchphong.fit.MaterialFit`.
@@ -64,6 +69,7 @@ class NormalFit:
     lambertian_normal: Tensor
     lambertian_diffuse: Tensor
     solved: Tensor
+    start_normal: Tensor
     loss_history: list[float]
     final_loss: float
     iterations: int
@@ -118,11 +124,27 @@ def recover_normals(
         alpha_range: the range of the 1-D search over alpha of the specular start.
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
             and left out of the Lambertian solve.
+        polish: Levenberg-Marquardt iterations of the per-pixel polish of the start (0: none, the refinement
+            starts from the trimmed Lambertian solve). The start is made in this order:
+
+            1. *Trimming*: per pixel, the Lambertian solve leaves out, as it does shadows, the observation
+               brightest above its fit when it is more than 2% of the albedo above it, and solves again (twice
+               at most, keeping 3 observations or more): a highlight is light a Lambertian surface cannot send.
+            2. *Polish*: with ``k_s`` and alpha of each view held (the variable projection of
+               :func:`~torchphong.fit.fit_material` on the normals given), every pixel's normal is fitted to its
+               own observations by Levenberg-Marquardt in float64, ``k_d`` solved in closed form at each step.
+               Polish and specular start alternate for 3 rounds (the polish holds ``k_s`` and alpha, which
+               are read off the normals).
+            3. *Restarts* (in the second round): a pixel whose residual stays above 9 times the median one plus
+               1e-4 of its own signal is restarted from the other Lambertian solves (all lit observations,
+               each leaving one out) and from rings of turns (6 to 30 degrees, 8 directions) around its polished
+               and trimmed normals, all polished at once with only those pixels rendered (packed into a strip);
+               it keeps the candidate of lowest residual.
         options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
             for its fields of the same names (their defaults are those of this function); give either
             ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
         optimizer: ``"adam"`` (default, ``lr`` 0.01) or ``"lbfgs"`` for the refinement; ``steps`` default 600
-            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (the Lambertian normals).
+            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (``start_normal``).
         callback: ``callback(iteration, loss, normal)`` after every iteration (``normal`` ``(B, 3, H, W)``, unit);
             returning True stops.
         steps, lr, tol, progress, checkpoint, checkpoint_every, resume, process_group, nan_policy: as in
@@ -130,7 +152,8 @@ def recover_normals(
             images and the lights that lit them).
 
     Returns:
-        :class:`NormalFit`: ``normal`` after the Phong refinement and ``lambertian_normal``, the start.
+        :class:`NormalFit`: ``normal`` after the Phong refinement, ``start_normal`` the start it refined and
+        ``lambertian_normal`` the classic Lambertian solve, the baseline.
 
     Raises:
         ValueError: fewer than 3 lights, lights that are not directional, ``K`` images for another number of
@@ -179,18 +202,24 @@ def recover_normals(
         if polish:
             # k_s and alpha from the Lambertian normals are biased by them: once the normals are restarted and
             # polished pixel by pixel, the specular start is made again from those.
-            normal, diffuse = _restart_start(views, obs, lamb, theta, polish)
-            theta = _specular_start(views, obs, lamb._replace(normal=normal, diffuse=diffuse), alpha_range)
+            normal = lamb.normal
+            for round_ in range(_ROUNDS):
+                # Stuck pixels are restarted in the second round, once k_s and alpha come from polished normals
+                # (in the first, the biased specular start leaves many pixels above the typical residual).
+                normal, diffuse = _restart_start(views, obs, lamb, theta, polish, normal, restart=round_ == 1)
+                theta = _specular_start(views, obs, lamb._replace(normal=normal, diffuse=diffuse), alpha_range)
     else:
         theta = {k: v.to(observed.device) for k, v in resume_state["theta"].items()}
     init_seconds = time.perf_counter() - t_init
 
+    start_normal = _unit_normals(theta["normal"].detach(), obs.pixels)
     objective = _objective(views, obs, theta)
     job = Job("normals", "recover_normals", signature, {}, rounding_floor(obs.target, obs.weight, obs.count, obs.sync),
               obs.rank, resume_state, lambda th: _unit_normals(th["normal"], obs.pixels), problem)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(objective, run, job)
-    return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds))
+    return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds),
+                   start_normal)
 
 
 # The phases of recover_normals, in order, and the small structures they hand on.
@@ -221,6 +250,8 @@ class _Lambertian(NamedTuple):
     normal: Tensor
     diffuse: Tensor
     candidates: Tensor  # (B, C, 3, H, W) other unit normals to restart a pixel from
+    plain_normal: Tensor  # (B, 3, H, W) the classic solve of all lit observations (no highlight trimmed)
+    plain_diffuse: Tensor
 
 
 class _Views(NamedTuple):
@@ -306,7 +337,7 @@ def _lambertian_start(obs: _Observations, lights: Lights,
     direction = safe_normalize(res[..., :3], dim=-1)  # (B, K, 3)
     intensity = lights.diffuse.expand(batch, k_images, 3)
     with torch.no_grad():
-        normal, kd, solved, candidates = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
+        normal, kd, solved, candidates, plain = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
                                          obs.valid.reshape(batch, k_images, 1, height, width),
                                          direction, intensity, shadow_threshold, obs.sync)
     valid_px = obs.pixels & solved
@@ -319,7 +350,7 @@ def _lambertian_start(obs: _Observations, lights: Lights,
     if unsolved:
         notes.append(f"{unsolved} pixel(s) have fewer than 3 lit observations and are left at 0")
     narrowed = obs._replace(weight=valid_obs.to(obs.target.dtype), valid=valid_obs, pixels=valid_px, count=count)
-    return narrowed, _Lambertian(normal, kd, candidates), notes
+    return narrowed, _Lambertian(normal, kd, candidates, *plain), notes
 
 
 def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str]) -> _Views:
@@ -460,8 +491,14 @@ def _levenberg_marquardt(model: _PixelModel, normal: Tensor, iterations: int,
     return normal, cost, kd
 
 
+# Polish rounds: the polish holds k_s and alpha, which the specular start reads off the normals it is given, so
+# the two alternate (each round halves the alpha bias of the Lambertian start, about; 3 rounds: alpha within 2.5%
+# on the 16x16 reference scene, 0.1% at 64x64).
+_ROUNDS = 3
+
+
 def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
-                   iterations: int) -> tuple[Tensor, Tensor]:
+                   iterations: int, start: Tensor, restart: bool) -> tuple[Tensor, Tensor]:
     """The normal each pixel starts the refinement from: among the Lambertian candidates the one the Phong model
     (``k_s`` and alpha of ``theta`` held) explains best, then polished by :func:`_levenberg_marquardt`.
 
@@ -470,27 +507,78 @@ def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
     dtype = obs.target.dtype
     b, c, _, h, w = lamb.candidates.shape
     with torch.no_grad():
-        normal, cost, kd = _levenberg_marquardt(_PixelModel(views, obs, theta, 1), lamb.candidates[:, 0].double(),
-                                                iterations)
+        normal, cost, kd = _levenberg_marquardt(_PixelModel(views, obs, theta, 1), start.double(), iterations)
         # A pixel left far from its data (its cost far above the typical one: a basin of the highlight) is
         # restarted from every candidate, all of them polished side by side, and keeps the best. The costs are
         # summed over processes, so every process restarts the same pixels.
         inside = obs.pixels[:, 0]
         typical = cost[inside].median() if bool(inside.any()) else cost.new_zeros(())
         signal = obs.sync((obs.target.double() ** 2).unflatten(0, (b, -1)).sum((1, 2)))
-        stuck = inside & (cost > 9 * typical + 1e-6 * signal)
-        if bool(stuck.any()):
-            side_by_side = lamb.candidates.double().permute(0, 2, 3, 1, 4).reshape(b, 3, h, c * w)
-            side_by_side[..., :w] = normal
-            model = _PixelModel(views, obs, theta, c, stuck.repeat(1, 1, c))
-            tried, tried_cost, tried_kd = _levenberg_marquardt(model, side_by_side, iterations)
-            tried_cost = torch.where(stuck.repeat(1, 1, c), tried_cost, math.inf).reshape(b, h, c, w)
-            best = tried_cost.argmin(2)  # (B, H, W)
-            pick = best[:, None, :, None].expand(b, 3, h, 1, w)
-            normal = torch.where(stuck[:, None], tried.reshape(b, 3, h, c, w).gather(3, pick)[:, :, :, 0], normal)
-            kd = torch.where(stuck[:, None], tried_kd.reshape(b, 3, h, c, w).gather(3, pick)[:, :, :, 0], kd)
+        stuck = inside & (cost > 9 * typical + 1e-4 * signal)
+        if restart and bool(stuck.any()):
+            normal, kd = _restart_stuck(views, obs, lamb, theta, iterations, stuck, normal, kd)
         normal = torch.where(obs.pixels, normal, 0.0)
     return normal.to(dtype), kd.to(dtype)
+
+
+# The rings of extra starts around a stuck pixel's own candidates: turns of these angles (degrees) in
+# ``_RING_DIRECTIONS`` directions of the tangent plane (where two highlights, or a highlight and a shadow edge,
+# bias every Lambertian solve the same way, none of them lies in the right basin).
+_RING_ANGLES = (6.0, 12.0, 20.0, 30.0)
+_RING_DIRECTIONS = 8
+
+
+def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+                   iterations: int, stuck: Tensor, normal: Tensor, kd: Tensor) -> tuple[Tensor, Tensor]:
+    """Restart the ``stuck`` ``(B, H, W)`` pixels from many candidates and keep each one's best.
+
+    Only the stuck pixels are rendered: they are packed into a ``(B, 3, 1, P)`` strip (``P`` the most stuck
+    pixels of a view, the shorter views padded with pixels left out), and their candidates laid side by side
+    along it: the Lambertian ones, the polished normal, and rings of turns around both.
+    """
+    b, c0, _, h, w = lamb.candidates.shape
+    k = obs.k_images
+    flat = stuck.reshape(b, h * w)
+    count = flat.sum(1)
+    p = int(count.max())
+    # The stuck pixels first in each view (a stable sort keeps their order), the rest padding.
+    order = torch.sort((~flat).to(torch.int8), dim=1, stable=True).indices[:, :p]  # (B, P)
+    real = torch.arange(p, device=stuck.device)[None] < count[:, None]  # (B, P)
+
+    def pack(x: Tensor, per: int) -> Tensor:  # (per * B, C, H, W) -> (per * B, C, 1, P)
+        index = order.repeat_interleave(per, 0)[:, None].expand(-1, x.shape[1], -1)
+        return x.flatten(2).gather(2, index)[:, :, None]
+
+    strip_valid = pack(obs.valid, k) & real.repeat_interleave(k, 0)[:, None, None]
+    strip = obs._replace(target=pack(obs.target, k), weight=strip_valid.to(obs.weight.dtype), valid=strip_valid,
+                         pixels=real[:, None, None])
+    strip_views = views._replace(position=views.position[..., :1, :1].expand(1, 3, 1, p))
+    own = pack(normal, 1)  # (B, 3, 1, P)
+    starts = [own] + [pack(lamb.candidates[:, j].double(), 1) for j in range(c0)]
+    for centre in (own, starts[1]):
+        t1, t2 = _tangents(centre)
+        for angle in _RING_ANGLES:
+            a = math.radians(angle)
+            for j in range(_RING_DIRECTIONS):
+                phi = 2 * math.pi * j / _RING_DIRECTIONS
+                turn = math.sin(a) * (math.cos(phi) * t1 + math.sin(phi) * t2)
+                starts.append(safe_normalize(math.cos(a) * centre + turn, dim=1))
+    c = len(starts)
+    side_by_side = torch.cat(starts, -1)  # (B, 3, 1, C * P)
+    model = _PixelModel(strip_views, strip, theta, c, real[:, None].repeat(1, 1, c))
+    tried, tried_cost, tried_kd = _levenberg_marquardt(model, side_by_side, iterations)
+    tried_cost = torch.where(real[:, None].repeat(1, 1, c), tried_cost, math.inf).reshape(b, c, p)
+    best = tried_cost.argmin(1)  # (B, P)
+    pick = best[:, None, None].expand(b, 3, 1, p)
+    new_normal = tried.reshape(b, 3, c, p).gather(2, pick)[:, :, 0]  # (B, 3, P)
+    new_kd = tried_kd.reshape(b, 3, c, p).gather(2, pick)[:, :, 0]
+    # Back into the image: padding writes the pixel it points at again (its first stuck pixel), with its own value.
+    index = order[:, None].expand(b, 3, p)
+    keep = real[:, None].expand(b, 3, p)
+    normal_flat, kd_flat = normal.flatten(2).clone(), kd.flatten(2).clone()
+    normal_flat.scatter_(2, index, torch.where(keep, new_normal, normal_flat.gather(2, index)))
+    kd_flat.scatter_(2, index, torch.where(keep, new_kd, kd_flat.gather(2, index)))
+    return normal_flat.reshape(b, 3, h, w), kd_flat.reshape(b, 3, h, w)
 
 
 def _objective(views: _Views, obs: _Observations, theta: dict[str, Tensor]) -> Objective:
@@ -513,7 +601,7 @@ def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
 
 
 def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _Lambertian, outcome: Outcome,
-            notes: list[str], seconds: tuple[float, float]) -> NormalFit:
+            notes: list[str], seconds: tuple[float, float], start_normal: Tensor) -> NormalFit:
     """The refined parameters as a :class:`NormalFit`; ``seconds``: (setup, start) before the refinement."""
     setup_seconds, init_seconds = seconds
     with torch.no_grad():
@@ -522,15 +610,17 @@ def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _
         material = Material(0.0, torch.where(obs.pixels, material.diffuse, 0.0), material.specular,
                             material.shininess)
     return NormalFit(
-        normal=normal, material=material, lambertian_normal=lamb.normal, lambertian_diffuse=lamb.diffuse,
-        solved=obs.pixels, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
+        normal=normal, material=material, lambertian_normal=torch.where(obs.pixels, lamb.plain_normal, 0.0),
+        lambertian_diffuse=torch.where(obs.pixels, lamb.plain_diffuse, 0.0), solved=obs.pixels,
+        start_normal=start_normal, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
         iterations=outcome.iterations, seconds=setup_seconds + outcome.seconds, init_seconds=init_seconds,
         optimizer=outcome.optimizer, status=outcome.status, message=outcome.message, notes=notes,
         resumed_from=outcome.resumed_from)
 
 
 def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: Tensor, threshold: float,
-                sync, trim: int = 2, trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                sync, trim: int = 2,
+                trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
     """Per-pixel least squares ``I_k / i_k = rho L_k . N`` on the lit observations.
 
     Args:
@@ -538,7 +628,9 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
         intensity: ``(B, K, 3)`` diffuse intensities.
 
     Returns:
-        ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W))``.
+        ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W), candidates (B, C, 3, H, W), (normal,
+        k_d))``: the highlight-trimmed solve, the pixels solved, the other starts to restart from (the solve of all
+        lit observations, then each leaving one out), and the classic solve of all lit observations with its albedo.
     """
     b, k, _, h, w = observed.shape
     y = observed.double()
@@ -549,6 +641,7 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     use = valid[:, :, 0] & (grey > threshold * grey.amax(1, keepdim=True)) & (grey > 0)
     d = direction.double()  # (B, K, 3)
     g, solved = _weighted_solve(use, grey, d, sync)
+    lit = use
     # Other starts for the refinement to choose from where the trimmed one is far from the data: the solve of
     # all lit observations, and each solve that leaves one of them out (a highlight the trimming missed).
     others = [g] + [_weighted_solve(use & (torch.arange(k, device=use.device) != j)[None, :, None, None], grey, d,
@@ -565,16 +658,20 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
         use = use & ~(drop & (torch.arange(k, device=use.device)[None, :, None, None] == k_worst))
         g_new, solved_new = _weighted_solve(use, grey, d, sync)
         g, solved = torch.where(drop[:, 0, ..., None], g_new, g), torch.where(drop[:, 0], solved_new, solved)
-    normal = safe_normalize(g.permute(0, 3, 1, 2), dim=1)
-    shading = (d[..., None, None] * normal[:, None]).sum(2).clamp_min(0)  # (B, K, H, W)
-    num = sync((use[:, :, None] * ratio * shading[:, :, None]).sum(1))
-    den = sync((use[:, :, None] * shading[:, :, None] ** 2).sum(1))
-    kd = torch.where(den > 0, num / den.clamp_min(1e-300), 0.0)
+    def albedo(normal: Tensor, used: Tensor) -> Tensor:
+        shading = (d[..., None, None] * normal[:, None]).sum(2).clamp_min(0)  # (B, K, H, W)
+        num = sync((used[:, :, None] * ratio * shading[:, :, None]).sum(1))
+        den = sync((used[:, :, None] * shading[:, :, None] ** 2).sum(1))
+        return torch.where(den > 0, num / den.clamp_min(1e-300), 0.0).clamp_min(0)
+
     solved = solved[:, None]
-    normal = torch.where(solved, normal, 0.0)
+    normal = torch.where(solved, safe_normalize(g.permute(0, 3, 1, 2), dim=1), 0.0)
+    plain = torch.where(solved, safe_normalize(others[0].permute(0, 3, 1, 2), dim=1), 0.0)
     candidates = torch.stack([normal] + [safe_normalize(c.permute(0, 3, 1, 2), dim=1) for c in others], 1)
-    return (normal.to(observed.dtype), kd.clamp_min(0).to(observed.dtype), solved,
-            torch.where(solved[:, None], candidates, 0.0).to(observed.dtype))
+    dtype = observed.dtype
+    return (normal.to(dtype), albedo(normal, use).to(dtype), solved,
+            torch.where(solved[:, None], candidates, 0.0).to(dtype),
+            (plain.to(dtype), torch.where(solved, albedo(plain, lit), 0.0).to(dtype)))
 
 
 def _weighted_solve(use: Tensor, grey: Tensor, d: Tensor, sync) -> tuple[Tensor, Tensor]:
