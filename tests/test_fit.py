@@ -464,7 +464,7 @@ class TestRecoverNormals:
         cos = (r.normal * g.normal).sum(1).clamp(-1, 1)
         err = torch.rad2deg(torch.acos(cos))[r.solved[:, 0]]
         lambert = angular_error(r.lambertian_normal, g.normal, r.solved)
-        assert float(err.mean()) < 0.05 and float(err.max()) < 0.2  # measured 0.017 and 0.063 degrees
+        assert float(err.mean()) < 0.05 and float(err.max()) < 0.2  # measured 0.035 and 0.163 (0.017, 0.063 untrimmed)
         assert lambert > 1.5  # the highlights the Lambertian start reads as diffuse light (measured 2.05)
         # measured: alpha 49.51, k_s 0.495, k_d within 7.1e-4, loss 9.0e-8 (1.4e-4 with R.V mis-formed)
         assert abs(float(r.material.shininess) - 50) < 1.5 and (r.material.specular - 0.5).abs().max() < 0.015
