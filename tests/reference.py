@@ -39,14 +39,18 @@ def _row(t, b):
 
 def reference_shade(normal, position, camera_position, lights, material, *, view_direction=None,
                     ambient_light=None, model="phong", squarings=3, lambda_form="dot", two_sided=False,
-                    mask=None, background=None, batch=None):
-    """Return a float64 numpy array ``(B, 3, H, W)``; arguments as :func:`torchphong.shade`."""
+                    mask=None, background=None, batch=None, visibility=None):
+    """Return a float64 numpy array ``(B, 3, H, W)``; arguments as :func:`torchphong.shade`.
+
+    ``visibility`` ``(B, M, H, W)`` scales light ``m``'s diffuse and specular light, not its ambient.
+    """
     batch = batch or max(
         t.shape[0] for t in (normal, position, lights.position, lights.diffuse)
     )
     H, W = normal.shape[2:]
     out = np.zeros((batch, 3, H, W))
     M = lights.position.shape[1]
+    vis = None if visibility is None else visibility.detach().double().numpy()
     for b in range(batch):
         lp = _row(lights.position, b)
         ld = _row(lights.diffuse, b)
@@ -136,6 +140,7 @@ def reference_shade(normal, position, camera_position, lights, material, *, view
                                             cr = np.cross(R, V)
                                             lam = np.dot(cr, cr) / 2
                                         spec = max(0.0, 1 - beta * lam) ** gamma
-                        total += f * (kd * diff * ld[m, c] + ks * spec * ls[m, c])
+                        seen = 1.0 if vis is None else vis[b if vis.shape[0] > 1 else 0, m, y, x]
+                        total += f * seen * (kd * diff * ld[m, c] + ks * spec * ls[m, c])
                     out[b, c, y, x] = ke + ka * (ia[c] + light_ambient) + total
     return out

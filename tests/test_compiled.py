@@ -75,6 +75,24 @@ class TestCompiled:
             call(b, h, w, m, -float(b))
         assert counters["stats"]["unique_graphs"] == before
 
+    def test_visibility_forward_and_gradients_equal_default(self):
+        # One more compilation (visibility given): the fused kernel multiplies each light's direct factors.
+        # Defined before the gradcheck test below: once its monkeypatch of donated_buffer is undone, torch's config
+        # module reports that option as missing to any later backward compilation.
+        n, p, cam, lights, mat = scene(2, 5, 7, 3, seed=20)
+        vis = torch.rand(1, 3, 5, 7, generator=torch.Generator().manual_seed(21))
+        vis[:, :, 2] = 0.0
+        kw = dict(ambient_light=AMBIENT, mask=masked(2, 5, 7))
+        leaf = vis.clone().requires_grad_()
+        out = shade_compiled(n, p, cam, lights, mat, visibility=leaf, **kw)
+        eager_leaf = vis.clone().requires_grad_()
+        eager = tp.shade(n, p, cam, lights, mat, visibility=eager_leaf, **kw)
+        torch.testing.assert_close(out, eager, **FWD)
+        out.square().sum().backward()
+        eager.square().sum().backward()
+        torch.testing.assert_close(leaf.grad, eager_leaf.grad, rtol=1e-4, atol=1e-5)
+        assert leaf.grad.abs().sum() > 0
+
     def test_gradients_equal_default_and_gradcheck(self, monkeypatch):
         # gradcheck differentiates with retain_graph=True, which compiled graphs allow without donated buffers.
         import torch._functorch.config as functorch_config
@@ -105,3 +123,4 @@ class TestCompiled:
 
         inputs = [t.clone().requires_grad_() for t in values]
         assert torch.autograd.gradcheck(compiled, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
+

@@ -80,6 +80,8 @@ class PixelInputs(NamedTuple):
 
     Tiles cut every field along its last axis (unless it is 1). ``view`` is the camera position
     ``(b, 3, 1)`` or the direction toward the viewer; ``mask`` is bool or ``None`` (every pixel shaded).
+    ``visibility`` ``(b, M, P)`` or ``None`` (every light visible) is per pixel *and* per light: tiles cut its
+    last axis like the other fields, and :func:`_light_sums` cuts its axis 1 with the light chunks.
     """
 
     normal: Tensor
@@ -91,6 +93,7 @@ class PixelInputs(NamedTuple):
     emission: Tensor
     shininess: Tensor
     mask: Tensor | None
+    visibility: Tensor | None = None
 
 
 class SceneInputs(NamedTuple):
@@ -151,14 +154,22 @@ def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor,
 
 
 def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
-                light_chunk: int | None) -> tuple[Tensor, Tensor, Tensor]:
-    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk."""
+                light_chunk: int | None, visibility: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk.
+
+    ``visibility`` ``(b, M, P)`` scales each light's diffuse and specular factors (not its ambient, which is
+    unshadowed as in OpenGL); it is sliced with the chunk, so that only a chunk's planes are ever formed.
+    """
     num = lights.position.shape[1]
-    chunks = [lights] if light_chunk is None else [
-        LightSet(*(t[:, start:start + light_chunk] for t in lights)) for start in range(0, num, light_chunk)]
+    starts = [0] if light_chunk is None else list(range(0, num, light_chunk))
+    size = num if light_chunk is None else light_chunk
     ambient = diffuse = specular = surf.normal.new_zeros(1, 3, 1)
-    for chunk in chunks:
+    for start in starts:
+        chunk = lights if light_chunk is None else LightSet(*(t[:, start:start + size] for t in lights))
         falloff, dif, spec = _light_factors(chunk, surf, shininess, opts)
+        if visibility is not None:
+            vis = visibility if light_chunk is None else visibility[:, start:start + size]
+            dif, spec = dif * vis, spec * vis
         diffuse = diffuse + _mix(chunk.diffuse, dif)
         specular = specular + _mix(chunk.specular, spec)
         if opts.light_ambient:
@@ -180,7 +191,8 @@ def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
                    two_sided=opts.two_sided, scale=scene.scale)
     if plan.fused:
         return _fused_output(pixels, scene, surf, opts, plan)
-    ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk)
+    ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk,
+                                             pixels.visibility)
     shape = (plan.batch, 3, surf.normal.shape[2])
     terms = (pixels.ambient * (scene.ambient_light + ambient), pixels.diffuse * diffuse,
              pixels.specular * specular, pixels.emission)
@@ -201,6 +213,9 @@ def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: 
     """
     lights = scene.lights
     falloff, dif_f, spec_f = _light_factors(lights, surf, pixels.shininess, opts)
+    if pixels.visibility is not None:
+        # Direct light only: ``falloff`` (the lights' ambient) stays unshadowed.
+        dif_f, spec_f = dif_f * pixels.visibility, spec_f * pixels.visibility
     shape = (plan.batch, 1, surf.normal.shape[2])
 
     def channel(t: Tensor, c: int) -> Tensor:

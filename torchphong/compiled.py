@@ -72,6 +72,7 @@ def shade_compiled(
     two_sided: bool = False,
     mask: Tensor | None = None,
     background: Tensor | None = None,
+    visibility: Tensor | None = None,
 ) -> Tensor:
     """:func:`torchphong.shade` through ``torch.compile``: same arguments, same result, same gradients.
 
@@ -86,7 +87,7 @@ def shade_compiled(
         ...                        Material(0.0, 1.0, 0.0, 1.0))  # doctest: +SKIP
     """
     call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, background, model, squarings, lambda_form, two_sided))
+                               mask, background, model, squarings, lambda_form, two_sided, visibility))
     (image,) = _render(call, split_terms=False, compiled=True, kernel=_compiled_tile_call)
     return image
 
@@ -105,8 +106,9 @@ def shade_terms_compiled(
     lambda_form: str = "dot",
     two_sided: bool = False,
     mask: Tensor | None = None,
+    visibility: Tensor | None = None,
 ) -> ShadingTerms:
     """:func:`torchphong.shade_terms` through ``torch.compile``."""
     call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, None, model, squarings, lambda_form, two_sided))
+                               mask, None, model, squarings, lambda_form, two_sided, visibility))
     return ShadingTerms(*_render(call, split_terms=True, compiled=True, kernel=_compiled_tile_call))

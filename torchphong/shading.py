@@ -120,12 +120,22 @@ class _Arguments(NamedTuple):
     squarings: int
     lambda_form: str
     two_sided: bool
+    visibility: Tensor | None = None
+
+
+def check_visibility_values(visibility: Tensor) -> None:
+    """Visibility must lie in [0, 1] (NaN rejected), where its values can be read for free (as for the mask)."""
+    if not values_readable(visibility):
+        return
+    bad = first_bad(~((visibility >= 0) & (visibility <= 1)), visibility)
+    if bad is not None:
+        raise ValueError(f"visibility: expected values in [0, 1], got {bad}")
 
 
 def _prepare(args: _Arguments) -> _Call:
     """Check every input (metadata only, before any arithmetic), flatten to ``(B, C, P)``, resolve defaults."""
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     model, squarings, lambda_form, two_sided) = args
+     model, squarings, lambda_form, two_sided, visibility) = args
     check_options(model, squarings, lambda_form)
     check_two_sided(two_sided)
     check_tensor(normal, "normal")
@@ -182,6 +192,12 @@ def _prepare(args: _Arguments) -> _Call:
     for name, t in material.tensors():
         if t.dim() == 4:
             batches[name] = t.shape[0]
+    if visibility is not None:
+        check_tensor(visibility, "visibility")
+        check_shape(visibility, "visibility", ["B", lights.num_lights, height, width])
+        check_visibility_values(visibility)
+        batches["visibility"] = visibility.shape[0]
+        others.append(("visibility", visibility))
     check_same_dtype_device(others, "normal", normal.dtype, normal.device)
     batch = common_batch(batches)
 
@@ -211,7 +227,8 @@ def _prepare(args: _Arguments) -> _Call:
     pos = flat(position)
     # One scale per batch element for the whole call (1 up to coordinates of 2^60), so that tiles agree.
     scale = coordinate_scale(pos, None if view_direction is not None else view, light_set.position)
-    return _Call(PixelInputs(n, pos, view, ka, kd, ks, ke, torch.relu(alpha), m),
+    vis = None if visibility is None else flat(visibility)  # (b, M, P): read per light chunk, never expanded
+    return _Call(PixelInputs(n, pos, view, ka, kd, ks, ke, torch.relu(alpha), m, vis),
                  SceneInputs(light_set, constant(ambient_light), constant(background), scale),
                  options, batch, height, width, normal.dtype)
 
@@ -246,6 +263,7 @@ def shade_terms(
     lambda_form: str = "dot",
     two_sided: bool = False,
     mask: Tensor | None = None,
+    visibility: Tensor | None = None,
 ) -> ShadingTerms:
     """The ambient, diffuse, specular and emission terms separately; see :func:`shade` for the arguments.
 
@@ -262,7 +280,7 @@ def shade_terms(
         0.7071
     """
     call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, None, model, squarings, lambda_form, two_sided))
+                               mask, None, model, squarings, lambda_form, two_sided, visibility))
     return ShadingTerms(*_render(call, split_terms=True))
 
 
@@ -281,6 +299,7 @@ def shade(
     two_sided: bool = False,
     mask: Tensor | None = None,
     background: Tensor | None = None,
+    visibility: Tensor | None = None,
 ) -> Tensor:
     r"""Shade a batched G-buffer with the Phong reflection model.
 
@@ -304,6 +323,11 @@ def shade(
             gradient. Other values are rejected where they can be read for free (README, "Layouts and
             broadcasting").
         background: ``(3,)`` or ``(B, 3)`` colour of background pixels; default 0.
+        visibility: ``(B, M, H, W)`` in [0, 1], how much of light ``m`` reaches each pixel (shadows, from
+            :func:`torchphong.gbuffer.visibility` or predicted, soft or hard). It multiplies light ``m``'s
+            diffuse and specular terms only: the lights' ambient and ``ambient_light`` stay unshadowed, as in
+            OpenGL, so a pixel hidden from every light gets exactly ambient plus emission. Differentiable;
+            read one light chunk at a time, so memory does not grow with ``M``. Default: every light visible.
 
     Returns:
         ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
@@ -319,7 +343,7 @@ def shade(
         (torch.Size([1, 3, 2, 2]), 1.0)
     """
     call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, background, model, squarings, lambda_form, two_sided))
+                               mask, background, model, squarings, lambda_form, two_sided, visibility))
     (image,) = _render(call, split_terms=False)
     return image
 
@@ -364,10 +388,13 @@ class PhongShading(nn.Module):
         ambient_light: Tensor | None = None,
         mask: Tensor | None = None,
         background: Tensor | None = None,
+        visibility: Tensor | None = None,
     ) -> Tensor:
+        """:func:`shade` with this module's model options; ``visibility`` ``(B, M, H, W)`` as there."""
         return shade(normal, position, camera_position, lights, material, view_direction=view_direction,
                      ambient_light=ambient_light, model=self.model, squarings=self.squarings,
-                     lambda_form=self.lambda_form, two_sided=self.two_sided, mask=mask, background=background)
+                     lambda_form=self.lambda_form, two_sided=self.two_sided, mask=mask, background=background,
+                     visibility=visibility)
 
     def extra_repr(self) -> str:
         extra = f", squarings={self.squarings}, lambda_form={self.lambda_form!r}" if self.model == "phong-fast" else ""
