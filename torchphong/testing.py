@@ -169,6 +169,7 @@ def example_inputs(
     dtype: torch.dtype = torch.float32,
     seed: int = 0,
     max_shininess: float = 256.0,
+    visibility: bool = False,
 ) -> dict[str, Tensor]:
     r"""Random inputs of the ONNX graph interface, in :data:`~torchphong.onnx.INPUT_NAMES` order.
 
@@ -187,6 +188,9 @@ def example_inputs(
         dtype: float32 or float16.
         seed: seed of a private generator (the global RNG is untouched).
         max_shininess: shininess is drawn log-uniformly in ``[0, max_shininess]``.
+        visibility: add ``light_visibility`` ``(B, M, H, W)`` (the input of a graph exported with
+            ``visibility=True``): about a third of the pixel-lights 0 (shadowed), a third 1, the rest soft.
+            Drawn after everything else, so the other inputs are those of ``visibility=False``.
 
     Returns:
         A dict name -> tensor, ready for :class:`~torchphong.onnx.ShadingGraph` (``graph(**inputs)``) and
@@ -250,7 +254,13 @@ def example_inputs(
     }
     if edge_cases:
         _add_edge_cases(x)
-    return {k: x[k].to(dtype).contiguous() for k in INPUT_NAMES}
+    names = INPUT_NAMES
+    if visibility:
+        u = rand(b, m, h, w)
+        # Hard shadows (0), lit (1) and soft values in between: exact 0 and 1 are what ray casting gives.
+        x["light_visibility"] = torch.where(u < 1 / 3, 0.0, torch.where(u > 2 / 3, 1.0, rand(b, m, h, w)))
+        names = (*INPUT_NAMES, "light_visibility")
+    return {k: x[k].to(dtype).contiguous() for k in names}
 
 
 def _add_edge_cases(x: dict[str, Tensor]) -> None:

@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET,
                    help=f"ONNX opset, {OPSETS[0]}..{OPSETS[-1]} (default: %(default)s)")
     p.add_argument("--dtype", choices=sorted(_DTYPES), default="float32", help="input and output dtype")
+    p.add_argument("--visibility", action="store_true", help="add the input light_visibility (B, M, H, W), "
+                   "each light's visibility per pixel (shadows)")
     p.add_argument("--check", action="store_true", help="then run the parity check (as torchphong check)")
     p.set_defaults(run=run)
 
@@ -35,8 +37,9 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_file(args.out, "out")
     tponnx = onnx_tools()
     path = tponnx.export(out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
-                         opset=args.opset, dtype=_DTYPES[args.dtype])
+                         opset=args.opset, dtype=_DTYPES[args.dtype], visibility=args.visibility)
     extra = f", squarings={args.squarings}, lambda_form={args.lambda_form}" if args.model == "phong-fast" else ""
+    extra += ", with light_visibility" if args.visibility else ""
     print(f"wrote {path} ({args.model}{extra}, opset {args.opset}, {args.dtype}, "
           f"{path.stat().st_size / 1024:.1f} KiB)")
     if not args.check:

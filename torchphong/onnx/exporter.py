@@ -37,14 +37,15 @@ from ._optional import require
 from .interface import (
     DEFAULT_OPSET,
     DYNAMIC_AXES,
-    INPUTS,
     META_PREFIX,
     OPSETS,
     OUTPUT_NAMES,
     OUTPUTS,
     bind_inputs,
     dtype_name,
+    dynamic_axes,
     input_signature,
+    interface_ports,
 )
 from .runtime import check_path, check_proto
 
@@ -64,22 +65,29 @@ class ShadingGraph(nn.Module):
         squarings: ``n`` for ``"phong-fast"``, 0..16.
         lambda_form: ``"dot"``, ``"difference"`` or ``"cross"``.
         two_sided: flip normals that face away from the viewer.
+        visibility: take one more input after ``mask``, :data:`~torchphong.onnx.VISIBILITY`
+            (``light_visibility``, ``(b, M, H, W)``), passed to :func:`~torchphong.shade` as ``visibility``.
 
     Example:
         >>> graph = ShadingGraph("phong-fast", squarings=2, lambda_form="cross")
         >>> graph(**example_inputs(batch=2, height=3, width=5, num_lights=4)).shape
         torch.Size([2, 3, 3, 5])
+        >>> ShadingGraph(visibility=True)(**example_inputs(2, 3, 5, 4, visibility=True)).shape
+        torch.Size([2, 3, 3, 5])
     """
 
     def __init__(self, model: str = "phong", squarings: int = 3, lambda_form: str = "dot",
-                 two_sided: bool = False) -> None:
+                 two_sided: bool = False, visibility: bool = False) -> None:
         super().__init__()
         check_options(model, squarings, lambda_form)
         check_two_sided(two_sided)
+        if not isinstance(visibility, bool):
+            raise TypeError(f"visibility: expected a bool, got {type(visibility).__name__}")
         self.model = model
         self.squarings = squarings
         self.lambda_form = lambda_form
         self.two_sided = two_sided
+        self.visibility = visibility
 
     def options(self) -> dict[str, Any]:
         """The model options, as recorded in an exported file's metadata."""
@@ -88,7 +96,7 @@ class ShadingGraph(nn.Module):
 
     def forward(self, *args: Tensor, **kwargs: Tensor) -> Tensor:
         # The argument list is the interface's (see __signature__ below), so it cannot drift from INPUTS.
-        x = bind_inputs(args, kwargs)
+        x = bind_inputs(args, kwargs, self.visibility)
         lights = Lights(x["light_position"], x["light_diffuse"], x["light_specular"], x["light_ambient"],
                         x["light_attenuation"], x["light_spot_direction"], x["light_spot_cos_cutoff"],
                         x["light_spot_exponent"])
@@ -96,13 +104,16 @@ class ShadingGraph(nn.Module):
                             x["material_shininess"], x["material_emission"])
         return shade(x["normal"], x["position"], x["camera_position"], lights, material,
                      ambient_light=x["ambient_light"], mask=x["mask"], model=self.model, squarings=self.squarings,
-                     lambda_form=self.lambda_form, two_sided=self.two_sided)
+                     lambda_form=self.lambda_form, two_sided=self.two_sided,
+                     visibility=x.get("light_visibility"))
 
-    # inspect.signature (help(), IDEs, and torch.onnx.export's argument matching) shows the named inputs.
+    # inspect.signature (help(), IDEs, and torch.onnx.export's argument matching) shows the named inputs (the
+    # default graph's; with visibility=True, light_visibility follows mask).
     forward.__signature__ = input_signature(self_parameter=True)  # type: ignore[attr-defined]
 
     def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v!r}" for k, v in self.options().items())
+        extra = ", visibility=True" if self.visibility else ""
+        return ", ".join(f"{k}={v!r}" for k, v in self.options().items()) + extra
 
 
 def check_opset(opset: object, what: str = "opset") -> int:
@@ -243,6 +254,7 @@ def export(
     two_sided: bool = False,
     opset: int = DEFAULT_OPSET,
     dtype: torch.dtype = torch.float32,
+    visibility: bool = False,
 ) -> Path:
     r"""Export the shading layer with the fixed graph interface (:mod:`torchphong.onnx.interface`).
 
@@ -255,6 +267,10 @@ def export(
         opset: ONNX opset, one of :data:`~torchphong.onnx.OPSETS` (17..20).
         dtype: ``torch.float32`` or ``torch.float16``: the dtype of every input and of the output. float16 graphs
             compute in float32 inside (as :func:`~torchphong.shade` does) and round once at the end.
+        visibility: add a 19th input after ``mask``, ``light_visibility`` ``(b, M, H, W)`` (b is 1 or B) in
+            [0, 1], multiplying each light's diffuse and specular light per pixel (shadows, see
+            :func:`torchphong.gbuffer.visibility`). Recorded as ``torchphong.visibility`` in the metadata. The
+            default graph keeps the 18 inputs of :data:`~torchphong.onnx.INPUTS`.
 
     Returns:
         The path written. The options are stored in the file's metadata (``torchphong.model`` etc.), so
@@ -265,15 +281,19 @@ def export(
     check_options(model, squarings, lambda_form)
     opset = check_opset(opset)
     name = dtype_name(dtype)
-    graph = ShadingGraph(model, squarings, lambda_form, two_sided)
+    graph = ShadingGraph(model, squarings, lambda_form, two_sided, visibility)
     # B=2, H=5 != W=7, M=3 and full-size material maps: nothing of size 1 that must stay dynamic.
-    inputs = example_inputs(2, 5, 7, 3, dtype=dtype)
+    inputs = example_inputs(2, 5, 7, 3, dtype=dtype, visibility=visibility)
     meta = {f"{META_PREFIX}{k}": json.dumps(v) for k, v in graph.options().items()}
     meta[f"{META_PREFIX}dtype"] = json.dumps(name)
     meta[f"{META_PREFIX}interface"] = json.dumps("shading-v1")
+    if visibility:
+        # Only written when set: files of the default interface stay byte-for-byte what they were.
+        meta[f"{META_PREFIX}visibility"] = json.dumps(True)
     doc = (f"torchphong {__version__} shading graph: model={model}, squarings={squarings}, "
            f"lambda_form={lambda_form}, two_sided={two_sided}, {name}. Inputs "
-           + ", ".join(f"{p.name} {format_shape(p.dims)}" for p in INPUTS)
+           + ", ".join(f"{p.name} {format_shape(p.dims)}" for p in interface_ports(visibility))
            + "; " + ", ".join(f"output {p.name} {format_shape(p.dims)}" for p in OUTPUTS) + ".")
-    return export_module(graph, path, inputs, output_names=OUTPUT_NAMES, dynamic_axes=DYNAMIC_AXES, opset=opset,
+    axes = DYNAMIC_AXES if not visibility else dynamic_axes(visibility)
+    return export_module(graph, path, inputs, output_names=OUTPUT_NAMES, dynamic_axes=axes, opset=opset,
                          metadata=meta, doc_string=doc)

@@ -30,7 +30,7 @@ from torch import Tensor
 from ..gbuffer import GBuffer
 from ..lights import Lights
 from ..material import Material
-from .interface import INPUT_NAMES, INPUTS, Port, check_inputs, dtype_name
+from .interface import INPUT_NAMES, INPUTS, VISIBILITY, Port, check_inputs, dtype_name
 
 __all__ = ["inputs", "save_inputs", "load_inputs"]
 
@@ -76,6 +76,7 @@ def inputs(
     *,
     ambient_light: Tensor | None = None,
     mask: Tensor | None = None,
+    visibility: Tensor | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> dict[str, Tensor]:
     r"""The shading graph's 18 inputs from the arguments of :func:`torchphong.shade`, every default filled.
@@ -98,6 +99,8 @@ def inputs(
         ambient_light: ``(B, 3)`` or ``(3,)``; default 0.
         mask: ``(B, 1, H, W)`` bool or 0/1; default all foreground. ``shade``'s ``background`` is not a graph
             input: the graph writes 0 outside the mask.
+        visibility: ``(B, M, H, W)`` or ``(1, M, H, W)`` in [0, 1], for a graph exported with
+            ``visibility=True``: adds the input ``light_visibility`` (last). Default: none (the 18 inputs).
         dtype: the graph's dtype, float32 or float16.
 
     Returns:
@@ -163,7 +166,12 @@ def inputs(
             value = value.to(torch.bool)
         value = _four_d(value, port) if port.broadcasts else _shared(value, port, sizes)
         out[port.name] = value.to(dtype)
-    check_inputs(out, dtype, "inputs")
+    if visibility is not None:
+        value = _as_tensor(visibility, VISIBILITY.name)
+        if value.dim() != 4:
+            raise ValueError(f"visibility: expected (B, M, H, W), got shape {tuple(value.shape)}")
+        out[VISIBILITY.name] = value.to(dtype)
+    check_inputs(out, dtype, "inputs", visibility=visibility is not None)
     return out
 
 
@@ -190,8 +198,9 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
     missing = [n for n in INPUT_NAMES if n not in graph_inputs]
     if missing:
         raise ValueError(f"graph_inputs: missing {', '.join(missing)}")
+    names = (*INPUT_NAMES, VISIBILITY.name)  # light_visibility kept when given (a graph with visibility)
     arrays = {n: np.ascontiguousarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v))
-              for n, v in graph_inputs.items() if n in INPUT_NAMES}
+              for n, v in graph_inputs.items() if n in names}
     path = os.fspath(path)
     with open(path, "wb") as f:  # a file object: numpy would append ".npz" to a name without it
         np.savez(f, **arrays)
@@ -201,6 +210,8 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
 def load_inputs(path: str | os.PathLike) -> dict[str, Tensor]:
     """Read a file written by :func:`save_inputs` as tensors in :data:`~torchphong.onnx.INPUT_NAMES` order.
 
+    ``light_visibility`` follows when the file has it.
+
     Raises:
         ValueError: the file lacks one of the inputs.
     """
@@ -208,4 +219,5 @@ def load_inputs(path: str | os.PathLike) -> dict[str, Tensor]:
         missing = [n for n in INPUT_NAMES if n not in data.files]
         if missing:
             raise ValueError(f"{os.fspath(path)}: not a graph input file: missing {', '.join(missing)}")
-        return {n: torch.from_numpy(data[n].copy()) for n in INPUT_NAMES}
+        names = [*INPUT_NAMES, *([VISIBILITY.name] if VISIBILITY.name in data.files else [])]
+        return {n: torch.from_numpy(data[n].copy()) for n in names}

@@ -44,6 +44,9 @@ __all__ = [
     "INPUT_NAMES",
     "OUTPUT_NAMES",
     "DYNAMIC_AXES",
+    "VISIBILITY",
+    "interface_ports",
+    "dynamic_axes",
     "OPSETS",
     "DEFAULT_OPSET",
     "META_PREFIX",
@@ -123,12 +126,19 @@ INPUTS: tuple[Port, ...] = (
     Port("ambient_light", ("B", 3), "global ambient intensity"),
     Port("mask", ("b", 1, "H", "W"), "0 marks background (output 0)"),
 )
-"""The graph's inputs, in argument order."""
+"""The graph's inputs, in argument order: the default graph's, which deployed code binds to."""
+
+VISIBILITY = Port("light_visibility", ("b", "M", "H", "W"), "light `m` reaching each pixel, in [0, 1] (shadows)")
+"""The one extra input of a graph exported with ``visibility=True``, after :data:`INPUTS`.
+
+Optional rather than part of :data:`INPUTS`, so that the default graph keeps its interface (a graph input cannot
+be omitted in ONNX, and feeding ones would cost a full ``(B, M, H, W)`` tensor per call).
+"""
 
 OUTPUTS: tuple[Port, ...] = (Port("image", ("B", 3, "H", "W"), "linear radiance, not clamped"),)
 """The graph's outputs."""
 
-_PORTS: dict[str, Port] = {p.name: p for p in (*INPUTS, *OUTPUTS)}
+_PORTS: dict[str, Port] = {p.name: p for p in (*INPUTS, VISIBILITY, *OUTPUTS)}
 
 INPUT_NAMES: tuple[str, ...] = tuple(p.name for p in INPUTS)
 """The input names, in the graph's (and :class:`~torchphong.onnx.ShadingGraph`'s) argument order."""
@@ -138,6 +148,29 @@ DYNAMIC_AXES: dict[str, dict[int, str]] = {
     p.name: {i: d for i, d in enumerate(p.dims) if isinstance(d, str)} for p in (*INPUTS, *OUTPUTS)
 }
 """``torch.onnx.export``'s ``dynamic_axes`` for the interface: every named axis of every input and output."""
+
+
+def interface_ports(visibility: bool = False) -> tuple[Port, ...]:
+    """The inputs of a graph exported with or without ``visibility``, in argument order.
+
+    Example:
+        >>> len(interface_ports()), interface_ports(visibility=True)[-1].name
+        (18, 'light_visibility')
+    """
+    return (*INPUTS, VISIBILITY) if visibility else INPUTS
+
+
+def dynamic_axes(visibility: bool = False) -> dict[str, dict[int, str]]:
+    """:data:`DYNAMIC_AXES`, with those of :data:`VISIBILITY` when ``visibility``.
+
+    Example:
+        >>> dynamic_axes(visibility=True)["light_visibility"]
+        {0: 'light_visibility_batch', 1: 'M', 2: 'H', 3: 'W'}
+    """
+    axes = dict(DYNAMIC_AXES)
+    if visibility:
+        axes[VISIBILITY.name] = {i: d for i, d in enumerate(VISIBILITY.dims) if isinstance(d, str)}
+    return axes
 
 OPSETS: tuple[int, ...] = (17, 18, 19, 20)
 """ONNX opsets export supports (and validate accepts): the TorchScript exporter stops at 20."""
@@ -181,28 +214,31 @@ def interface_table() -> str:
     return "\n".join(rows)
 
 
-def input_signature(self_parameter: bool = False) -> inspect.Signature:
+def input_signature(self_parameter: bool = False, visibility: bool = False) -> inspect.Signature:
     """The signature ``(normal, position, ..., mask)`` of a module whose ``forward`` takes the graph inputs.
 
     Args:
         self_parameter: start with ``self`` (for a ``forward`` method's ``__signature__``).
+        visibility: end with ``light_visibility``.
 
     Example:
         >>> list(input_signature().parameters)[-2:]
         ['ambient_light', 'mask']
     """
     kind = inspect.Parameter.POSITIONAL_OR_KEYWORD
-    params = [inspect.Parameter(n, kind, annotation="Tensor") for n in INPUT_NAMES]
+    params = [inspect.Parameter(p.name, kind, annotation="Tensor") for p in interface_ports(visibility)]
     if self_parameter:
         params.insert(0, inspect.Parameter("self", kind))
     return inspect.Signature(params, return_annotation="Tensor")
 
 
-_SIGNATURE = input_signature()
+_SIGNATURES = {False: input_signature(), True: input_signature(visibility=True)}
 
 
-def bind_inputs(args: Sequence[Tensor], kwargs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+def bind_inputs(args: Sequence[Tensor], kwargs: Mapping[str, Tensor], visibility: bool = False) -> dict[str, Tensor]:
     """Graph inputs given positionally (in :data:`INPUT_NAMES` order) and by name, as one dict by name.
+
+    ``visibility``: the inputs of a graph with :data:`VISIBILITY` (then required, after ``mask``).
 
     Raises:
         TypeError: a missing, repeated or unknown input, as for a Python call.
@@ -212,16 +248,18 @@ def bind_inputs(args: Sequence[Tensor], kwargs: Mapping[str, Tensor]) -> dict[st
         >>> list(x)[0], x["mask"]
         ('normal', tensor([1.]))
     """
-    return dict(_SIGNATURE.bind(*args, **kwargs).arguments)
+    return dict(_SIGNATURES[bool(visibility)].bind(*args, **kwargs).arguments)
 
 
-def check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str) -> None:
+def check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str,
+                 visibility: bool | None = None) -> None:
     """Check a set of graph inputs against the interface: names, dtype, shapes with broadcasting.
 
     Args:
-        inputs: input name -> tensor, exactly :data:`INPUT_NAMES`.
+        inputs: input name -> tensor, exactly :data:`INPUT_NAMES` (and ``light_visibility`` for a graph with it).
         dtype: the graph's dtype, which every tensor must have.
         where: how to name the set in messages.
+        visibility: whether the graph takes :data:`VISIBILITY`; ``None``: whether ``inputs`` has it.
 
     Raises:
         ValueError: missing or unexpected names, or a shape that is not the spec's (named axes must agree
@@ -239,8 +277,12 @@ def check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str) -
     """
     if not isinstance(inputs, Mapping):
         raise TypeError(f"{where}: expected a mapping of input name -> tensor, got {type(inputs).__name__}")
-    missing = [n for n in INPUT_NAMES if n not in inputs]
-    extra = [n for n in inputs if n not in INPUT_NAMES]
+    if visibility is None:
+        visibility = VISIBILITY.name in inputs
+    ports = interface_ports(visibility)
+    names = [p.name for p in ports]
+    missing = [n for n in names if n not in inputs]
+    extra = [n for n in inputs if n not in names]
     if missing or extra:
         parts = ([f"missing {', '.join(missing)}"] if missing else []) + \
                 ([f"unexpected {', '.join(map(str, extra))}"] if extra else [])
@@ -248,7 +290,7 @@ def check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str) -
     sizes: dict[str, int] = {}
     # Shared axes first (normal binds B, H, W; light_position binds M), so that the own axes of the material
     # and mask inputs are checked against known sizes.
-    for port in sorted(INPUTS, key=lambda p: p.broadcasts):
+    for port in sorted(ports, key=lambda p: p.broadcasts):
         name, t = port.name, inputs[port.name]
         if not isinstance(t, Tensor):
             raise TypeError(f"{where}: {name}: expected a torch.Tensor, got {type(t).__name__}")
@@ -289,6 +331,8 @@ class GraphInfo:
     dtype: torch.dtype
     opset: int
     metadata: dict[str, str]
+    visibility: bool = False
+    """Whether the graph takes :data:`VISIBILITY` (its input ``light_visibility``)."""
 
 
 def _fmt_dims(dims: Sequence[int | str | None]) -> str:
@@ -303,7 +347,7 @@ def check_interface(proto: Any, where: str = "model") -> GraphInfo:
         where: how to name the model in messages (usually its path).
 
     Returns:
-        The graph's dtype, opset and metadata.
+        The graph's dtype, opset and metadata, and whether it has the optional input :data:`VISIBILITY`.
 
     Raises:
         ValueError: missing or unexpected inputs or outputs, a wrong rank or fixed size, an axis that should be
@@ -329,8 +373,10 @@ def check_interface(proto: Any, where: str = "model") -> GraphInfo:
     init = {t.name for t in graph.initializer}
     given = [i for i in graph.input if i.name not in init]
     names = [i.name for i in given]
-    missing = [n for n in INPUT_NAMES if n not in names]
-    extra = [n for n in names if n not in INPUT_NAMES]
+    visibility = VISIBILITY.name in names
+    expected = [p.name for p in interface_ports(visibility)]
+    missing = [n for n in expected if n not in names]
+    extra = [n for n in names if n not in expected]
     if missing or extra:
         parts = ([f"missing {', '.join(missing)}"] if missing else []) + \
                 ([f"unexpected {', '.join(extra)}"] if extra else [])
@@ -358,4 +404,8 @@ def check_interface(proto: Any, where: str = "model") -> GraphInfo:
         kinds = sorted(onnx.TensorProto.DataType.Name(t) for t in elem_types)
         raise ValueError(f"{where}: expected every input and the output in one dtype, FLOAT or FLOAT16, got {kinds}")
     meta = {p.key: p.value for p in proto.metadata_props}
-    return GraphInfo(codes[next(iter(elem_types))], opset, meta)
+    recorded = meta.get(f"{META_PREFIX}visibility")
+    if recorded is not None and recorded != ("true" if visibility else "false"):
+        raise ValueError(f"{where}: metadata {META_PREFIX}visibility is {recorded} but the graph "
+                         f"{'has' if visibility else 'has no'} input {VISIBILITY.name}")
+    return GraphInfo(codes[next(iter(elem_types))], opset, meta, visibility)

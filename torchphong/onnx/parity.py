@@ -301,7 +301,7 @@ def validate(
         if not sets:
             raise ValueError("inputs: expected at least one input set, got none")
         for i, x in enumerate(sets):
-            check_inputs(x, dtype, f"inputs[{i}]")
+            check_inputs(x, dtype, f"inputs[{i}]", visibility=info.visibility)
         names = [f"given set {i}" for i in range(len(sets))]
     elif shapes is not None:
         sets, names = [], []
@@ -310,14 +310,15 @@ def validate(
                     or any(isinstance(v, bool) or not isinstance(v, int) or v < (0 if j == 3 else 1)
                            for j, v in enumerate(s))):
                 raise ValueError(f"shapes[{i}]: expected (B, H, W, M) with B, H, W >= 1 and M >= 0, got {s!r}")
-            sets.append(example_inputs(*s, dtype=dtype, seed=seed + i))
+            sets.append(example_inputs(*s, dtype=dtype, seed=seed + i, visibility=info.visibility))
             names.append("random, per-pixel materials")
         if not sets:
             raise ValueError("shapes: expected at least one (B, H, W, M), got none")
     else:
-        sets = [example_inputs(b, h, w, m, materials=mat, edge_cases=edge, dtype=dtype, seed=seed + i)
+        sets = [example_inputs(b, h, w, m, materials=mat, edge_cases=edge, dtype=dtype, seed=seed + i,
+                               visibility=info.visibility)
                 for i, (_, b, h, w, m, mat, edge) in enumerate(_CASES)]
         names = [c[0] for c in _CASES]
-    graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], opts["two_sided"])
+    graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], opts["two_sided"], info.visibility)
     return compare(graph, path, sets, rtol=rtol, atol=atol, optimize=optimize, case_names=names,
                    model_name=_model_label(opts), threads=threads)
