@@ -18,7 +18,7 @@ from kornia.geometry.camera import PinholeCamera
 from torch import Tensor
 
 from .camera import camera_position, look_at
-from .gbuffer import GBuffer, _trimesh, from_mesh
+from .gbuffer import GBuffer, _trimesh, from_mesh, visibility
 from .lights import Lights
 from .material import Material
 
@@ -54,7 +54,7 @@ class Scene:
     meshes: list[Any] = field(default_factory=list)
 
     def render(self, model: str = "phong", *, lights: Lights | None = None, material: Material | None = None,
-               background: Tensor | None = None, **kwargs) -> Tensor:
+               background: Tensor | None = None, shadows: bool = False, **kwargs) -> Tensor:
         """The shaded ``(B, 3, H, W)`` linear image: :func:`torchphong.shade` of this scene.
 
         Args:
@@ -62,13 +62,21 @@ class Scene:
             lights: other lights than the scene's (for instance moved ones).
             material: other per-pixel materials than the G-buffer's maps (for instance ones being fitted).
             background: ``(3,)`` colour of background pixels; default a dark blue-grey.
-            kwargs: more :func:`torchphong.shade` options (``squarings``, ``lambda_form``, ``two_sided``).
+            shadows: cast shadow rays through :attr:`meshes` (:func:`~torchphong.gbuffer.visibility`) and shade
+                with them (ignored when ``kwargs`` has a ``visibility`` of its own).
+            kwargs: more :func:`torchphong.shade` options (``squarings``, ``lambda_form``, ``two_sided``,
+                ``visibility``).
         """
         g = self.gbuffer
+        lights = self.lights if lights is None else lights
         if background is None:
             background = torch.tensor([0.02, 0.022, 0.03], dtype=g.position.dtype, device=g.position.device)
-        return g.shade(self.camera_position, self.lights if lights is None else lights, material,
-                       ambient_light=self.ambient_light, model=model, background=background, **kwargs)
+        if shadows and kwargs.get("visibility") is None:
+            if not self.meshes:
+                raise ValueError("shadows: this scene has no meshes to cast shadow rays through")
+            kwargs["visibility"] = visibility(g, lights, self.meshes)
+        return g.shade(self.camera_position, lights, material, ambient_light=self.ambient_light, model=model,
+                       background=background, **kwargs)
 
 
 def default_meshes() -> list[Any]:

@@ -23,7 +23,7 @@ import torch
 
 from ..camera import camera_position, look_at
 from ..color import annotate_grid, colormap, difference_image, image_grid, save_png, to_srgb
-from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, GBuffer, available_backends, from_mesh, load_meshes
+from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, GBuffer, available_backends, from_mesh, load_meshes, visibility
 from ..lights import Lights
 from ..material import Material
 from ..onnx.feed import inputs, save_inputs
@@ -91,6 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--background", default="0.02,0.022,0.03", metavar="R,G,B",
                    help="colour of pixels no surface covers, linear (not sRGB), one value or three "
                         "(default: %(default)s)")
+    p.add_argument("--shadows", action="store_true", help="cast shadow rays toward every light "
+                   "(tp.gbuffer.visibility) and shade with them")
     p.add_argument("--backend", choices=BACKENDS, default="auto", help="ray casting: embree, numpy or auto")
     p.add_argument("--device", default="cpu",
                    help="torch device for shading: cpu, cuda, cuda:1, mps, ... (default: %(default)s)")
@@ -301,6 +303,13 @@ def run(args: argparse.Namespace) -> int:
     coverage = float(g.mask.float().mean())
     backend = args.backend if args.backend != "auto" else ("embree" if _has_embree() else "numpy")
     timings.append(("G-buffer", time.perf_counter() - t0, f"{backend}, {100 * coverage:.0f}% of pixels hit"))
+    vis = None
+    if args.shadows:
+        t0 = time.perf_counter()
+        vis = _quietly(visibility, g, lights, meshes, backend=args.backend,
+                       progress=not args.quiet and args.views * lights.num_lights > 1)
+        shadowed = float((vis == 0).float().mean()) if vis.numel() else 0.0
+        timings.append(("shadows", time.perf_counter() - t0, f"{100 * shadowed:.0f}% of pixel-lights shadowed"))
 
     # Stage 3: shading.
     t0 = time.perf_counter()
@@ -310,7 +319,8 @@ def run(args: argparse.Namespace) -> int:
     kw = {"ambient_light": ambient_light.to(device), "background": background.to(device), "two_sided": True}
     models = MODELS if args.compare else (args.model,)
     with torch.no_grad():
-        images = _shade_all(g, eye_t, lights, models, kw, progress=not args.quiet and len(models) * args.views > 1)
+        images = _shade_all(g, eye_t, lights, models, kw, progress=not args.quiet and len(models) * args.views > 1,
+                            visibility=vis)
     timings.append(("shading", time.perf_counter() - t0, ", ".join(models)))
     if save_gbuffer is not None:
         t0 = time.perf_counter()
@@ -352,24 +362,25 @@ def _gain(text: str) -> float | str:
 
 
 def _shade_all(g: GBuffer, eye: torch.Tensor, lights: Lights, models: Sequence[str], kw: dict,
-               progress: bool) -> dict[str, torch.Tensor]:
+               progress: bool, visibility: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Every model's image, one view at a time under a progress bar (shading is per pixel: the same values as
     one batched call), since shading an orbit in three models is the longest stage."""
     batch = g.shape[0]
     if batch <= 1:
-        views = [(g, eye, lights)]
+        views = [(g, eye, lights, visibility)]
     else:
         def part(i: int):
             return lambda t: t[i:i + 1] if t.dim() > 0 and t.shape[0] == batch else t
-        views = [(g.apply(part(i)), part(i)(eye), lights.apply(part(i))) for i in range(batch)]
+        views = [(g.apply(part(i)), part(i)(eye), lights.apply(part(i)),
+                  None if visibility is None else part(i)(visibility)) for i in range(batch)]
     from tqdm.auto import tqdm
 
     images = {}
     with tqdm(total=len(models) * len(views), desc="shading", unit="image", disable=not progress) as bar:
         for m in models:
             parts = []
-            for gi, ei, li in views:
-                parts.append(gi.shade(ei, li, model=m, **kw))
+            for gi, ei, li, vi in views:
+                parts.append(gi.shade(ei, li, model=m, visibility=vi, **kw))
                 bar.update()
             images[m] = torch.cat(parts) if len(parts) > 1 else parts[0]
     return images
