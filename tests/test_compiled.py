@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch._functorch.config as functorch_config
 from conftest import grad_tol, random_gbuffer, random_lights, random_material
 
 import torchphong as tp
@@ -77,8 +78,6 @@ class TestCompiled:
 
     def test_visibility_forward_and_gradients_equal_default(self):
         # One more compilation (visibility given): the fused kernel multiplies each light's direct factors.
-        # Defined before the gradcheck test below: once its monkeypatch of donated_buffer is undone, torch's config
-        # module reports that option as missing to any later backward compilation.
         n, p, cam, lights, mat = scene(2, 5, 7, 3, seed=20)
         vis = torch.rand(1, 3, 5, 7, generator=torch.Generator().manual_seed(21))
         vis[:, :, 2] = 0.0
@@ -93,11 +92,10 @@ class TestCompiled:
         torch.testing.assert_close(leaf.grad, eager_leaf.grad, rtol=1e-4, atol=1e-5)
         assert leaf.grad.abs().sum() > 0
 
-    def test_gradients_equal_default_and_gradcheck(self, monkeypatch):
-        # gradcheck differentiates with retain_graph=True, which compiled graphs allow without donated buffers.
-        import torch._functorch.config as functorch_config
-
-        monkeypatch.setattr(functorch_config, "donated_buffer", False)
+    # gradcheck differentiates with retain_graph=True, which compiled graphs allow without donated buffers. The
+    # config's own patch() restores the option; monkeypatch's undo deleted it, breaking later compilations.
+    @functorch_config.patch(donated_buffer=False)
+    def test_gradients_equal_default_and_gradcheck(self):
         n, p, cam, lights, mat = scene(2, 4, 6, 3, dtype=torch.float64)
 
         def fn(shade, n, p, light_diffuse, kd, shininess):
