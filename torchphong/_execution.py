@@ -21,6 +21,7 @@ point's explicit request (``compiled``) and from whether the call is being trace
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Callable, Sequence
@@ -389,7 +390,8 @@ def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     lock = threading.Lock()
 
     def run(start: int, stop: int) -> None:
-        with torch.no_grad() if parallel else torch.enable_grad():
+        # Grad mode is per thread: workers need no_grad set; the calling thread keeps the caller's mode.
+        with torch.no_grad() if parallel else contextlib.nullcontext():
             part = kernel(_pixel_slice(pixels, start, stop), scene, opts, plan)
         with lock:
             if not outs:
