@@ -14,29 +14,17 @@ import argparse
 import json
 import math
 import os
-import statistics
-import time
 from pathlib import Path
 
 import torch
 import trimesh
-from bench_gbuffer import machine
+from bench_gbuffer import machine, median_time
 
 import torchphong as tp
 from torchphong.camera import camera_position, look_at
 from torchphong.gbuffer import from_mesh, visibility
 
 RESULTS = Path(__file__).parent / "results"
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -70,11 +58,11 @@ def main() -> None:
                 g.shade(eye, lights, material, visibility=v)
 
     rows = [{"case": "visibility (Embree, 4 lights)", "median_s": median_time(
-        lambda: visibility(g, lights, meshes), args.repeats)}]
+        lambda: visibility(g, lights, meshes), args.repeats)[0]}]
     for grad in (False, True):
         what = "forward + backward" if grad else "forward"
-        plain = median_time(lambda grad=grad: shade(None, grad), args.repeats)
-        with_vis = median_time(lambda grad=grad: shade(vis, grad), args.repeats)
+        plain = median_time(lambda grad=grad: shade(None, grad), args.repeats)[0]
+        with_vis = median_time(lambda grad=grad: shade(vis, grad), args.repeats)[0]
         rows.append({"case": f"shade {what}, no visibility", "median_s": plain})
         rows.append({"case": f"shade {what}, with visibility", "median_s": with_vis,
                      "overhead": with_vis / plain - 1})
