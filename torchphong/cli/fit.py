@@ -4,7 +4,9 @@ Prints a table of true and fitted values per material id with their standard err
 determine them, and writes ``loss.png`` (the loss curve, log scale) and ``images.png`` (observed, fitted and the
 absolute error on the fitted pixels, per view) to ``--out``. ``--views N`` renders the scene from N cameras around
 it and fits all views at once: values one view leaves undetermined (a highlight that one camera does not see)
-become determined.
+become determined. ``--shadows`` renders the observed images with cast shadows (shadow rays through the scene's
+meshes, ``tp.gbuffer.visibility``) and fits with that visibility; ``--shadows ignore`` fits them without it, to
+show the bias of a fit that does not know the shadows.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, help="refinement iterations (default: the optimizer's)")
     p.add_argument("--views", type=int, default=1, metavar="N",
                    help="fit from N views of the scene at once (cameras orbiting it, 30 degrees apart)")
+    p.add_argument("--shadows", nargs="?", const="fit", choices=("fit", "ignore"), default=None,
+                   help="render the observed images with cast shadows and fit with their visibility (fit, the "
+                        "default), or without it (ignore: shows the bias of not modelling them)")
     p.add_argument("--out", default="torchphong-fit",
                    help="folder for loss.png and images.png (created if missing; its parent must exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -77,6 +82,26 @@ def _views(scene, height: int, width: int, count: int):
                                   device=g0.position.device, dtype=g0.position.dtype))
         eyes.append(camera_position(camera).to(g0.position))
     return gbuffers, eyes
+
+
+def _shadows(scene, gbuffers) -> list[torch.Tensor]:
+    """``--shadows``: the ``(1, M, H, W)`` visibility of every view's pixels toward the scene's lights, cast
+    through its meshes."""
+    if not getattr(scene, "meshes", None):
+        raise ValueError("--shadows: this scene has no meshes to cast shadow rays through")
+    from ..gbuffer import visibility
+
+    return [visibility(g, scene.lights, scene.meshes) for g in gbuffers]
+
+
+def _shadow_note(vis: torch.Tensor, mask: torch.Tensor, mode: str) -> str:
+    """How much of the fitted pixels' direct light the shadows take, and whether the fit was told."""
+    inside = mask.expand_as(vis)
+    share = float((vis[inside] == 0).double().mean()) if bool(inside.any()) else 0.0
+    told = ("fitted with their visibility (fit_material(visibility=...))" if mode == "fit" else
+            "fitted WITHOUT their visibility (--shadows ignore): the shadowed pixels bias the fit (k_d mostly "
+            "down); drop 'ignore' to model them")
+    return f"shadows: {100 * share:.1f}% of the fitted pixel-lights are in shadow; {told}"
 
 
 def _fields(material) -> list[tuple[str, list[float]]]:
@@ -251,22 +276,26 @@ def run(args: argparse.Namespace) -> int:
     eye = torch.cat(eyes)
     groups = material_id if args.groups == "ids" else "global"
     _check_determined(material_id if args.groups == "ids" else torch.zeros_like(material_id), mask, h, w)
+    shadows = _shadows(scene, gbuffers) if args.shadows else [None] * len(gbuffers)
     with torch.no_grad():
-        clean = torch.cat([scene.render(model=args.model)] + [
-            g.shade(e, scene.lights, ambient_light=scene.ambient_light, model=args.model)
-            for g, e in zip(gbuffers[1:], eyes[1:])])
+        clean = torch.cat([scene.render(model=args.model, visibility=shadows[0])] + [
+            g.shade(e, scene.lights, ambient_light=scene.ambient_light, model=args.model, visibility=v)
+            for g, e, v in zip(gbuffers[1:], eyes[1:], shadows[1:])])
+    # What the fit is told: the shadows of the render, unless asked to leave them out.
+    vis = torch.cat(shadows) if args.shadows == "fit" else None
     generator = torch.Generator(device=clean.device).manual_seed(args.seed)
     noise = torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * args.noise
     observed = torch.where(mask, clean + noise, clean)
     result = fit_material(observed, normal, position, eye, scene.lights,
                           ambient_light=scene.ambient_light, mask=mask, model=args.model, groups=groups,
                           loss=args.loss, optimizer=args.optimizer, steps=args.steps,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, visibility=vis)
     # The fit's rows are the ids that occur (some may not at a small --size), in result.ids.
     ids = result.ids.tolist() if result.ids is not None else [0]
     truth = [scene.materials[i] for i in ids] if args.groups == "ids" else (
         list(scene.materials)[:1] if len(scene.materials) == 1 else [None])
     views = f", {args.views} views" if args.views > 1 else ""
+    views += {None: "", "fit": ", shadows", "ignore": ", shadows ignored"}[args.shadows]
     print(f"fit {w}x{h}{views}, {args.model}, noise {args.noise:g}, groups {args.groups}: start {result.init}, "
           f"{result.optimizer} {result.iterations} iterations, {result.seconds:.2f} s, final loss "
           f"{result.final_loss:.3e} ({result.status})")
@@ -274,11 +303,15 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     total = sum(int(d.numel()) for d in result.determined.values())
     undetermined = total - sum(int(d.sum()) for d in result.determined.values())
+    hint = "the shadows the fit was not told about leave a misfit" if args.shadows == "ignore" else \
+        "try more --views or less --noise"
     print(f"determined: {total - undetermined} of {total} values ({undetermined} not pinned down by "
-          f"{'this view' if args.views == 1 else f'these {args.views} views'}; try more --views or less --noise)"
+          f"{'this view' if args.views == 1 else f'these {args.views} views'}; {hint})"
           if undetermined else f"determined: all {total} values")
     for note in result.notes:
         print(f"note: {note}")
+    if args.shadows:
+        print(f"note: {_shadow_note(torch.cat(shadows), mask, args.shadows)}")
 
     import matplotlib
 
@@ -290,7 +323,7 @@ def run(args: argparse.Namespace) -> int:
                f"torchphong fit ({result.init} start, {result.optimizer})", f"{args.loss} loss", plt)
     with torch.no_grad():
         fitted = shade(normal, position, eye, scene.lights, result.material,
-                       ambient_light=scene.ambient_light, mask=mask, model=args.model)
+                       ambient_light=scene.ambient_light, mask=mask, model=args.model, visibility=vis)
     _save_pictures(out / "images.png", observed, fitted, mask, plt)
     print(f"wrote {out / 'loss.png'} and {out / 'images.png'}")
     return 0

@@ -5,7 +5,8 @@ lights. Each stage's time is printed; ``--views N`` renders an orbit of N camera
 bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image
 (labelled columns, a colour-mapped difference and a colour bar with its scale; ``--plain`` for the bare
 panels). Shading shows a progress bar too when there is more than one image to shade. ``--save-gbuffer
-FILE.npz`` writes the scene as the ONNX graph's inputs for ``export/run_numpy.py``.
+FILE.npz`` writes the scene as the ONNX graph's inputs for ``export/run_numpy.py``; with ``--shadows`` also the
+visibility, as ``light_visibility``, the input of a graph exported with ``--visibility``.
 """
 
 from __future__ import annotations
@@ -99,7 +100,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-gbuffer", metavar="FILE.npz",
                    help="also write the G-buffer, materials, camera and lights as the ONNX graph's 18 inputs "
                         "(one array each), for export/run_numpy.py; background and two-sided shading are not "
-                        "inputs: the graph writes 0 outside the mask")
+                        "inputs: the graph writes 0 outside the mask. With --shadows also light_visibility "
+                        "(B, M, H, W), the 19th input of a graph exported with --visibility")
     p.add_argument("--quiet", action="store_true", help="no progress bars or timings")
     p.set_defaults(run=run)
 
@@ -324,7 +326,9 @@ def run(args: argparse.Namespace) -> int:
     timings.append(("shading", time.perf_counter() - t0, ", ".join(models)))
     if save_gbuffer is not None:
         t0 = time.perf_counter()
-        graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device))
+        # With --shadows the visibility the picture was shaded with, under the graph's input name.
+        graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device),
+                              visibility=vis)
         timings.append(("G-buffer npz", time.perf_counter() - t0, str(save_inputs(save_gbuffer, graph_inputs))))
 
     # Stage 4: encoding and writing.

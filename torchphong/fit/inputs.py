@@ -8,8 +8,9 @@ import torch
 from torch import Tensor
 
 from .._checks import check_shape, check_tensor
+from ..shading import check_visibility_values
 
-__all__ = ["check_choice", "check_observed", "check_mask", "finite_weight", "check_steps"]
+__all__ = ["check_choice", "check_observed", "check_mask", "check_visibility", "finite_weight", "check_steps"]
 
 NAN_POLICIES = ("raise", "mask")
 
@@ -65,6 +66,30 @@ def check_mask(mask: object, batch: int, height: int, width: int, device: torch.
     if mask.device != device:
         raise ValueError(f"mask: expected device {device}, got {mask.device}")
     return (mask != 0).expand(batch, 1, height, width)
+
+
+def check_visibility(visibility: object, batch: int, num_lights: int, height: int, width: int, like: Tensor,
+                     name: str = "visibility") -> Tensor | None:
+    """``(1 or B, M, H, W)`` per-light visibility in [0, 1] against ``batch`` images lit by ``num_lights`` lights,
+    in the dtype and on the device of ``like`` (the G-buffer); returned as given (not detached, not copied).
+
+    Raises:
+        TypeError: not a floating point tensor, or another dtype than ``like``'s.
+        ValueError: another shape or device, or values outside [0, 1] (NaN included).
+    """
+    if visibility is None:
+        return None
+    check_tensor(visibility, name)
+    shape = (batch, num_lights, height, width)
+    if visibility.dim() != 4 or tuple(visibility.shape[1:]) != shape[1:] or visibility.shape[0] not in (1, batch):
+        raise ValueError(f"{name}: expected shape ({batch} or 1, {num_lights}, {height}, {width}) (batch of the "
+                         f"images or 1, one channel per light, the images' H and W), got {tuple(visibility.shape)}")
+    if visibility.device != like.device:
+        raise ValueError(f"{name}: expected device {like.device}, got {visibility.device}")
+    if visibility.dtype != like.dtype:
+        raise TypeError(f"{name}: expected dtype {like.dtype} (that of the G-buffer), got {visibility.dtype}")
+    check_visibility_values(visibility)
+    return visibility
 
 
 def finite_weight(observed: Tensor, valid: Tensor, nan_policy: str, name: str = "observed") -> Tensor:

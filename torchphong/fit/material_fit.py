@@ -22,7 +22,7 @@ from ..lights import Lights
 from ..material import Material
 from ..shading import ShadingTerms, check_options, shade, shade_terms
 from .groups import Grouping
-from .inputs import check_choice, check_mask, check_observed, finite_weight
+from .inputs import check_choice, check_mask, check_observed, check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
 from .optimization import (
@@ -203,6 +203,7 @@ def fit_material(
     *,
     ambient_light: Tensor | None = None,
     mask: Tensor | None = None,
+    visibility: Tensor | None = None,
     model: str = "phong",
     squarings: int = 3,
     lambda_form: str = "dot",
@@ -240,6 +241,15 @@ def fit_material(
         ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity; without it (and without light ambient
             terms) :math:`k_a` cannot be observed and stays 0 (said in ``notes``).
         mask: ``(B, 1, H, W)`` bool or 0/1; only pixels where it is set are fitted.
+        visibility: ``(B, M, H, W)`` or ``(1, M, H, W)`` in [0, 1], the shadows the images were taken with
+            (``M`` the lights; e.g. :func:`torchphong.gbuffer.visibility`), in the dtype and on the device of
+            ``normal``: light ``m``'s diffuse and specular light at each pixel is multiplied by it, as in
+            :func:`torchphong.shade`, in every render of the fit (loss, closed-form start, uncertainty), so a
+            light hidden at a pixel contributes nothing there and its shadow does not pull :math:`k_d` down. A
+            pixel hidden from every light is not lit (``lit``) and tells only about :math:`k_a`. Known, not
+            fitted; it is used as given, not detached: if it requires grad, the fit's backward passes add to its
+            ``.grad`` as they do to ``normal``'s. Part of the checkpoint fingerprint. Default ``None`` (no
+            shadows).
         model: the shading model the images are fitted with: ``"phong"``, ``"blinn-phong"`` or
             ``"phong-fast"`` (with ``squarings`` and ``lambda_form``, as in :func:`torchphong.shade`).
         groups: the granularity: ``"global"`` (one material for all images), ``"pixel"`` (one per pixel of the
@@ -286,9 +296,10 @@ def fit_material(
         :class:`MaterialFit`.
 
     Raises:
-        ValueError: images and G-buffer of different shapes, a group without lit pixels, NaN observations,
-            an under-determined per-pixel fit, unknown options.
-        TypeError: ``options`` together with option keywords.
+        ValueError: images and G-buffer of different shapes, a ``visibility`` of another shape or device or with
+            values outside [0, 1], a group without lit pixels, NaN observations, an under-determined per-pixel
+            fit, unknown options.
+        TypeError: ``options`` together with option keywords, a ``visibility`` of another dtype.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -305,7 +316,7 @@ def fit_material(
     """
     t_start = time.perf_counter()
     request = _Request(ambient_light, mask, model, squarings, lambda_form, groups, shared, fixed, loss, srgb,
-                       huber_delta, init, fit_lights, alpha_range)
+                       huber_delta, init, fit_lights, alpha_range, visibility)
     run = _check_request(request, lights, merge_options("fit_material", options, {
         "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
         "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
@@ -364,6 +375,7 @@ class _Request(NamedTuple):
     init: str | Material
     fit_lights: bool
     alpha_range: tuple[float, float]
+    visibility: Tensor | None = None
 
 
 class _Scene(NamedTuple):
@@ -467,6 +479,7 @@ def _fitted_pixels(observed: Tensor, scene: _Scene, request: _Request, run: FitO
     if lights.batch_size not in (1, batch):
         raise ValueError(f"lights: batch size {lights.batch_size} does not match observed (batch size {batch})")
     device, dtype = observed.device, observed.dtype
+    visibility = check_visibility(request.visibility, batch, lights.num_lights, height, width, scene.normal)
     held = _check_fixed(request.fixed, batch, height, width, dtype, device)
     sync, world, rank = make_sync(run.process_group)
     kind, grouping, main, member = _groupings(request.groups, request.shared, batch, bg, height, width, device,
@@ -485,17 +498,22 @@ def _fitted_pixels(observed: Tensor, scene: _Scene, request: _Request, run: FitO
     target = torch.where(valid, observed, torch.zeros((), dtype=dtype, device=device))
     shade_kw = {"ambient_light": request.ambient_light, "model": request.model, "squarings": request.squarings,
                 "lambda_form": request.lambda_form, "mask": valid}
+    if visibility is not None:  # only when given: a fit without it renders exactly as before
+        shade_kw["visibility"] = visibility
     return scene._replace(shade_kw=shade_kw), _Pixels(target, valid.to(dtype), valid, count, kind, grouping, main,
                                                       held, sync, world, rank)
 
 
 def _fingerprint(scene: _Scene, px: _Pixels, request: _Request) -> str:
     """The :func:`~.optimization.fingerprint` of the problem: the fitted observations, the geometry, the
-    lights, the ambient light, the material-id layout and the held quantities."""
+    lights, the ambient light, the material-id layout, the held quantities and the visibility (when given, so
+    that the checkpoints of fits without one keep their fingerprints)."""
     lights = scene.lights
     tensors = [px.target, px.valid, scene.normal, scene.position, scene.camera_position,
                *(getattr(lights, f.name) for f in dataclasses.fields(lights)), request.ambient_light,
                px.main.ids, px.main.labels, *(px.held[q] for q in sorted(px.held))]
+    if "visibility" in scene.shade_kw:
+        tensors += [scene.shade_kw["visibility"]]
     return fingerprint(tensors, px.sync, px.target.device)
 
 
@@ -556,7 +574,9 @@ def _initial_tables(scene: _Scene, px: _Pixels, seen: _Seen, request: _Request, 
                                 device=px.target.device) for q in QUANTITIES}
     else:
         name = "least-squares"
-        tables = _least_squares_start(scene, px, seen.unit, seen.fitted, request.alpha_range)
+        # A closed form: no graph to build, even through inputs that require grad (a predicted visibility).
+        with torch.no_grad():
+            tables = _least_squares_start(scene, px, seen.unit, seen.fitted, request.alpha_range)
     return _Start(name, {q: t.clone() for q, t in tables.items() if q in seen.fitted})
 
 
