@@ -127,7 +127,7 @@ class TestVisibilityFit:
             assert torch.equal(a.tables[q], b.tables[q]) and torch.equal(a.uncertainty[q], b.uncertainty[q])
 
     @pytest.mark.parametrize("bad,error,message", [
-        (torch.ones(1, 3, 12, 12), ValueError, r"visibility: expected shape \(1 or 1, 4, 12, 12\).*got \(1, 3, 12"),
+        (torch.ones(1, 3, 12, 12), ValueError, r"visibility: expected shape \(1, 4, 12, 12\).*got \(1, 3, 12"),
         (torch.ones(1, 4, 12, 11), ValueError, r"visibility: expected shape .* got \(1, 4, 12, 11\)"),
         (torch.ones(2, 4, 12, 12), ValueError, r"visibility: expected shape .* got \(2, 4, 12, 12\)"),
         (torch.ones(4, 12, 12), ValueError, r"visibility: expected shape .* got \(4, 12, 12\)"),

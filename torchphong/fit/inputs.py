@@ -82,8 +82,9 @@ def check_visibility(visibility: object, batch: int, num_lights: int, height: in
     check_tensor(visibility, name)
     shape = (batch, num_lights, height, width)
     if visibility.dim() != 4 or tuple(visibility.shape[1:]) != shape[1:] or visibility.shape[0] not in (1, batch):
-        raise ValueError(f"{name}: expected shape ({batch} or 1, {num_lights}, {height}, {width}) (batch of the "
-                         f"images or 1, one channel per light, the images' H and W), got {tuple(visibility.shape)}")
+        first = f"{batch} or 1" if batch > 1 else "1"
+        raise ValueError(f"{name}: expected shape ({first}, {num_lights}, {height}, {width}) (batch of the images "
+                         f"or 1, one channel per light, the images' H and W), got {tuple(visibility.shape)}")
     if visibility.device != like.device:
         raise ValueError(f"{name}: expected device {like.device}, got {visibility.device}")
     if visibility.dtype != like.dtype:
