@@ -4,6 +4,11 @@
 :class:`~torchphong.onnx.ShadingGraph` on random and edge-case inputs); :func:`compare` does the comparison for
 any module and file, such as a network that ends in the shading.
 
+The runtime is pluggable: a :class:`ParityRuntime` takes a list of :class:`RunJob` (a file, its input sets, the
+optimization levels) and gives back the outputs, nothing else. :class:`PythonRuntime` is onnxruntime in this
+process; :mod:`torchphong.onnx.js_runtime` has onnxruntime-node and onnxruntime-web in headless Chromium. The
+cases, the torch references, the comparison, the table and the verdict are the same for every runtime.
+
 Example:
     >>> import os, tempfile, pytest
     >>> _ = pytest.importorskip("onnxruntime")
@@ -20,9 +25,11 @@ import json
 import math
 import numbers
 import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
@@ -33,7 +40,8 @@ from .exporter import ShadingGraph
 from .interface import META_PREFIX, GraphInfo, check_inputs, check_interface
 from .runtime import check_path, load, run, session
 
-__all__ = ["TOLERANCES", "ParityCase", "ParityReport", "compare", "validate"]
+__all__ = ["TOLERANCES", "ParityCase", "ParityReport", "ParityRuntime", "PythonRuntime", "RunFailure", "RunJob",
+           "RunResult", "compare", "validate", "validate_many", "level_label"]
 
 TOLERANCES: dict[torch.dtype, dict[str, float]] = {
     torch.float32: {"rtol": 1e-4, "atol": 1e-5},
@@ -56,6 +64,7 @@ class ParityCase:
     max_rel_error: float
     finite: bool
     passed: bool
+    error: str = ""  # the runtime's own message when it could not load the graph or run the case
 
 
 @dataclass
@@ -73,6 +82,7 @@ class ParityReport:
     rtol: float
     atol: float
     cases: list[ParityCase] = field(default_factory=list)
+    runtime: str = "onnxruntime (Python)"
 
     @property
     def passed(self) -> bool:
@@ -88,21 +98,26 @@ class ParityReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary and every case."""
-        return {"path": self.path, "dtype": self.dtype, "opset": self.opset, "rtol": self.rtol, "atol": self.atol,
-                "passed": self.passed, "max_abs_error": self.max_abs_error, "max_rel_error": self.max_rel_error,
+        return {"path": self.path, "runtime": self.runtime, "dtype": self.dtype, "opset": self.opset,
+                "rtol": self.rtol, "atol": self.atol, "passed": self.passed,
+                "max_abs_error": self.max_abs_error, "max_rel_error": self.max_rel_error,
                 "cases": [dataclasses.asdict(c) for c in self.cases]}
 
     def table(self) -> str:
         head = ("case", "shape", "model", "ort opt", "max abs err", "max rel err", "result")
         rows = [(c.case, c.shape, c.model, c.optimization, f"{c.max_abs_error:.2e}", f"{c.max_rel_error:.2e}",
-                 "pass" if c.passed else ("FAIL (non-finite)" if not c.finite else "FAIL")) for c in self.cases]
+                 "pass" if c.passed else ("FAIL (runtime error)" if c.error else
+                                          "FAIL (non-finite)" if not c.finite else "FAIL")) for c in self.cases]
         widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head))]
         fmt = "  ".join(f"{{:<{w}}}" for w in widths)
         lines = [fmt.format(*r).rstrip() for r in (head, tuple("-" * w for w in widths), *rows)]
+        # A runtime's error is printed once per distinct message, exactly as the runtime gave it.
+        errors = list(dict.fromkeys((c.optimization, c.error) for c in self.cases if c.error))
+        lines += [f"runtime error (ort opt {level}): {message}" for level, message in errors]
         verdict = "PASS" if self.passed else "FAIL"
         lines.append(f"{verdict}: {sum(c.passed for c in self.cases)}/{len(self.cases)} cases within rtol "
                      f"{self.rtol:g}, atol {self.atol:g} ({self.dtype}, opset {self.opset}); max abs err "
-                     f"{self.max_abs_error:.2e}, max rel err {self.max_rel_error:.2e}")
+                     f"{self.max_abs_error:.2e}, max rel err {self.max_rel_error:.2e}; {self.runtime}")
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -143,6 +158,175 @@ def _errors(out: Tensor, ref: Tensor, rtol: float, atol: float) -> tuple[float, 
     return float(diff.max()) if diff.numel() else 0.0, rel, finite, ok
 
 
+def level_label(level: bool | str) -> str:
+    """The name of an onnxruntime optimization level: ``False`` -> ``"disabled"``, ``True`` -> ``"all"``.
+
+    Example:
+        >>> level_label(False), level_label(True), level_label("basic")
+        ('disabled', 'all', 'basic')
+    """
+    if isinstance(level, bool):
+        return "all" if level else "disabled"
+    if level not in ("disabled", "basic", "extended", "all"):
+        raise ValueError(f"optimize: expected a bool or 'disabled', 'basic', 'extended', 'all', got {level!r}")
+    return level
+
+
+@dataclass(frozen=True)
+class RunJob:
+    """One graph file for a runtime to run: each input set at each optimization level.
+
+    ``levels`` are names of :func:`level_label`; ``repeats > 0`` asks the runtime to time that many more runs
+    of each set (after the first, which is the warm-up whose outputs are compared).
+    """
+
+    path: Path
+    input_sets: tuple[Mapping[str, Tensor], ...]
+    levels: tuple[str, ...] = ("disabled", "all")
+    threads: int | None = None
+    repeats: int = 0
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """A runtime that could not load the graph or run one input set; ``message`` is the runtime's own error."""
+
+    message: str
+
+
+@dataclass
+class RunResult:
+    """What a runtime gives back for one :class:`RunJob`.
+
+    ``outputs[level][i]`` is the list of output tensors of input set ``i`` (in the graph's output order, on the
+    CPU, in the graph's dtype) or a :class:`RunFailure`; ``times_ms[level][i]`` the timed runs (empty unless
+    the job asked for ``repeats``).
+    """
+
+    outputs: dict[str, list[list[Tensor] | RunFailure]]
+    times_ms: dict[str, list[list[float]]] = field(default_factory=dict)
+
+
+class ParityRuntime(Protocol):
+    """A runtime for :func:`compare`: ``runtime(jobs)`` returns one :class:`RunResult` per job, in order.
+
+    ``name`` (for the report) says which runtime and version ran the graph. It raises ``OSError`` when the runtime
+    is not installed (one line that says what to install) and ``ValueError`` on a file it cannot read; a graph
+    the runtime cannot load or run is a :class:`RunFailure` in the result, which fails those cases.
+    """
+
+    name: str
+
+    def __call__(self, jobs: Sequence[RunJob]) -> list[RunResult]: ...
+
+
+class PythonRuntime:
+    """onnxruntime in this process (CPU execution provider), through :func:`session` and :func:`run`.
+
+    A graph onnxruntime cannot load raises ``ValueError`` (the file is the problem: ``torchphong check`` exits
+    2), as it always did; the JavaScript runtimes report a :class:`RunFailure` instead, since the Python one
+    has loaded the same file.
+    """
+
+    def __init__(self) -> None:
+        from ._optional import require
+
+        _, ort = require()
+        self.name = f"onnxruntime {ort.__version__} (Python, CPU)"
+
+    def __call__(self, jobs: Sequence[RunJob]) -> list[RunResult]:
+        results = []
+        for job in jobs:
+            result = RunResult(outputs={}, times_ms={})
+            for level in job.levels:
+                sess = session(job.path, optimize=level, threads=job.threads)
+                outs: list[list[Tensor] | RunFailure] = []
+                times: list[list[float]] = []
+                for x in job.input_sets:
+                    outs.append(list(run(sess, x).values()))
+                    feed = {k: v.detach().cpu().numpy() for k, v in x.items()}
+                    laps = []
+                    for _ in range(job.repeats):
+                        t0 = time.perf_counter()
+                        sess.run(None, feed)
+                        laps.append((time.perf_counter() - t0) * 1e3)
+                    times.append(laps)
+                result.outputs[level] = outs
+                result.times_ms[level] = times
+            results.append(result)
+        return results
+
+
+@dataclass
+class _Plan:
+    """Everything of one parity check but the runtime's outputs: the file, its cases and the torch references."""
+
+    path: Path
+    input_sets: list[Mapping[str, Tensor]]
+    case_names: list[str]
+    refs: list[tuple[Tensor, ...]]
+    levels: tuple[str, ...]
+    rtol: float
+    atol: float
+    model_name: str
+    opset: int
+    dtype: str
+
+
+def _plan(module: nn.Module | Callable[..., Tensor], path: str | os.PathLike,
+          input_sets: Sequence[Mapping[str, Tensor]], rtol: float, atol: float, optimize: Sequence[bool | str],
+          case_names: Sequence[str] | None, model_name: str) -> _Plan:
+    rtol, atol = _check_tolerances(rtol, atol)
+    proto = load(path)
+    opset = {o.domain: o.version for o in proto.opset_import}.get("", 0)
+    if case_names is None:
+        case_names = [f"set {i}" for i in range(len(input_sets))]
+    if len(case_names) != len(input_sets):
+        raise ValueError(f"case_names: expected {len(input_sets)} names, got {len(case_names)}")
+    levels = tuple(level_label(level) for level in optimize)
+    refs = []
+    with torch.no_grad():
+        for x in input_sets:
+            out = module(**x)
+            refs.append(tuple(out) if isinstance(out, (tuple, list)) else (out,))
+    elem = proto.graph.output[0].type.tensor_type.elem_type if proto.graph.output else 0
+    return _Plan(Path(path), list(input_sets), list(case_names), refs, levels, float(rtol), float(atol),
+                 model_name, opset, "float16" if elem == 10 else "float32")
+
+
+def _judge(plan: _Plan, result: RunResult, runtime_name: str) -> ParityReport:
+    report = ParityReport(str(plan.path), plan.dtype, plan.opset, plan.rtol, plan.atol, runtime=runtime_name)
+    for level in plan.levels:
+        outs = result.outputs.get(level)
+        if outs is None or len(outs) != len(plan.input_sets):
+            raise ValueError(f"{runtime_name}: returned no outputs for optimization level {level!r} "
+                             f"({0 if outs is None else len(outs)} of {len(plan.input_sets)} sets)")
+        for name, x, ref, out in zip(plan.case_names, plan.input_sets, plan.refs, outs):
+            shape = _describe_shape(x)
+            if isinstance(out, RunFailure):
+                report.cases.append(ParityCase(case=name, shape=shape, model=plan.model_name, optimization=level,
+                                               max_abs_error=math.inf, max_rel_error=math.inf, finite=False,
+                                               passed=False, error=out.message))
+                continue
+            if len(out) != len(ref):
+                raise ValueError(f"{plan.path}: the graph has {len(out)} outputs, the module returned {len(ref)}")
+            stats = [_errors(o, r, plan.rtol, plan.atol) for o, r in zip(out, ref)]
+            report.cases.append(ParityCase(
+                case=name, shape=shape, model=plan.model_name, optimization=level,
+                max_abs_error=max(s[0] for s in stats), max_rel_error=max(s[1] for s in stats),
+                finite=all(s[2] for s in stats), passed=all(s[3] for s in stats)))
+    return report
+
+
+def _run_plans(plans: Sequence[_Plan], runtime: ParityRuntime | None, threads: int | None) -> list[ParityReport]:
+    runtime = PythonRuntime() if runtime is None else runtime
+    jobs = [RunJob(p.path, tuple(p.input_sets), p.levels, threads) for p in plans]
+    results = runtime(jobs)
+    if len(results) != len(jobs):
+        raise ValueError(f"{runtime.name}: returned {len(results)} results for {len(jobs)} files")
+    return [_judge(p, r, runtime.name) for p, r in zip(plans, results)]
+
+
 def compare(
     module: nn.Module | Callable[..., Tensor],
     path: str | os.PathLike,
@@ -154,6 +338,7 @@ def compare(
     case_names: Sequence[str] | None = None,
     model_name: str = "",
     threads: int | None = None,
+    runtime: ParityRuntime | None = None,
 ) -> ParityReport:
     """Run an ONNX file in onnxruntime and ``module`` in torch on the same inputs, and compare every output.
 
@@ -167,37 +352,13 @@ def compare(
         case_names: a label per input set (default ``"set 0"``, ...).
         model_name: the model column of the report.
         threads: onnxruntime intra-op threads.
+        runtime: the :class:`ParityRuntime` that runs the file (default: :class:`PythonRuntime`).
 
     Returns:
         :class:`ParityReport`, one case per input set and level.
     """
-    rtol, atol = _check_tolerances(rtol, atol)
-    proto = load(path)
-    opset = {o.domain: o.version for o in proto.opset_import}.get("", 0)
-    if case_names is None:
-        case_names = [f"set {i}" for i in range(len(input_sets))]
-    if len(case_names) != len(input_sets):
-        raise ValueError(f"case_names: expected {len(input_sets)} names, got {len(case_names)}")
-    refs = []
-    with torch.no_grad():
-        for x in input_sets:
-            out = module(**x)
-            refs.append(tuple(out) if isinstance(out, (tuple, list)) else (out,))
-    elem = proto.graph.output[0].type.tensor_type.elem_type if proto.graph.output else 0
-    report = ParityReport(str(path), "float16" if elem == 10 else "float32", opset, float(rtol), float(atol))
-    for level in optimize:
-        sess = session(path, optimize=level, threads=threads)
-        label = {True: "all", False: "disabled"}.get(level, str(level)) if isinstance(level, bool) else str(level)
-        for name, x, ref in zip(case_names, input_sets, refs):
-            outs = list(run(sess, x).values())
-            if len(outs) != len(ref):
-                raise ValueError(f"{path}: the graph has {len(outs)} outputs, the module returned {len(ref)}")
-            stats = [_errors(o, r, rtol, atol) for o, r in zip(outs, ref)]
-            report.cases.append(ParityCase(
-                case=name, shape=_describe_shape(x), model=model_name, optimization=label,
-                max_abs_error=max(s[0] for s in stats), max_rel_error=max(s[1] for s in stats),
-                finite=all(s[2] for s in stats), passed=all(s[3] for s in stats)))
-    return report
+    plan = _plan(module, path, input_sets, rtol, atol, optimize, case_names, model_name)
+    return _run_plans([plan], runtime, threads)[0]
 
 
 # Default validation cases: (name, B, H, W, M, materials, edge_cases).
@@ -257,6 +418,7 @@ def validate(
     lambda_form: str | None = None,
     two_sided: bool | None = None,
     threads: int | None = None,
+    runtime: ParityRuntime | None = None,
 ) -> ParityReport:
     """Check an exported shading graph against torchphong in onnxruntime, on random and edge-case inputs.
 
@@ -276,6 +438,8 @@ def validate(
         optimize: onnxruntime optimization levels to check.
         model, squarings, lambda_form, two_sided: override the file's metadata.
         threads: onnxruntime intra-op threads.
+        runtime: the :class:`ParityRuntime` that runs the file (default: :class:`PythonRuntime`; see
+            :mod:`torchphong.onnx.js_runtime` for onnxruntime-node and onnxruntime-web).
 
     Returns:
         :class:`ParityReport`; ``report.passed`` and ``print(report)``.
@@ -283,7 +447,56 @@ def validate(
     Raises:
         FileNotFoundError, ValueError: a missing, corrupt or truncated file, a graph that is not the shading
             interface, an opset outside :data:`OPSETS`, or inputs of the wrong shape; the message names which.
+        OSError: ``runtime`` is not installed (the message says what to install).
     """
+    plan = _validation_plan(path, shapes=shapes, inputs=inputs, rtol=rtol, atol=atol, seed=seed, optimize=optimize,
+                            model=model, squarings=squarings, lambda_form=lambda_form, two_sided=two_sided)
+    return _run_plans([plan], runtime, threads)[0]
+
+
+def validate_many(
+    paths: Sequence[str | os.PathLike],
+    *,
+    runtime: ParityRuntime | None = None,
+    threads: int | None = None,
+    **options: Any,
+) -> list[ParityReport]:
+    """:func:`validate` for several files, handed to the runtime as one batch (one browser, one node process).
+
+    Args:
+        paths: the ``.onnx`` files.
+        runtime: as for :func:`validate`.
+        threads: runtime intra-op threads.
+        options: the other keywords of :func:`validate` (``shapes``, ``rtol``, ``seed``, ...), for every file.
+
+    Returns:
+        One :class:`ParityReport` per file, in order.
+    """
+    unknown = set(options) - {"shapes", "inputs", "rtol", "atol", "seed", "optimize", "model", "squarings",
+                              "lambda_form", "two_sided"}
+    if unknown:
+        raise TypeError(f"validate_many: unexpected keyword {', '.join(sorted(unknown))}")
+    if isinstance(paths, (str, os.PathLike)) or not paths:
+        raise ValueError(f"paths: expected a non-empty list of .onnx files, got {paths!r}")
+    plans = [_validation_plan(p, **options) for p in paths]
+    return _run_plans(plans, runtime, threads)
+
+
+def _validation_plan(
+    path: str | os.PathLike,
+    *,
+    shapes: Sequence[Sequence[int]] | None = None,
+    inputs: Sequence[Mapping[str, Tensor]] | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    seed: int = 0,
+    optimize: Sequence[bool | str] = (False, True),
+    model: str | None = None,
+    squarings: int | None = None,
+    lambda_form: str | None = None,
+    two_sided: bool | None = None,
+) -> _Plan:
+    """The cases, tolerances and torch references :func:`validate` checks ``path`` on."""
     path = check_path(path)
     proto = load(path)
     info = check_interface(proto, str(path))
@@ -320,5 +533,4 @@ def validate(
                 for i, (_, b, h, w, m, mat, edge) in enumerate(_CASES)]
         names = [c[0] for c in _CASES]
     graph = ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"], opts["two_sided"], info.visibility)
-    return compare(graph, path, sets, rtol=rtol, atol=atol, optimize=optimize, case_names=names,
-                   model_name=_model_label(opts), threads=threads)
+    return _plan(graph, path, sets, rtol, atol, optimize, names, _model_label(opts))
