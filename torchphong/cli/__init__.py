@@ -20,7 +20,7 @@ import torch
 __all__ = ["main", "build_parser"]
 
 # Sub-command modules, in the order ``torchphong --help`` lists them.
-_COMMANDS = ("render", "fit", "export", "check", "demo")
+_COMMANDS = ("render", "fit", "export", "check", "demo", "serve_web")
 
 
 def build_parser() -> argparse.ArgumentParser:

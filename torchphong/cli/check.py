@@ -1,7 +1,10 @@
 """``torchphong check FILE``: run an exported shading graph in onnxruntime against torchphong and print the table.
 
-Exits 0 when every case is within tolerance, 1 when one is not, 2 on bad input (a missing or corrupt file, a
-graph without the shading interface, an unsupported opset).
+``--runtime node`` runs the same cases in onnxruntime-node, ``--runtime web`` in onnxruntime-web (WASM) inside
+headless Chromium; both need ``bash export/web/setup.sh`` once. Exits 0 when every case is within tolerance, 1
+when one is not (a graph the runtime cannot load or run fails, with the runtime's own message), 2 on bad input
+(a missing or corrupt file, a graph without the shading interface, an unsupported opset, a runtime that is not
+installed).
 """
 
 from __future__ import annotations
@@ -34,6 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--atol", type=float, help="absolute tolerance (default: by dtype, 1e-5 for float32)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random test inputs (default: %(default)s)")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
+    p.add_argument("--runtime", choices=("python", "node", "web"), default="python",
+                   help="onnxruntime in Python, onnxruntime-node, or onnxruntime-web in headless Chromium "
+                        "(default: %(default)s)")
+    p.add_argument("--node-modules", metavar="DIR",
+                   help="node_modules folder with onnxruntime-node/-web (default: $TORCHPHONG_WEB_MODULES, "
+                        "else export/web/node_modules)")
     p.add_argument("--json", metavar="OUT", help="also write the report as JSON")
     g = p.add_argument_group("model options", "for files without torchphong metadata (override it otherwise)")
     g.add_argument("--model", choices=MODELS, help="the reflection model the graph computes")
@@ -57,9 +66,14 @@ def onnx_tools():
 def run(args: argparse.Namespace) -> int:
     report_path = check_output_file(args.json, "--json") if args.json else None
     tponnx = onnx_tools()
+    runtime = None
+    if args.runtime != "python" or args.node_modules is not None:
+        from ..onnx import js_runtime
+
+        runtime = js_runtime.runtime(args.runtime, args.node_modules)  # OSError: what to install, exit 2
     report = tponnx.validate(args.file, shapes=args.shapes, rtol=args.rtol, atol=args.atol, seed=args.seed,
                              model=args.model, squarings=args.squarings, lambda_form=args.lambda_form,
-                             threads=args.threads)
+                             threads=args.threads, runtime=runtime)
     print(f"{args.file}:")
     print(report.table())
     if report_path is not None:

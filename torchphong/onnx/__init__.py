@@ -15,7 +15,10 @@ The package, one concept per module:
 - :mod:`~torchphong.onnx.runtime`: :func:`load`, :func:`session`, :func:`run`;
 - :mod:`~torchphong.onnx.feed`: :func:`inputs` (the graph's inputs from ``Lights``, ``Material`` and G-buffer
   tensors), :func:`save_inputs` and :func:`load_inputs` (a ``.npz`` of them);
-- :mod:`~torchphong.onnx.parity`: :func:`compare`, :func:`validate`, :class:`ParityReport`, :data:`TOLERANCES`.
+- :mod:`~torchphong.onnx.parity`: :func:`compare`, :func:`validate`, :func:`validate_many`, :class:`ParityReport`,
+  :data:`TOLERANCES`, and the pluggable runtime (:class:`~torchphong.onnx.parity.ParityRuntime`);
+- :mod:`~torchphong.onnx.js_runtime`: onnxruntime-node and onnxruntime-web (headless Chromium, through
+  :mod:`~torchphong.onnx.cdp` and :mod:`~torchphong.onnx.web_server`) as parity runtimes.
 
 :func:`example_inputs` is :func:`torchphong.testing.example_inputs`, re-exported here. The release set with its
 manifest (every model, opset and dtype) is written by ``export/export_models.py``, outside the library.
@@ -55,7 +58,7 @@ from .interface import (
     check_interface,
     interface_table,
 )
-from .parity import TOLERANCES, ParityCase, ParityReport, compare, validate
+from .parity import TOLERANCES, ParityCase, ParityReport, compare, validate, validate_many
 from .runtime import load, run, session
 
 graph_inputs = inputs
@@ -87,6 +90,7 @@ __all__ = [
     "run",
     "compare",
     "validate",
+    "validate_many",
     "ParityCase",
     "ParityReport",
 ]
