@@ -1,0 +1,285 @@
+"""onnxruntime-web (WASM) in headless Chromium: the parity check (``torchphong check --runtime web``), the live
+page (``export/web/index.html``) against torch, ``torchphong serve-web``, and that no browser or server is left.
+
+These tests need Chromium and ``bash export/web/setup.sh`` (part of the README's test command); without them
+they fail with the install line, never skip. Each test that needs a browser starts one, for all its cases.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torchphong as tp
+from torchphong.cli import main
+from torchphong.cli.serve_web import demo_inputs, page_routes
+from torchphong.onnx import js_runtime, parity
+from torchphong.onnx.cdp import BrowserError, Chromium
+from torchphong.onnx.web_server import Route, serve
+
+pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.xdist_group("web")  # one worker: the exported set is built once
+
+ROOT = Path(__file__).resolve().parents[1]
+tponnx = tp.onnx
+
+EXPORTS = {
+    "phong-17": {"model": "phong", "opset": 17},
+    "blinn-phong-18": {"model": "blinn-phong"},
+    "fast-n2-dot-19": {"model": "phong-fast", "squarings": 2, "lambda_form": "dot", "opset": 19},
+    "fast-n5-difference-20": {"model": "phong-fast", "squarings": 5, "lambda_form": "difference", "opset": 20},
+    "fast-n3-cross-18": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross"},
+    "phong-float16": {"model": "phong", "dtype": torch.float16},
+    "fast-n3-cross-float16": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross", "dtype": torch.float16},
+    "blinn-phong-two-sided": {"model": "blinn-phong", "two_sided": True},
+    "phong-visibility": {"model": "phong", "visibility": True},
+}
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("web")
+    return {name: Path(tponnx.export(root / f"{name}.onnx", **opts)) for name, opts in EXPORTS.items()}
+
+
+@pytest.fixture(scope="module")
+def web() -> js_runtime.WebRuntime:
+    try:
+        return js_runtime.WebRuntime()
+    except OSError as exc:  # a failure, not a skip: CI installs these through the README's test command
+        pytest.fail(f"onnxruntime-web in Chromium is not set up: {exc}")
+
+
+def _group_alive(pgid: int) -> list[int]:
+    """Processes of process group ``pgid`` still running (from /proc, zombies excluded)."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def test_every_model_form_opset_and_dtype_in_one_browser(files, web):
+    reports = tponnx.validate_many(list(files.values()), runtime=web)
+    for name, report in zip(files, reports):
+        assert report.passed, f"{name}\n{report.table()}"
+        assert re.match(r"onnxruntime-web 1\.31\.1 \(WASM, Chrome/\d+", report.runtime), report.runtime
+        assert len(report.cases) == 8 and {c.optimization for c in report.cases} == {"disabled", "all"}
+        assert all(c.finite and not c.error for c in report.cases)
+        if report.dtype == "float32":
+            assert report.max_abs_error <= 5e-6, name  # measured: 4.8e-7 at most, the tolerance's atol is 1e-5
+    assert {r.opset for r in reports} == {17, 18, 19, 20} and {r.dtype for r in reports} == {"float32", "float16"}
+    assert "cross-origin isolated: True" in reports[0].runtime  # the server's COOP/COEP headers took effect
+
+
+def test_dynamic_shapes_and_a_wrong_model(files, web):
+    shapes = [(1, 3, 11, 1), (4, 7, 5, 8), (2, 16, 16, 20), (1, 3, 4, 0)]
+    good, wrong = tponnx.validate_many([files["fast-n5-difference-20"], files["fast-n3-cross-18"]], shapes=shapes,
+                                       runtime=web, model="phong-fast", squarings=5, lambda_form="difference")
+    assert good.passed, good.table()
+    assert {c.shape for c in good.cases} == {"B=1 H=3 W=11 M=1", "B=4 H=7 W=5 M=8", "B=2 H=16 W=16 M=20",
+                                             "B=1 H=3 W=4 M=0"}
+    assert not wrong.passed  # n=3 cross checked as n=5 difference: the web outputs are really compared
+
+
+def test_unloadable_graph_is_a_failure_with_the_runtime_s_error(files, web, tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07" + b"\xff" * 64)
+    x = tponnx.example_inputs(1, 2, 3, 1)
+    good_job = parity.RunJob(files["phong-17"], (x,), ("all",))
+    results = web([parity.RunJob(bad, (x, x), ("disabled", "all")), good_job])
+    failures = results[0].outputs["disabled"] + results[0].outputs["all"]
+    assert all(isinstance(f, parity.RunFailure) for f in failures)
+    assert failures[0].message.startswith("cannot load the graph: ") and len(failures[0].message) > 30
+    assert isinstance(results[1].outputs["all"][0], list)  # the other file still ran, in the same page
+    plan = parity._plan(tponnx.ShadingGraph(), files["phong-17"], [x, x], 1e-4, 1e-5, (False, True), None, "phong")
+    report = parity._judge(plan, results[0], web.name)
+    assert not report.passed and "FAIL (runtime error)" in report.table()
+    assert f"runtime error (ort opt all): {failures[0].message}" in report.table()
+
+
+def test_cli_web_pass_and_missing_chromium(files, tmp_path, monkeypatch, capsys):
+    out_json = tmp_path / "r.json"
+    assert main(["check", str(files["phong-float16"]), "--runtime", "web", "--json", str(out_json)]) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith("PASS: 8/8 cases within rtol 0.002, atol 0.0001 (float16, opset 18)")
+    assert "onnxruntime-web 1.31.1 (WASM" in last and json.loads(out_json.read_text())["passed"]
+    monkeypatch.setenv("PATH", str(tmp_path))  # no chromium on it
+    monkeypatch.delenv(js_runtime.CHROMIUM_ENV, raising=False)
+    assert main(["check", str(files["phong-float16"]), "--runtime", "web"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Chromium is not installed" in err and "bash export/web/setup.sh" in err
+
+
+def test_browser_never_outlives_its_block():
+    with Chromium(js_runtime.find_chromium(), timeout=20) as browser:
+        pid = browser.pid
+        page = browser.open("about:blank")
+        assert browser.evaluate(page, "1 + 1") == 2
+        assert len(_group_alive(pid)) >= 2  # the browser and its helpers, one process group
+        with pytest.raises(BrowserError, match="did not get to"):
+            browser.wait_for(page, "false", timeout=1)
+    deadline = time.monotonic() + 5
+    while _group_alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _group_alive(pid) == []
+
+
+def _srgb8(linear: torch.Tensor) -> np.ndarray:
+    """(1, 3, H, W) linear -> (H, W, 3) 8-bit sRGB, from IEC 61966-2-1 (written here, not the page's code)."""
+    x = linear[0].permute(1, 2, 0).double().clamp(0, 1).numpy()
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return np.floor(s * 255 + 0.5).astype(int)
+
+
+def _torch_render(x: dict, model: str, light: list[float], shininess: float) -> np.ndarray:
+    pos = x["light_position"].clone()
+    pos[:, 0, :3] = torch.tensor(light)
+    lights = tp.Lights(pos, *(x[f"light_{n}"] for n in ("diffuse", "specular", "ambient", "attenuation",
+                                                           "spot_direction", "spot_cos_cutoff", "spot_exponent")))
+    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
+                           torch.full((1, 1, 1, 1), float(shininess)), x["material_emission"])
+    image = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material,
+                     ambient_light=x["ambient_light"], mask=x["mask"], model=model)
+    return _srgb8(image)
+
+
+def _canvas(browser: Chromium, page: str, upload: Path, name: str) -> np.ndarray:
+    """The page's canvas pixels, PUT by the page as raw RGBA bytes (no text encoding)."""
+    w, h = browser.evaluate(page, f"""(async () => {{
+        const c = document.getElementById('canvas');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        const r = await fetch('upload/{name}', {{method: 'PUT', body: d}});
+        if (!r.ok) throw new Error('upload: ' + r.status);
+        return [c.width, c.height]; }})()""")
+    rgba = np.frombuffer((upload / name).read_bytes(), np.uint8).reshape(h, w, 4)
+    return rgba[..., :3].astype(int)
+
+
+def _move(browser: Chromium, page: str, slider: str, value: float, frames: int) -> None:
+    browser.evaluate(page, f"""(() => {{ const e = document.getElementById('{slider}');
+        e.value = '{value}'; e.dispatchEvent(new Event('input')); }})()""")
+    browser.wait_for(page, f"window.tpPage.frames >= {frames} || window.tpPage.error", timeout=60)
+    assert browser.evaluate(page, "window.tpPage.error") is None
+
+
+def test_live_page_shades_like_torch(tmp_path):
+    x = demo_inputs(48, 64)
+    gbuffer = Path(tponnx.save_inputs(tmp_path / "scene.npz", x))
+    models = {"phong": Path(tponnx.export(tmp_path / "phong.onnx", model="phong")),
+              "blinn-phong": Path(tponnx.export(tmp_path / "blinn.onnx", model="blinn-phong"))}
+    upload = tmp_path / "upload"
+    upload.mkdir()
+    with serve(page_routes(models, gbuffer, tmp_path, upload=upload)) as url, \
+            Chromium(js_runtime.find_chromium(), timeout=60) as browser:
+        page = browser.open(f"{url}/")
+        browser.wait_for(page, "window.tpPage && (window.tpPage.frames >= 1 || window.tpPage.error)", timeout=60)
+        assert browser.evaluate(page, "window.tpPage.error") is None
+        first = _canvas(browser, page, upload, "first.rgba")
+        settings = browser.evaluate(page, "window.tpPage.settings")
+        assert settings == {"model": 0, "light": [2, 2, 0], "shininess": 32}  # the G-buffer's light 0, alpha
+        np.testing.assert_allclose(first, _torch_render(x, "phong", [2, 2, 0], 32), atol=1, rtol=0)
+
+        _move(browser, page, "light-x", -1.5, 2)
+        moved = _canvas(browser, page, upload, "moved.rgba")
+        assert browser.evaluate(page, "window.tpPage.settings") == {"model": 0, "light": [-1.5, 2, 0],
+                                                                    "shininess": 32}
+        assert (np.abs(moved - first).max(-1) > 8).mean() > 0.05  # the highlight moved: the canvas changed
+        want = _torch_render(x, "phong", [-1.5, 2, 0], 32)
+        assert np.abs(moved - want).max() <= 1  # 8-bit rounding at most (measured: 1 level on a few pixels)
+
+        _move(browser, page, "shininess", 4, 3)
+        _move(browser, page, "model", 1, 4)
+        blinn = _canvas(browser, page, upload, "blinn.rgba")
+        assert np.abs(blinn - _torch_render(x, "blinn-phong", [-1.5, 2, 0], 4)).max() <= 1
+        assert np.abs(blinn - _torch_render(x, "phong", [-1.5, 2, 0], 4)).max() > 8  # really the other model
+
+
+def _get(url: str) -> tuple[int, dict, bytes]:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status, dict(r.headers), r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, dict(exc.headers), b""
+
+
+def test_serve_web_serves_only_the_page(tmp_path):
+    model = Path(tponnx.export(tmp_path / "p.onnx", model="phong"))
+    gbuffer = Path(tponnx.save_inputs(tmp_path / "g.npz", demo_inputs(8, 8)))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "torchphong", "serve-web", "--port", "0", "--model", str(model),
+                             "--gbuffer", str(gbuffer)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env, cwd=tmp_path)
+    try:
+        line = proc.stdout.readline()
+        url = re.search(r"http://127\.0\.0\.1:\d+", line).group(0)
+        status, headers, body = _get(f"{url}/")
+        assert status == 200 and b"page.mjs" in body
+        assert headers["Cross-Origin-Opener-Policy"] == "same-origin"
+        assert headers["Cross-Origin-Embedder-Policy"] == "require-corp"
+        config = json.loads(_get(f"{url}/config.json")[2])
+        assert config["models"][0]["name"] == "p" and _get(f"{url}/{config['models'][0]['url']}")[2] == \
+            model.read_bytes()
+        assert _get(f"{url}/ort/ort.wasm.min.js")[0] == 200
+        assert _get(f"{url}/ort/ort-wasm-simd-threaded.wasm")[1]["Content-Type"] == "application/wasm"
+        for path in ("/package.json", "/setup.sh", "/ort/../package.json", "/ort/%2e%2e/package.json",
+                     "/ort/../../onnxruntime-node/package.json", "/models/../g.npz", "/node_modules/"):
+            assert _get(url + path)[0] == 404, path
+        put = urllib.request.Request(f"{url}/models/x.bin", data=b"1", method="PUT")
+        with pytest.raises(urllib.error.HTTPError, match="405"):
+            urllib.request.urlopen(put, timeout=10)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0  # SIGTERM stops it as Ctrl-C does
+
+
+def test_serve_web_without_onnxruntime_web(tmp_path, capsys):
+    assert main(["serve-web", "--node-modules", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "onnxruntime-web is not installed" in err and "bash export/web/setup.sh" in err
+
+
+def test_ci_runs_the_readme_test_command():
+    readme = (ROOT / "README.md").read_text()
+    command = re.search(r"Install the test extras and run the tests:\n\n```bash\n(.+)\n```", readme).group(1)
+    assert "bash export/web/setup.sh" in command  # the browser and node pieces are part of the test command
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert ci[ci.index("# README test command:") + 1] == command
+
+
+def test_server_keeps_to_its_folders(tmp_path):
+    inside, outside = tmp_path / "served", tmp_path / "secret.txt"
+    inside.mkdir()
+    (inside / "a.bin").write_bytes(b"\x00\x01")
+    outside.write_text("not for the page")
+    (inside / "link.txt").symlink_to(outside)
+    with serve({"/data/": Route(inside, writable=True)}) as url:
+        assert _get(f"{url}/data/a.bin")[2] == b"\x00\x01"
+        for path in ("/data/../secret.txt", "/data/%2e%2e/secret.txt", "/data/link.txt", "/secret.txt"):
+            assert _get(url + path)[0] == 404, path
+        for name, code in (("b.bin", 201), ("..%2fescape.bin", 400), ("sub/c.bin", 400)):
+            req = urllib.request.Request(f"{url}/data/{name}", data=b"xyz", method="PUT")
+            try:
+                with urllib.request.urlopen(req, timeout=10) as r:
+                    status = r.status
+            except urllib.error.HTTPError as exc:
+                status = exc.code
+            assert status == code, name
+    assert (inside / "b.bin").read_bytes() == b"xyz" and sorted(p.name for p in tmp_path.iterdir()) == \
+        ["secret.txt", "served"]
