@@ -183,7 +183,8 @@ def test_live_page_shades_like_torch(tmp_path):
     x = demo_inputs(48, 64)
     gbuffer = Path(tponnx.save_inputs(tmp_path / "scene.npz", x))
     models = {"phong": Path(tponnx.export(tmp_path / "phong.onnx", model="phong")),
-              "blinn-phong": Path(tponnx.export(tmp_path / "blinn.onnx", model="blinn-phong"))}
+              "blinn-phong": Path(tponnx.export(tmp_path / "blinn.onnx", model="blinn-phong")),
+              "phong float16": Path(tponnx.export(tmp_path / "half.onnx", model="phong", dtype=torch.float16))}
     upload = tmp_path / "upload"
     upload.mkdir()
     with serve(page_routes(models, gbuffer, tmp_path, upload=upload)) as url, \
@@ -202,13 +203,17 @@ def test_live_page_shades_like_torch(tmp_path):
                                                                     "shininess": 32}
         assert (np.abs(moved - first).max(-1) > 8).mean() > 0.05  # the highlight moved: the canvas changed
         want = _torch_render(x, "phong", [-1.5, 2, 0], 32)
-        assert np.abs(moved - want).max() <= 1  # 8-bit rounding at most (measured: 1 level on a few pixels)
+        assert np.abs(moved - want).max() <= 1  # 8-bit rounding at most (measured: identical)
 
         _move(browser, page, "shininess", 4, 3)
         _move(browser, page, "model", 1, 4)
         blinn = _canvas(browser, page, upload, "blinn.rgba")
         assert np.abs(blinn - _torch_render(x, "blinn-phong", [-1.5, 2, 0], 4)).max() <= 1
         assert np.abs(blinn - _torch_render(x, "phong", [-1.5, 2, 0], 4)).max() > 8  # really the other model
+
+        _move(browser, page, "model", 2, 5)  # a float16 export: the page casts its float32 G-buffer
+        half = _canvas(browser, page, upload, "half.rgba")
+        assert np.abs(half - _torch_render(x, "phong", [-1.5, 2, 0], 4)).max() <= 2  # one float16 rounding (measured: 1 level)
 
 
 def _get(url: str) -> tuple[int, dict, bytes]:
@@ -283,3 +288,16 @@ def test_server_keeps_to_its_folders(tmp_path):
             assert status == code, name
     assert (inside / "b.bin").read_bytes() == b"xyz" and sorted(p.name for p in tmp_path.iterdir()) == \
         ["secret.txt", "served"]
+
+
+def test_serve_web_and_check_help_is_plain(capsys):
+    from torchphong.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._group_actions[0])))
+    for command in ("serve-web", "check"):
+        assert all(a.help for a in sub.choices[command]._actions), command
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        text = capsys.readouterr().out
+        assert "``" not in text and ":func:" not in text and "--node-modules" in text
