@@ -213,7 +213,7 @@ def test_live_page_shades_like_torch(tmp_path):
 
         _move(browser, page, "model", 2, 5)  # a float16 export: the page casts its float32 G-buffer
         half = _canvas(browser, page, upload, "half.rgba")
-        assert np.abs(half - _torch_render(x, "phong", [-1.5, 2, 0], 4)).max() <= 2  # one float16 rounding (measured: 1 level)
+        assert np.abs(half - _torch_render(x, "phong", [-1.5, 2, 0], 4)).max() <= 2  # float16 (measured: 1 level)
 
 
 def _get(url: str) -> tuple[int, dict, bytes]:
