@@ -7,8 +7,9 @@ This is what a deployed service does. It never imports torch or torchphong; it n
     python export/run_numpy.py phong.onnx --gbuffer scene.npz --out scene.png
 
 ``--gbuffer`` reads a ``.npz`` with one float32 array per graph input (the 18 names of the interface, see the
-README's ONNX section): ``torchphong render --save-gbuffer scene.npz`` writes one for a mesh scene, and
-``tp.onnx.save_inputs(path, tp.onnx.inputs(...))`` for any. Without it the script builds an analytic sphere
+README's ONNX section, and ``light_visibility`` ``(B, M, H, W)`` for a graph exported with visibility):
+``torchphong render --save-gbuffer scene.npz`` writes one for a mesh scene (``--shadows`` adds the visibility),
+and ``tp.onnx.save_inputs(path, tp.onnx.inputs(...))`` for any. Without it the script builds an analytic sphere
 G-buffer with numpy: normals, positions, a mask, per-pixel material maps, a camera and two lights. The output is
 the graph's linear ``image`` encoded to 8-bit sRGB (a batch side by side), written with Pillow.
 """
@@ -30,6 +31,8 @@ INPUT_NAMES = (
     "material_ambient", "material_diffuse", "material_specular", "material_emission", "material_shininess",
     "ambient_light", "mask",
 )
+# The one optional input: per-light visibility, in graphs exported with visibility=True.
+VISIBILITY = "light_visibility"
 
 
 def sphere_gbuffer(height: int = 96, width: int = 128) -> dict[str, np.ndarray]:
@@ -75,7 +78,8 @@ def load_gbuffer(path: str) -> dict[str, np.ndarray]:
         missing = [n for n in INPUT_NAMES if n not in data.files]
         if missing:
             raise ValueError(f"{path}: not a G-buffer for the shading graph: missing {', '.join(missing)}")
-        return {n: np.ascontiguousarray(data[n]) for n in INPUT_NAMES}
+        names = INPUT_NAMES + ((VISIBILITY,) if VISIBILITY in data.files else ())
+        return {n: np.ascontiguousarray(data[n]) for n in names}
 
 
 def to_srgb8(image: np.ndarray, exposure: float = 1.0) -> np.ndarray:
@@ -89,6 +93,10 @@ def to_srgb8(image: np.ndarray, exposure: float = 1.0) -> np.ndarray:
 def shade(model: str, inputs: dict[str, np.ndarray]) -> np.ndarray:
     """Run the exported graph on CPU; the inputs are cast to the graph's dtype (float32 or float16)."""
     sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+    wanted = {meta.name for meta in sess.get_inputs()}
+    if VISIBILITY in wanted and VISIBILITY not in inputs:
+        raise ValueError(f"{model} takes {VISIBILITY} (B, M, H, W): give a --gbuffer written with it "
+                         "(torchphong render --shadows --save-gbuffer)")
     feed = {}
     for meta in sess.get_inputs():
         dtype = np.float16 if meta.type == "tensor(float16)" else np.float32

@@ -83,6 +83,36 @@ def test_render_gbuffer_end_to_end(tmp_path, model):
     assert reference.astype(int).sum() > 0
 
 
+def test_shadowed_gbuffer_end_to_end(tmp_path):
+    """render --shadows --save-gbuffer, then run_numpy.py on a visibility graph, equals tp.shade with it."""
+    npz = tmp_path / "scene.npz"
+    assert main(["render", "--size", "24", "32", "--shadows", "--quiet", "--out", str(tmp_path / "r.png"),
+                 "--save-gbuffer", str(npz)]) == 0
+    x = tponnx.load_inputs(npz)
+    visibility = x["light_visibility"]
+    assert visibility.shape == (1, 3, 24, 32) and 0 < visibility.mean() < 1  # some pixel-lights are shadowed
+    graph = Path(tponnx.export(str(tmp_path / "vis.onnx"), model="phong", visibility=True))
+    r = run_without_torch(graph, "--gbuffer", npz, "--out", "out.png", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lights = tp.Lights(*(x[f"light_{n}"] for n in ("position", "diffuse", "specular", "ambient", "attenuation",
+                                                       "spot_direction", "spot_cos_cutoff", "spot_exponent")))
+    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
+                           x["material_shininess"], x["material_emission"])
+    kwargs = dict(ambient_light=x["ambient_light"], mask=x["mask"])
+    expected = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material, visibility=visibility,
+                        **kwargs)
+    unshadowed = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material, **kwargs)
+    reference = tp.color.to_uint8(tp.color.to_srgb(expected)[0]).astype(int)
+    lit = tp.color.to_uint8(tp.color.to_srgb(unshadowed)[0]).astype(int)
+    out = png(tmp_path / "out.png")
+    assert np.abs(out - reference).max() <= 1
+    assert np.abs(out - lit).max() > 10  # the shadows are in the picture
+    # A visibility graph with a G-buffer that lacks the visibility: one clear error, not a crash in onnxruntime.
+    np.savez(tmp_path / "plain.npz", **{k: v.numpy() for k, v in x.items() if k != "light_visibility"})
+    r = run_without_torch(graph, "--gbuffer", tmp_path / "plain.npz", cwd=tmp_path)
+    assert r.returncode != 0 and "light_visibility" in r.stderr
+
+
 def test_annotated_compare_and_auto_gain(tmp_path, capsys):
     out = tmp_path / "compare.png"
     assert main(["render", "--size", "48", "64", "--compare", "--views", "2", "--diff-gain", "auto",
