@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -44,3 +46,27 @@ def tol(dtype: torch.dtype) -> dict[str, float]:
 
 def grad_tol(dtype: torch.dtype) -> dict[str, float]:
     return GRAD_TOLERANCES[dtype]
+
+
+# The exported graphs the node and browser parity tests check: every model and lambda form, opsets 17 to 20,
+# float16, two-sided and the visibility input.
+PARITY_EXPORTS = {
+    "phong-17": {"model": "phong", "opset": 17},
+    "blinn-phong-18": {"model": "blinn-phong"},
+    "fast-n2-dot-19": {"model": "phong-fast", "squarings": 2, "lambda_form": "dot", "opset": 19},
+    "fast-n5-difference-20": {"model": "phong-fast", "squarings": 5, "lambda_form": "difference", "opset": 20},
+    "fast-n3-cross-18": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross"},
+    "phong-float16": {"model": "phong", "dtype": torch.float16},
+    "fast-n3-cross-float16": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross", "dtype": torch.float16},
+    "blinn-phong-two-sided": {"model": "blinn-phong", "two_sided": True},
+    "phong-visibility": {"model": "phong", "visibility": True},
+}
+
+
+@pytest.fixture(scope="module")
+def parity_files(tmp_path_factory) -> dict[str, Path]:
+    """:data:`PARITY_EXPORTS` exported once per test module: name -> ``.onnx`` path."""
+    import torchphong.onnx as tponnx
+
+    root = tmp_path_factory.mktemp("exports")
+    return {name: Path(tponnx.export(root / f"{name}.onnx", **opts)) for name, opts in PARITY_EXPORTS.items()}

@@ -24,26 +24,6 @@ pytestmark = pytest.mark.xdist_group("node")  # one worker: the exported set and
 
 tponnx = tp.onnx
 
-# Every model and lambda form, opsets 17 to 20, float16, two-sided and the visibility input.
-EXPORTS = {
-    "phong-17": {"model": "phong", "opset": 17},
-    "blinn-phong-18": {"model": "blinn-phong"},
-    "fast-n2-dot-19": {"model": "phong-fast", "squarings": 2, "lambda_form": "dot", "opset": 19},
-    "fast-n5-difference-20": {"model": "phong-fast", "squarings": 5, "lambda_form": "difference", "opset": 20},
-    "fast-n3-cross-18": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross"},
-    "phong-float16": {"model": "phong", "dtype": torch.float16},
-    "fast-n3-cross-float16": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross", "dtype": torch.float16},
-    "blinn-phong-two-sided": {"model": "blinn-phong", "two_sided": True},
-    "phong-visibility": {"model": "phong", "visibility": True},
-}
-
-
-@pytest.fixture(scope="module")
-def files(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("node")
-    return {name: Path(tponnx.export(root / f"{name}.onnx", **opts)) for name, opts in EXPORTS.items()}
-
-
 @pytest.fixture(scope="module")
 def node() -> js_runtime.NodeRuntime:
     try:
@@ -52,9 +32,9 @@ def node() -> js_runtime.NodeRuntime:
         pytest.fail(f"onnxruntime-node is not set up: {exc}")
 
 
-def test_every_model_form_opset_and_dtype(files, node):
-    reports = tponnx.validate_many(list(files.values()), runtime=node)
-    for name, report in zip(files, reports):
+def test_every_model_form_opset_and_dtype(parity_files, node):
+    reports = tponnx.validate_many(list(parity_files.values()), runtime=node)
+    for name, report in zip(parity_files, reports):
         assert report.passed, f"{name}\n{report.table()}"
         assert report.runtime.startswith("onnxruntime-node 1.31.1")
         assert len(report.cases) == 8 and {c.optimization for c in report.cases} == {"disabled", "all"}
@@ -68,13 +48,13 @@ def test_every_model_form_opset_and_dtype(files, node):
                                                            "phong-fast n=5 difference", "phong-fast n=3 cross"}
 
 
-def test_outputs_are_node_s_own(files, node):
+def test_outputs_are_node_s_own(parity_files, node):
     """The tensors come back from node, as raw bytes: equal to Python onnxruntime's to float32 rounding, and
     in the graph's dtype (float16 for a float16 export)."""
     for name in ("fast-n3-cross-18", "fast-n3-cross-float16"):
         dtype = torch.float16 if "float16" in name else torch.float32
         x = tponnx.example_inputs(2, 6, 5, 4, dtype=dtype, seed=3)
-        job = parity.RunJob(files[name], (x,), ("all",))
+        job = parity.RunJob(parity_files[name], (x,), ("all",))
         got = node([job])[0].outputs["all"][0]
         want = parity.PythonRuntime()([job])[0].outputs["all"][0]
         assert got[0].dtype == dtype and got[0].shape == (2, 3, 6, 5)
@@ -82,9 +62,9 @@ def test_outputs_are_node_s_own(files, node):
         assert got[0].float().abs().max() > 0.1  # not an empty image
 
 
-def test_inputs_cross_as_raw_binaries(tmp_path, files):
+def test_inputs_cross_as_raw_binaries(tmp_path, parity_files):
     x = tponnx.example_inputs(1, 3, 4, 2, dtype=torch.float16)
-    js_runtime._write_cases([parity.RunJob(files["phong-float16"], (x,))], tmp_path, "cpu", None)
+    js_runtime._write_cases([parity.RunJob(parity_files["phong-float16"], (x,))], tmp_path, "cpu", None)
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     spec = {s["name"]: s for s in manifest["jobs"][0]["cases"][0]["inputs"]}
     normal = spec["normal"]
@@ -94,28 +74,28 @@ def test_inputs_cross_as_raw_binaries(tmp_path, files):
     np.testing.assert_array_equal(np.frombuffer(raw, "<f2").reshape(1, 3, 3, 4), x["normal"].numpy())
 
 
-def test_dynamic_shapes(files, node):
+def test_dynamic_shapes(parity_files, node):
     # One session per level runs every shape: B, H, W and M all change between runs.
     shapes = [(1, 3, 11, 1), (4, 7, 5, 8), (2, 16, 16, 20), (1, 3, 4, 0)]
-    report = tponnx.validate(files["blinn-phong-18"], shapes=shapes, runtime=node)
+    report = tponnx.validate(parity_files["blinn-phong-18"], shapes=shapes, runtime=node)
     assert report.passed, report.table()
     assert {c.shape for c in report.cases} == {"B=1 H=3 W=11 M=1", "B=4 H=7 W=5 M=8", "B=2 H=16 W=16 M=20",
                                                "B=1 H=3 W=4 M=0"}
 
 
-def test_no_lights_in_a_batch_is_reported(files, node):
+def test_no_lights_in_a_batch_is_reported(parity_files, node):
     """onnxruntime 1.31.1 (node, web, and Python alike; Python's 1.32.0 is right) returns garbage for M = 0 with
     B >= 2 once its "extended" optimizations run: the check must say so, not pass. If this starts passing, the
     pinned onnxruntime fixed it: update the README's "Deploying" section."""
-    report = tponnx.validate(files["blinn-phong-18"], shapes=[(2, 3, 4, 0), (3, 3, 4, 0)],
+    report = tponnx.validate(parity_files["blinn-phong-18"], shapes=[(2, 3, 4, 0), (3, 3, 4, 0)],
                              optimize=("disabled", "basic", "all"), runtime=node)
     failed = {(c.optimization, c.shape) for c in report.cases if not c.passed}
     assert failed == {("all", "B=2 H=3 W=4 M=0"), ("all", "B=3 H=3 W=4 M=0")}, report.table()
     assert not report.passed and report.table().splitlines()[-1].startswith("FAIL: 4/6 cases")
 
 
-def test_wrong_model_fails(files, node):
-    report = tponnx.validate(files["fast-n3-cross-18"], model="phong", runtime=node)
+def test_wrong_model_fails(parity_files, node):
+    report = tponnx.validate(parity_files["fast-n3-cross-18"], model="phong", runtime=node)
     assert not report.passed and "FAIL" in report.table()
 
 
@@ -129,19 +109,19 @@ class Broken:
         return self.inner([parity.RunJob(self.bad, j.input_sets, j.levels, j.threads) for j in jobs])
 
 
-def test_unloadable_graph_is_a_failure_with_node_s_error(files, node, tmp_path, monkeypatch, capsys):
+def test_unloadable_graph_is_a_failure_with_node_s_error(parity_files, node, tmp_path, monkeypatch, capsys):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"\x08\x07" + b"\xff" * 64)
     monkeypatch.setattr(js_runtime, "runtime", lambda name, modules=None: Broken(node, bad))
-    assert main(["check", str(files["phong-17"]), "--runtime", "node"]) == 1
+    assert main(["check", str(parity_files["phong-17"]), "--runtime", "node"]) == 1
     out = capsys.readouterr().out
     assert "FAIL (runtime error)" in out and "runtime error (ort opt disabled): cannot load the graph: " in out
     assert out.splitlines()[-1].startswith("FAIL: 0/8 cases")
 
 
-def test_cli_pass_and_json(files, tmp_path, capsys):
+def test_cli_pass_and_json(parity_files, tmp_path, capsys):
     report = tmp_path / "r.json"
-    assert main(["check", str(files["fast-n5-difference-20"]), "--runtime", "node", "--json", str(report)]) == 0
+    assert main(["check", str(parity_files["fast-n5-difference-20"]), "--runtime", "node", "--json", str(report)]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[-1].startswith("PASS: 8/8 cases within rtol 0.0001, atol 1e-05 (float32, opset 20)")
     assert "onnxruntime-node 1.31.1" in out[-1]
@@ -149,21 +129,21 @@ def test_cli_pass_and_json(files, tmp_path, capsys):
     assert data["passed"] and data["runtime"].startswith("onnxruntime-node")
 
 
-def test_cli_fail_exits_1(files, capsys):
-    assert main(["check", str(files["phong-17"]), "--runtime", "node", "--model", "blinn-phong"]) == 1
+def test_cli_fail_exits_1(parity_files, capsys):
+    assert main(["check", str(parity_files["phong-17"]), "--runtime", "node", "--model", "blinn-phong"]) == 1
     assert "FAIL" in capsys.readouterr().out
 
 
-def test_missing_node_says_what_to_install(files, tmp_path, monkeypatch, capsys):
+def test_missing_node_says_what_to_install(parity_files, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("PATH", str(tmp_path))  # no node on it
-    assert main(["check", str(files["phong-17"]), "--runtime", "node"]) == 2
+    assert main(["check", str(parity_files["phong-17"]), "--runtime", "node"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "node is not installed" in err and "bash export/web/setup.sh" in err
 
 
-def test_missing_modules_says_what_to_install(files, tmp_path, capsys):
+def test_missing_modules_says_what_to_install(parity_files, tmp_path, capsys):
     assert shutil.which("node")
-    assert main(["check", str(files["phong-17"]), "--runtime", "node", "--node-modules", str(tmp_path)]) == 2
+    assert main(["check", str(parity_files["phong-17"]), "--runtime", "node", "--node-modules", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"onnxruntime-node is not installed (looked in {tmp_path})" in err
     assert "bash export/web/setup.sh" in err

@@ -35,25 +35,6 @@ pytestmark = pytest.mark.xdist_group("web")  # one worker: the exported set is b
 ROOT = Path(__file__).resolve().parents[1]
 tponnx = tp.onnx
 
-EXPORTS = {
-    "phong-17": {"model": "phong", "opset": 17},
-    "blinn-phong-18": {"model": "blinn-phong"},
-    "fast-n2-dot-19": {"model": "phong-fast", "squarings": 2, "lambda_form": "dot", "opset": 19},
-    "fast-n5-difference-20": {"model": "phong-fast", "squarings": 5, "lambda_form": "difference", "opset": 20},
-    "fast-n3-cross-18": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross"},
-    "phong-float16": {"model": "phong", "dtype": torch.float16},
-    "fast-n3-cross-float16": {"model": "phong-fast", "squarings": 3, "lambda_form": "cross", "dtype": torch.float16},
-    "blinn-phong-two-sided": {"model": "blinn-phong", "two_sided": True},
-    "phong-visibility": {"model": "phong", "visibility": True},
-}
-
-
-@pytest.fixture(scope="module")
-def files(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("web")
-    return {name: Path(tponnx.export(root / f"{name}.onnx", **opts)) for name, opts in EXPORTS.items()}
-
-
 @pytest.fixture(scope="module")
 def web() -> js_runtime.WebRuntime:
     try:
@@ -75,9 +56,9 @@ def _group_alive(pgid: int) -> list[int]:
     return alive
 
 
-def test_every_model_form_opset_and_dtype_in_one_browser(files, web):
-    reports = tponnx.validate_many(list(files.values()), runtime=web)
-    for name, report in zip(files, reports):
+def test_every_model_form_opset_and_dtype_in_one_browser(parity_files, web):
+    reports = tponnx.validate_many(list(parity_files.values()), runtime=web)
+    for name, report in zip(parity_files, reports):
         assert report.passed, f"{name}\n{report.table()}"
         assert re.match(r"onnxruntime-web 1\.31\.1 \(WASM, Chrome/\d+", report.runtime), report.runtime
         assert len(report.cases) == 8 and {c.optimization for c in report.cases} == {"disabled", "all"}
@@ -88,41 +69,43 @@ def test_every_model_form_opset_and_dtype_in_one_browser(files, web):
     assert "cross-origin isolated: True" in reports[0].runtime  # the server's COOP/COEP headers took effect
 
 
-def test_dynamic_shapes_and_a_wrong_model(files, web):
+def test_dynamic_shapes_and_a_wrong_model(parity_files, web):
     shapes = [(1, 3, 11, 1), (4, 7, 5, 8), (2, 16, 16, 20), (1, 3, 4, 0)]
-    good, wrong = tponnx.validate_many([files["fast-n5-difference-20"], files["fast-n3-cross-18"]], shapes=shapes,
-                                       runtime=web, model="phong-fast", squarings=5, lambda_form="difference")
+    pair = [parity_files["fast-n5-difference-20"], parity_files["fast-n3-cross-18"]]
+    good, wrong = tponnx.validate_many(pair, shapes=shapes, runtime=web, model="phong-fast", squarings=5,
+                                       lambda_form="difference")
     assert good.passed, good.table()
     assert {c.shape for c in good.cases} == {"B=1 H=3 W=11 M=1", "B=4 H=7 W=5 M=8", "B=2 H=16 W=16 M=20",
                                              "B=1 H=3 W=4 M=0"}
     assert not wrong.passed  # n=3 cross checked as n=5 difference: the web outputs are really compared
 
 
-def test_unloadable_graph_is_a_failure_with_the_runtime_s_error(files, web, tmp_path):
+def test_unloadable_graph_is_a_failure_with_the_runtime_s_error(parity_files, web, tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"\x08\x07" + b"\xff" * 64)
     x = tponnx.example_inputs(1, 2, 3, 1)
-    good_job = parity.RunJob(files["phong-17"], (x,), ("all",))
+    good_job = parity.RunJob(parity_files["phong-17"], (x,), ("all",))
     results = web([parity.RunJob(bad, (x, x), ("disabled", "all")), good_job])
     failures = results[0].outputs["disabled"] + results[0].outputs["all"]
     assert all(isinstance(f, parity.RunFailure) for f in failures)
     assert failures[0].message.startswith("cannot load the graph: ") and len(failures[0].message) > 30
     assert isinstance(results[1].outputs["all"][0], list)  # the other file still ran, in the same page
-    plan = parity._plan(tponnx.ShadingGraph(), files["phong-17"], [x, x], 1e-4, 1e-5, (False, True), None, "phong")
+    plan = parity._plan(tponnx.ShadingGraph(), parity_files["phong-17"], [x, x], 1e-4, 1e-5, (False, True), None,
+                        "phong")
     report = parity._judge(plan, results[0], web.name)
     assert not report.passed and "FAIL (runtime error)" in report.table()
     assert f"runtime error (ort opt all): {failures[0].message}" in report.table()
 
 
-def test_cli_web_pass_and_missing_chromium(files, tmp_path, monkeypatch, capsys):
+def test_cli_web_pass_and_missing_chromium(parity_files, tmp_path, monkeypatch, capsys):
     out_json = tmp_path / "r.json"
-    assert main(["check", str(files["phong-float16"]), "--runtime", "web", "--json", str(out_json)]) == 0
+    assert main(["check", str(parity_files["phong-float16"]), "--runtime", "web", "--json", str(out_json)]) == 0
     last = capsys.readouterr().out.splitlines()[-1]
     assert last.startswith("PASS: 8/8 cases within rtol 0.002, atol 0.0001 (float16, opset 18)")
     assert "onnxruntime-web 1.31.1 (WASM" in last and json.loads(out_json.read_text())["passed"]
     monkeypatch.setenv("PATH", str(tmp_path))  # no chromium on it
     monkeypatch.delenv(js_runtime.CHROMIUM_ENV, raising=False)
-    assert main(["check", str(files["phong-float16"]), "--runtime", "web"]) == 2
+    assert main(["check", str(parity_files["phong-float16"]), "--runtime", "web"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Chromium is not installed" in err and "bash export/web/setup.sh" in err
 
