@@ -579,7 +579,7 @@ class TestFitOptions:
         assert fit_with(image, g, lights, none).optimizer == "lbfgs"
         assert fit_with(image, g, lights, none, loss="l1").optimizer == "adam"  # "auto": Adam for L1
         gs, slights, view, images = stereo_scene(16, k=3)
-        assert tp.fit.recover_normals(images, slights, view, mask=gs.mask, options=none).optimizer == "adam"
+        assert tp.fit.recover_normals(images, slights, view, mask=gs.mask, options=none).optimizer == "lm"
 
     def test_normals_options_equal_keywords(self):
         g, lights, view, images = stereo_scene(16, k=4)
@@ -627,7 +627,7 @@ class TestFitOptions:
                                        steps=options.steps)
             assert str(by_opt.value) == str(by_kw.value)
         assert str(by_opt.value) == "steps: expected >= 0, got -2"
-        with pytest.raises(ValueError, match="optimizer: expected one of 'lbfgs', 'adam', got 'auto'"):
+        with pytest.raises(ValueError, match="optimizer: expected one of 'lm', 'lbfgs', 'adam', got 'auto'"):
             tp.fit.recover_normals(images, lights, view, optimizer="auto")
 
     def test_frozen(self):

@@ -5,8 +5,9 @@ least-squares solve per pixel (Woodham 1980): :math:`I_k / i_k = \rho\, \hat L_k
 observations; then the full Phong model is fitted through :func:`torchphong.shade` (per-pixel normal and
 :math:`k_d`, one :math:`k_s` and :math:`\alpha` per view), so that specular highlights, which the
 Lambertian solve reads as extra diffuse light and turns the normals toward, are explained instead. The
-refinement starts from a highlight-trimmed Lambertian solve, polished per pixel, with the pixels left far from
-their data restarted from other candidates (see :func:`recover_normals`, ``polish``).
+refinement starts from a highlight-trimmed Lambertian solve, polished jointly, with the pixels left far from
+their data restarted from other candidates (see :func:`recover_normals`, ``polish``); by default it is a
+batched Levenberg-Marquardt (the pixels' normals and k_d with the views' k_s and alpha, one step for all).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from .._checks import check_shape, check_tensor
 from .._safe_math import safe_normalize
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, shade, shade_terms
+from ..shading import check_options, check_visibility_values, shade, shade_terms
 from .groups import Grouping
 from .inputs import finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
@@ -40,7 +41,7 @@ from .optimization import (
     run_optimizer,
 )
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
-from .parameterization import from_alpha, from_positive, to_alpha, to_positive
+from .parameterization import POSITIVE_FLOOR, from_alpha, from_positive, to_alpha, to_positive
 
 __all__ = ["NormalFit", "recover_normals"]
 
@@ -98,6 +99,7 @@ def recover_normals(
     alpha_range: tuple[float, float] = (0.5, 1000.0),
     shadow_threshold: float = 0.02,
     polish: int = 20,
+    visibility: Tensor | None = None,
     options: FitOptions | None = None,
     optimizer: str | Unset = UNSET,
     steps: int | None | Unset = UNSET,
@@ -124,27 +126,38 @@ def recover_normals(
         alpha_range: the range of the 1-D search over alpha of the specular start.
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
             and left out of the Lambertian solve.
-        polish: Levenberg-Marquardt iterations of the per-pixel polish of the start (0: none, the refinement
+        polish: iterations of the joint Levenberg-Marquardt polish of the start (0: none, the refinement
             starts from the trimmed Lambertian solve). The start is made in this order:
 
             1. *Trimming*: per pixel, the Lambertian solve leaves out, as it does shadows, the observation
                brightest above its fit when it is more than 2% of the albedo above it, and solves again (twice
                at most, keeping 3 observations or more): a highlight is light a Lambertian surface cannot send.
-            2. *Polish*: with ``k_s`` and alpha of each view held (the variable projection of
-               :func:`~torchphong.fit.fit_material` on the normals given), every pixel's normal is fitted to its
-               own observations by Levenberg-Marquardt in float64, ``k_d`` solved in closed form at each step.
-               Polish and specular start alternate for 3 rounds (the polish holds ``k_s`` and alpha, which
-               are read off the normals).
-            3. *Restarts* (in the second round): a pixel whose residual stays above 9 times the median one plus
-               1e-4 of its own signal is restarted from the other Lambertian solves (all lit observations,
-               each leaving one out) and from rings of turns (6 to 30 degrees, 8 directions) around its polished
-               and trimmed normals, all polished at once with only those pixels rendered (packed into a strip);
-               it keeps the candidate of lowest residual.
+               ``k_s`` and alpha of each view then come from the variable projection of
+               :func:`~torchphong.fit.fit_material` on those normals (a coarse alpha search).
+            2. *Polish*: the batched Levenberg-Marquardt of ``optimizer="lm"`` (below), in float64: every pixel's
+               normal and ``k_d`` and every view's ``k_s`` and alpha in one step.
+            3. *Restarts*: a pixel whose residual stays above 9 times the median one plus 1e-4 of its own signal
+               (a highlight's basin) is restarted from the other Lambertian solves (all lit observations, each
+               leaving one out) and from the best 6 of a dense cap of directions (within 32 degrees, 1.6 apart)
+               around its polished and trimmed normals, screened unpolished; those are polished with ``k_s`` and
+               alpha held, only those pixels rendered (packed into a strip), and it keeps the lowest residual.
+        visibility: ``(B, K, H, W)`` (batch 1 or ``B``) in [0, 1], how much of light ``k`` reaches each pixel of
+            image ``k`` (shadows, as :func:`~torchphong.shade`'s ``visibility``): every render of the fit is
+            shadowed by it, and the Lambertian start leaves out the observations it hides (as detected shadows)
+            and reads the partly hidden ones against the light that reaches them. Default ``None``: all lit.
         options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
             for its fields of the same names (their defaults are those of this function); give either
             ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
-        optimizer: ``"adam"`` (default, ``lr`` 0.01) or ``"lbfgs"`` for the refinement; ``steps`` default 600
-            (Adam) or 150 (L-BFGS); ``steps=0`` returns the start (``start_normal``).
+        optimizer: the refinement: ``"lm"`` (default): batched Levenberg-Marquardt in float64, per pixel the
+            normal (2 degrees of freedom, its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and
+            ``log alpha``, the Jacobian by forward-mode AD through :func:`~torchphong.shading.shade_terms`, the
+            views' unknowns through the Schur complement of the pixels' 5x5 blocks, each pixel and view damped
+            and accepting its step on its own; ``status="converged"`` when the undamped Gauss-Newton step
+            predicts a decrease of at most ``tol`` of the cost and turns no normal (nor moves ``k_s``,
+            ``log alpha``, relative) by more than ``sqrt(tol)``, or the loss reached the rounding floor.
+            ``"lbfgs"`` (strong-Wolfe line search; converged also when its predicted decrease is at most ``tol``
+            of the loss) or ``"adam"`` (``lr`` 0.01) through :func:`~torchphong.shade`. ``steps`` default 100
+            (LM), 150 (L-BFGS) or 600 (Adam); ``steps=0`` returns the start (``start_normal``).
         callback: ``callback(iteration, loss, normal)`` after every iteration (``normal`` ``(B, 3, H, W)``, unit);
             returning True stops.
         steps, lr, tol, progress, checkpoint, checkpoint_every, resume, process_group, nan_policy: as in
@@ -157,7 +170,7 @@ def recover_normals(
 
     Raises:
         ValueError: fewer than 3 lights, lights that are not directional, ``K`` images for another number of
-            lights, NaN observations, unknown options.
+            lights, NaN observations, ``visibility`` of another shape or outside [0, 1], unknown options.
         TypeError: ``options`` together with option keywords.
 
     Example:
@@ -181,15 +194,16 @@ def recover_normals(
         "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
         "process_group": process_group, "nan_policy": nan_policy}).resolve(_DEFAULTS)
     obs = _observations(observed, lights, view_direction, mask, run)
+    per_light = _check_visibility(visibility, observed)
 
     t_init = time.perf_counter()
-    obs, lamb, notes = _lambertian_start(obs, lights, shadow_threshold)
-    views = _views(obs, lights, view_direction, (model, squarings, lambda_form))
+    obs, lamb, notes = _lambertian_start(obs, lights, shadow_threshold, per_light)
+    views = _views(obs, lights, view_direction, (model, squarings, lambda_form), per_light)
     signature = {"shape": list(observed.shape), "model": model, "optimizer": run.optimizer}
     problem = ""
     if run.checkpoint is not None or run.resume is not None:
         problem = fingerprint([obs.target, obs.valid, lights.position, lights.diffuse, lights.specular,
-                               view_direction], obs.sync, obs.target.device)
+                               view_direction, per_light], obs.sync, obs.target.device)
     resume_state = None
     if run.resume is not None:
         batch, _, _, height, width = observed.shape
@@ -198,24 +212,24 @@ def recover_normals(
                  "specular": (per_view, 3), "shininess": (per_view, 1)}
         resume_state = load_checkpoint(run.resume, "normals", signature, problem, {"theta": theta})
     if resume_state is None:
-        theta = _specular_start(views, obs, lamb, alpha_range)
+        # With a polish to follow, a coarse alpha search: the polish solves alpha jointly with the normals.
+        theta = _specular_start(views, obs, lamb, alpha_range, coarse=bool(polish))
         if polish:
-            # k_s and alpha from the Lambertian normals are biased by them: once the normals are restarted and
-            # polished pixel by pixel, the specular start is made again from those.
-            normal = lamb.normal
-            for round_ in range(_ROUNDS):
-                # Stuck pixels are restarted in the second round, once k_s and alpha come from polished normals
-                # (in the first, the biased specular start leaves many pixels above the typical residual).
-                normal, diffuse = _restart_start(views, obs, lamb, theta, polish, normal, restart=round_ == 1)
-                theta = _specular_start(views, obs, lamb._replace(normal=normal, diffuse=diffuse), alpha_range)
+            theta = _joint_polish(views, obs, theta, polish, alpha_range)
+            normal, diffuse = _restart_start(views, obs, lamb, theta, theta["normal"], polish)
+            theta = {**theta, "normal": normal, "diffuse": from_positive(diffuse.double()).to(diffuse.dtype)}
     else:
         theta = {k: v.to(observed.device) for k, v in resume_state["theta"].items()}
     init_seconds = time.perf_counter() - t_init
 
     start_normal = _unit_normals(theta["normal"].detach(), obs.pixels)
     objective = _objective(views, obs, theta)
-    job = Job("normals", "recover_normals", signature, {}, rounding_floor(obs.target, obs.weight, obs.count, obs.sync),
-              obs.rank, resume_state, lambda th: _unit_normals(th["normal"], obs.pixels), problem)
+    floor = rounding_floor(obs.target, obs.weight, obs.count, obs.sync)
+    if run.optimizer == "lm":
+        objective.solver = _LevenbergMarquardtRefinement(views, obs, objective.theta, objective._loss_fn, run.tol,
+                                                         floor, alpha_range)
+    job = Job("normals", "recover_normals", signature, {}, floor, obs.rank, resume_state,
+              lambda th: _unit_normals(th["normal"], obs.pixels), problem)
     setup_seconds = time.perf_counter() - t_start
     outcome = run_optimizer(objective, run, job)
     return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds),
@@ -224,10 +238,11 @@ def recover_normals(
 
 # The phases of recover_normals, in order, and the small structures they hand on.
 
-# Adam, not L-BFGS, by default: with per-pixel normals L-BFGS's line search stalls at the highlights' edges
-# (where the specular gate switches) long before the normals have converged.
-_DEFAULTS = FitDefaults(optimizers=("lbfgs", "adam"), optimizer="adam", steps={"lbfgs": 150, "adam": 600},
-                        lr={"adam": 0.01})
+# The batched Levenberg-Marquardt by default: it solves each pixel's small problem (and the views' k_s and
+# alpha) by Newton-like steps, converging in tens of iterations where Adam takes hundreds; L-BFGS, one
+# quasi-Newton model for all pixels together, stalls at the highlights' edges (where the specular gate switches).
+_DEFAULTS = FitDefaults(optimizers=("lm", "lbfgs", "adam"), optimizer="lm",
+                        steps={"lm": 100, "lbfgs": 150, "adam": 600}, lr={"adam": 0.01})
 
 
 class _Observations(NamedTuple):
@@ -327,19 +342,45 @@ def _check_lights_and_view(observed: Tensor, lights: Lights, view_direction: Ten
     return sync, world, rank
 
 
-def _lambertian_start(obs: _Observations, lights: Lights,
-                      shadow_threshold: float) -> tuple[_Observations, _Lambertian, list[str]]:
+def _check_visibility(visibility: object, observed: Tensor) -> Tensor | None:
+    """``visibility`` ``(B or 1, K, H, W)`` in [0, 1], light ``k``'s share reaching each pixel of image ``k``
+    (as :func:`~torchphong.shade`'s), in the images' dtype and on their device; ``None`` stays ``None``."""
+    if visibility is None:
+        return None
+    batch, k_images, _, height, width = observed.shape
+    if not isinstance(visibility, Tensor):
+        raise TypeError(f"visibility: expected a torch.Tensor or None, got {type(visibility).__name__}")
+    if visibility.dim() != 4 or tuple(visibility.shape[1:]) != (k_images, height, width) or \
+            visibility.shape[0] not in (1, batch):
+        raise ValueError(f"visibility: expected shape ({batch} or 1, {k_images}, {height}, {width}) (B, K = M "
+                         f"lights, H, W), got {tuple(visibility.shape)}")
+    if visibility.device != observed.device:
+        raise ValueError(f"visibility: expected device {observed.device} (that of observed), got {visibility.device}")
+    if visibility.dtype == torch.bool:
+        visibility = visibility.to(observed.dtype)
+    check_tensor(visibility, "visibility")
+    check_visibility_values(visibility)
+    return visibility.to(observed.dtype)
+
+def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: float,
+                      visibility: Tensor | None) -> tuple[_Observations, _Lambertian, list[str]]:
     """The Lambertian least squares (:func:`_lambertian`); the observations narrowed to the pixels it solved,
-    which need 3 lit observations, and the notes on those left out."""
+    which need 3 lit observations, and the notes on those left out. ``visibility`` ``(B, K, H, W)`` or ``None``:
+    an observation the light does not reach is left out of the solve as a shadow is, and one it partly reaches
+    is read against the light that reaches it."""
     n_obs, _, height, width = obs.target.shape
     batch, k_images = n_obs // obs.k_images, obs.k_images
     res = lights.position.expand(batch, k_images, 4)
     direction = safe_normalize(res[..., :3], dim=-1)  # (B, K, 3)
-    intensity = lights.diffuse.expand(batch, k_images, 3)
+    intensity = lights.diffuse.expand(batch, k_images, 3)[..., None, None]  # (B, K, 3, 1, 1)
+    valid = obs.valid.reshape(batch, k_images, 1, height, width)
+    if visibility is not None:
+        reach = visibility.to(intensity.dtype).expand(batch, k_images, height, width)[:, :, None]
+        intensity = intensity * reach
+        valid = valid & (reach > 0)
     with torch.no_grad():
         normal, kd, solved, candidates, plain = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
-                                         obs.valid.reshape(batch, k_images, 1, height, width),
-                                         direction, intensity, shadow_threshold, obs.sync)
+                                                            valid, direction, intensity, shadow_threshold, obs.sync)
     valid_px = obs.pixels & solved
     valid_obs = obs.valid & valid_px.repeat_interleave(k_images, 0)
     count = float(obs.sync(valid_obs.sum().to(torch.float64) * 3))
@@ -353,9 +394,11 @@ def _lambertian_start(obs: _Observations, lights: Lights,
     return narrowed, _Lambertian(normal, kd, candidates, *plain), notes
 
 
-def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str]) -> _Views:
+def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
+           visibility: Tensor | None) -> _Views:
     """The lights split one per observation, the view of each, and the keywords of every render
-    (``shading``: the model, squarings and lambda form)."""
+    (``shading``: the model, squarings and lambda form; ``visibility`` ``(B, K, H, W)``, or ``None``, as each
+    observation's ``(B * K, 1, H, W)``)."""
     n_obs, _, height, width = obs.target.shape
     batch, k_images = n_obs // obs.k_images, obs.k_images
     res = lights.position.expand(batch, k_images, 4)
@@ -366,15 +409,19 @@ def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: 
     position = torch.zeros(1, 3, height, width, dtype=obs.target.dtype, device=obs.target.device)
     model, squarings, lambda_form = shading
     shade_kw = {"view_direction": view, "model": model, "squarings": squarings, "lambda_form": lambda_form,
-                "mask": obs.valid}
+                "mask": obs.valid, "visibility": None}
+    if visibility is not None:
+        shade_kw["visibility"] = visibility.to(obs.target.dtype).expand(batch, k_images, height, width).reshape(
+            n_obs, 1, height, width)
     return _Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
                   Grouping.make("object", batch, k_images, height, width))
 
 
 def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
-                    alpha_range: tuple[float, float]) -> dict[str, Tensor]:
+                    alpha_range: tuple[float, float], coarse: bool = False) -> dict[str, Tensor]:
     """The parameters the refinement starts from: the Lambertian normals and albedo, and k_s, alpha per view by
-    the variable projection of fit_material with those normals held."""
+    the variable projection of fit_material with those normals held (``coarse``: a search of 15 renders instead
+    of 37, for a start the joint polish refines)."""
     dtype, per_view = obs.target.dtype, views.per_view
     target, weight, sync = obs.target, obs.weight, obs.sync
     with torch.no_grad():
@@ -394,7 +441,8 @@ def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
             tables, bases = solve(alpha_rows)
             return residual_per_group(target, weight, bases, groups, tables, per_view, sync)
 
-        alpha, _ = search_alpha(evaluate, per_view.size, alpha_range, device=target.device)
+        search = {"grid": 9, "golden_steps": 4} if coarse else {}
+        alpha, _ = search_alpha(evaluate, per_view.size, alpha_range, device=target.device, **search)
         tables, _ = solve(alpha)
     return {
         "normal": lamb.normal.clone(),
@@ -427,6 +475,8 @@ class _PixelModel:
             self.weight = self.weight * valid
         self.kw = {**views.shade_kw, "mask": valid,
                    "view_direction": views.shade_kw["view_direction"].to(f64)}
+        if views.shade_kw["visibility"] is not None:
+            self.kw["visibility"] = views.shade_kw["visibility"].to(f64).repeat(1, 1, 1, columns)
         self.alpha = views.per_view.gather(to_alpha(theta["shininess"]).to(f64))
         self.specular = views.per_view.gather(to_positive(theta["specular"]).to(f64))
         self.sync = obs.sync
@@ -491,23 +541,273 @@ def _levenberg_marquardt(model: _PixelModel, normal: Tensor, iterations: int,
     return normal, cost, kd
 
 
-# Polish rounds: the polish holds k_s and alpha, which the specular start reads off the normals it is given, so
-# the two alternate (each round halves the alpha bias of the Lambertian start, about; 3 rounds: alpha within 2.5%
-# on the 16x16 reference scene, 0.1% at 64x64).
-_ROUNDS = 3
+class _JointModel:
+    """The Phong model of every pixel and view at once, in float64, and its Jacobian: per pixel the normal (2
+    degrees of freedom, in its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and ``log alpha``.
+
+    Renders go through :func:`~torchphong.shading.shade_terms` (the model of the refinement), the Jacobian by
+    forward-mode AD through it: the diffuse and specular terms are linear in ``k_d`` and ``k_s``, so only the
+    two turns of the normal and ``log alpha`` need a tangent (3, evaluated together by ``vmap``).
+    """
+
+    def __init__(self, views: _Views, obs: _Observations):
+        n_obs = obs.target.shape[0]
+        self.b, self.k = n_obs // obs.k_images, obs.k_images
+        f64 = torch.float64
+        self.target = obs.target.to(f64).unflatten(0, (self.b, self.k))  # (B, K, 3, H, W)
+        self.weight = obs.weight.to(f64).unflatten(0, (self.b, self.k))  # (B, K, 1, H, W)
+        self.lights = views.per_image.to(f64)
+        self.position = views.position.to(f64)
+        self.kw = {**views.shade_kw, "view_direction": views.shade_kw["view_direction"].to(f64)}
+        if self.kw["visibility"] is not None:
+            self.kw["visibility"] = self.kw["visibility"].to(f64)
+        self.pixels = obs.pixels[:, 0]  # (B, H, W)
+        self.sync = obs.sync
+
+    def _terms(self, normal: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B * K, 3, H, W)`` normals and ``(B * K, 1, 1, 1)`` alpha -> diffuse and specular terms of unit
+        ``k_d`` and ``k_s``."""
+        t = shade_terms(normal, self.position, None, self.lights, Material(0.0, 1.0, 1.0, alpha), **self.kw)
+        return t.diffuse, t.specular
+
+    def _per_image(self, normal: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+        return normal.repeat_interleave(self.k, 0), alpha.repeat_interleave(self.k, 0).view(-1, 1, 1, 1)
+
+    def residual(self, p: _JointParams) -> tuple[Tensor, Tensor]:
+        """The weighted residuals ``(B, K, 3, H, W)`` (model minus data) and each pixel's cost ``(B, H, W)``,
+        their sum of squares over all processes."""
+        diffuse, specular = self._terms(*self._per_image(p.normal, p.log_alpha.exp()))
+        e = self._error(p, diffuse.unflatten(0, (self.b, self.k)), specular.unflatten(0, (self.b, self.k)))
+        return e, self.sync((e ** 2).sum((1, 2)))
+
+    def _error(self, p: _JointParams, diffuse: Tensor, specular: Tensor) -> Tensor:
+        model = p.diffuse[:, None] * diffuse + p.specular[:, None, :, None, None] * specular
+        return (model - self.target) * self.weight
+
+    def normal_equations(self, p: _JointParams, t1: Tensor, t2: Tensor) -> tuple[Tensor, ...]:
+        """The Gauss-Newton system at ``p``, in blocks: ``A`` ``(B, H, W, 5, 5)`` and ``g_p`` ``(B, H, W, 5)`` of
+        each pixel (turns along ``t1``, ``t2``, then ``k_d``), ``C`` ``(B, H, W, 5, 4)`` coupling them to the
+        view's ``k_s`` and ``log alpha``, whose own block is ``G`` ``(B, 4, 4)`` and ``g_g`` ``(B, 4)``; and the
+        residuals and costs at ``p``."""
+        b, k = self.b, self.k
+        alpha = p.log_alpha.exp()
+        normal, alpha_img = self._per_image(p.normal, alpha)
+        zero_n, zero_a = torch.zeros_like(normal), torch.zeros_like(alpha_img)
+        tn = torch.stack([t1.repeat_interleave(k, 0), t2.repeat_interleave(k, 0), zero_n])
+        ta = torch.stack([zero_a, zero_a, alpha_img])  # d/d(log alpha) = alpha d/d(alpha)
+
+        def tangent(dn: Tensor, da: Tensor):
+            return torch.func.jvp(self._terms, (normal, alpha_img), (dn, da))
+
+        (diffuse, specular), (d_diffuse, d_specular) = torch.func.vmap(tangent)(tn, ta)
+        diffuse, specular = diffuse[0].unflatten(0, (b, k)), specular[0].unflatten(0, (b, k))
+        d_diffuse, d_specular = d_diffuse.unflatten(1, (b, k)), d_specular.unflatten(1, (b, k))
+        w = self.weight
+        e = self._error(p, diffuse, specular)
+        kd, ks = p.diffuse[:, None], p.specular[:, None, :, None, None]
+        turns = [(kd * d_diffuse[i] + ks * d_specular[i]) * w for i in (0, 1)]  # (B, K, 3, H, W)
+        onehot = torch.eye(3, dtype=e.dtype, device=e.device)[:, None, None, :, None, None]  # (3, 1, 1, 3, 1, 1)
+        per_channel_d = (diffuse * w)[None] * onehot  # k_d of channel c lights channel c only
+        per_channel_s = (specular * w)[None] * onehot
+        h, wd = e.shape[-2:]
+
+        def lay(x: Tensor) -> Tensor:  # (B, K, 3, H, W) -> (B, H, W, K * 3): one row per observed value
+            return x.permute(0, 3, 4, 1, 2).reshape(b, h, wd, k * 3)
+
+        jp = torch.stack([lay(turns[0]), lay(turns[1])] + [lay(x) for x in per_channel_d], -1)  # (B, H, W, 3K, 5)
+        jg = torch.stack([lay(x) for x in per_channel_s] + [lay(ks * d_specular[2] * w)], -1)  # (B, H, W, 3K, 4)
+        ev = lay(e)[..., None]
+        sync = self.sync
+        a, c = sync(jp.mT @ jp), sync(jp.mT @ jg)
+        gp = sync((jp.mT @ ev)[..., 0])
+        g, gg = sync((jg.mT @ jg).sum((1, 2))), sync((jg.mT @ ev)[..., 0].sum((1, 2)))
+        # Pixels not solved have no observations: an identity block and no gradient keep them where they are.
+        off = ~self.pixels[..., None, None]
+        a = torch.where(off, torch.eye(5, dtype=a.dtype, device=a.device), a)
+        return a, gp, c, g, gg, e, sync((e ** 2).sum((1, 2)))
+
+
+class _JointParams(NamedTuple):
+    """The unknowns of :class:`_JointModel` in natural units, float64."""
+
+    normal: Tensor  # (B, 3, H, W) unit
+    diffuse: Tensor  # (B, 3, H, W)
+    specular: Tensor  # (B, 3), per view
+    log_alpha: Tensor  # (B,)
+
+
+def _damped_solve(system: tuple[Tensor, ...], damping: Tensor, view_damping: Tensor,
+                  free_globals: bool) -> tuple[Tensor, Tensor]:
+    """The Levenberg-Marquardt step of the blocked system: each block damped on its diagonal (Marquardt's
+    scaling, ``damping`` ``(B, H, W)`` per pixel, ``view_damping`` ``(B,)`` per view); the view unknowns solved
+    from the Schur complement of the pixel blocks (``(B, 4, 4)``: cheap), then every pixel's from its own 5x5.
+
+    Returns ``(pixel step (B, H, W, 5), view step (B, 4))``.
+    """
+    a, gp, c, g, gg = system[:5]
+    diag = a.diagonal(dim1=-2, dim2=-1)
+    # A ridge of 1e-12 of the largest diagonal keeps the blocks invertible where an unknown is not observed
+    # (a k_d channel no light reaches); its step is then 0, since its gradient is too.
+    ridge = 1e-12 * diag.amax(-1, keepdim=True) + 1e-300
+    damped = a + torch.diag_embed(damping[..., None] * diag + ridge)
+    x = torch.linalg.solve(damped, torch.cat([c, gp[..., None]], -1))  # (B, H, W, 5, 5)
+    xc, xg = x[..., :4], x[..., 4]
+    if free_globals:
+        gdiag = g.diagonal(dim1=-2, dim2=-1)
+        schur = g + torch.diag_embed(view_damping[:, None] * gdiag + 1e-12 * gdiag.amax(-1, keepdim=True) + 1e-300)
+        schur = schur - torch.einsum("bhwij,bhwik->bjk", c, xc)
+        rhs = -(gg - torch.einsum("bhwij,bhwi->bj", c, xg))
+        dg = torch.linalg.solve(schur, rhs[..., None])[..., 0]
+    else:
+        dg = torch.zeros_like(gg)
+    dp = -(xg + torch.einsum("bhwij,bj->bhwi", xc, dg))
+    return dp, dg
+
+
+class _JointSolver:
+    """Batched Levenberg-Marquardt on :class:`_JointModel`: every pixel's normal and ``k_d`` and every view's
+    ``k_s`` and alpha in one step (the view unknowns through the Schur complement), each pixel accepting or
+    rejecting its own part of the step and damping itself, each view likewise for its ``k_s`` and alpha.
+
+    One iteration renders the Jacobian (forward mode) and then the step: all of it; where a view's ``k_s`` and
+    alpha moved, also its pixels' old values under them (a pixel keeps whichever is lower, the view the step if
+    its total fell), and where a view's step is refused, its pixels' steps under its old ``k_s`` and alpha.
+
+    Converged, judged before a step: the decrease the undamped Gauss-Newton step predicts is at most ``tol`` of
+    the cost (plus the rounding floor), and that step turns no normal by more than ``sqrt(tol)`` radians and
+    moves ``k_s`` and ``log alpha`` by at most ``sqrt(tol)`` relative.
+    """
+
+    def __init__(self, model: _JointModel, params: _JointParams, log_alpha_bounds: tuple[float, float],
+                 tol: float, floor: float, free_globals: bool = True):
+        self.model, self.params = model, params
+        self.bounds, self.tol, self.floor, self.free = log_alpha_bounds, tol, floor, free_globals
+
+    def iterate(self, state: dict[str, Tensor]) -> tuple[float, str | None]:
+        """One iteration from ``self.params``; ``state`` holds the damping. Returns the cost (sum of squares,
+        over all processes) before it, and the convergence message when the parameters were converged."""
+        m, p = self.model, self.params
+        if "damping" not in state:
+            state["damping"] = torch.full(m.pixels.shape, 1e-3, dtype=torch.float64, device=m.pixels.device)
+            state["view_damping"] = torch.full((m.b,), 1e-3, dtype=torch.float64, device=m.pixels.device)
+        damping, view_damping = state["damping"], state["view_damping"]
+        t1, t2 = _tangents(p.normal)
+        system = m.normal_equations(p, t1, t2)
+        cost = system[-1]
+        total = float(cost.sum())
+        # The test of convergence: the undamped Gauss-Newton step, from the same blocks.
+        dp0, dg0 = _damped_solve(system, torch.zeros_like(damping), torch.zeros_like(view_damping), self.free)
+        predicted = float(-(system[1] * dp0).sum() - (system[4] * dg0).sum())
+        step = math.sqrt(self.tol)
+        turn = float(dp0[..., :2].norm(dim=-1).max()) if dp0.numel() else 0.0
+        view_move = float(torch.cat([dg0[:, :3].abs() / p.specular.clamp_min(1e-3), dg0[:, 3:].abs()], 1).max())
+        if predicted <= self.tol * total + self.floor and turn <= step and view_move <= step:
+            return total, (f"Levenberg-Marquardt converged: the Gauss-Newton step predicts a decrease of "
+                           f"{predicted / max(total, 1e-300):.1e} of the cost (tol {self.tol:g}) and turns no "
+                           f"normal by more than {turn:.1e} rad")
+        dp, dg = _damped_solve(system, damping, view_damping, self.free)
+        trial = self._apply(p, dp, dg, t1, t2)
+        _, c_trial = m.residual(trial)
+        if self.free:
+            hold = p._replace(specular=trial.specular, log_alpha=trial.log_alpha)
+            _, c_hold = m.residual(hold)
+            take_new = c_trial < c_hold
+            view_ok = torch.where(take_new, c_trial, c_hold).sum((1, 2)) < cost.sum((1, 2))
+            take = take_new
+            if not bool(view_ok.all()):
+                # A view whose k_s and alpha step raised its cost keeps them; its pixels' steps are judged under them.
+                _, c_own = m.residual(trial._replace(specular=p.specular, log_alpha=p.log_alpha))
+                take = torch.where(view_ok[:, None, None], take_new, c_own < cost)
+            specular = torch.where(view_ok[:, None], trial.specular, p.specular)
+            log_alpha = torch.where(view_ok, trial.log_alpha, p.log_alpha)
+            state["view_damping"] = torch.where(view_ok, view_damping * 0.3, view_damping * 10).clamp(1e-9, 1e9)
+        else:
+            take, specular, log_alpha = c_trial < cost, p.specular, p.log_alpha
+        take = take & m.pixels
+        self.params = _JointParams(torch.where(take[:, None], trial.normal, p.normal),
+                                   torch.where(take[:, None], trial.diffuse, p.diffuse), specular, log_alpha)
+        state["damping"] = torch.where(take, damping * 0.3, damping * 10).clamp(1e-9, 1e9)
+        return total, None
+
+    def _apply(self, p: _JointParams, dp: Tensor, dg: Tensor, t1: Tensor, t2: Tensor) -> _JointParams:
+        du, dv = dp[..., 0], dp[..., 1]
+        # Turns of more than 0.3 rad are cut: the model is far from linear over such turns.
+        scale = (0.3 / torch.sqrt(du ** 2 + dv ** 2).clamp_min(1e-300)).clamp_max(1.0)
+        normal = safe_normalize(p.normal + (scale * du)[:, None] * t1 + (scale * dv)[:, None] * t2, dim=1)
+        diffuse = (p.diffuse + dp[..., 2:].permute(0, 3, 1, 2)).clamp_min(POSITIVE_FLOOR)
+        specular = (p.specular + dg[:, :3]).clamp_min(POSITIVE_FLOOR)
+        # log alpha moves by at most 0.5 a step (a factor 1.65), within the search range of the specular start.
+        log_alpha = (p.log_alpha + dg[:, 3].clamp(-0.5, 0.5)).clamp(*self.bounds)
+        return _JointParams(normal, diffuse, specular, log_alpha)
+
+
+def _joint_params(theta: Mapping[str, Tensor]) -> _JointParams:
+    """The refinement's parameters (unconstrained, the images' dtype) as :class:`_JointParams`."""
+    f64 = torch.float64
+    return _JointParams(safe_normalize(theta["normal"].detach().to(f64), dim=1),
+                        to_positive(theta["diffuse"].detach().to(f64)),
+                        to_positive(theta["specular"].detach().to(f64)),
+                        theta["shininess"].detach().to(f64)[:, 0])
+
+
+def _theta_of(p: _JointParams, dtype: torch.dtype) -> dict[str, Tensor]:
+    """:class:`_JointParams` -> the refinement's parameters (the inverse of :func:`_joint_params`)."""
+    return {"normal": p.normal.to(dtype), "diffuse": from_positive(p.diffuse).to(dtype),
+            "specular": from_positive(p.specular).to(dtype), "shininess": p.log_alpha[:, None].to(dtype)}
+
+
+def _log_alpha_bounds(alpha_range: tuple[float, float]) -> tuple[float, float]:
+    return math.log(alpha_range[0]), math.log(alpha_range[1])
+
+
+def _joint_polish(views: _Views, obs: _Observations, theta: dict[str, Tensor], iterations: int,
+                  alpha_range: tuple[float, float]) -> dict[str, Tensor]:
+    """``iterations`` of :class:`_JointSolver` from ``theta`` (fewer when it converges): the polish of the start."""
+    with torch.no_grad():
+        solver = _JointSolver(_JointModel(views, obs), _joint_params(theta), _log_alpha_bounds(alpha_range),
+                              tol=1e-12, floor=0.0)
+        state: dict[str, Tensor] = {}
+        for _ in range(iterations):
+            if solver.iterate(state)[1] is not None:
+                break
+    return _theta_of(solver.params, obs.target.dtype)
+
+
+class _LevenbergMarquardtRefinement:
+    """The refinement by :class:`_JointSolver` (optimizer ``"lm"``) as a :class:`~.optimization.Solver`: it reads
+    the parameters of ``theta`` once, iterates in float64 and writes them back after every step."""
+
+    def __init__(self, views: _Views, obs: _Observations, theta: Mapping[str, Tensor], loss_fn, tol: float,
+                 floor: float, alpha_range: tuple[float, float]):
+        self.theta, self.loss_fn = theta, loss_fn
+        self.model = _JointModel(views, obs)
+        self.tol, self.floor, self.bounds = tol, floor * obs.count, _log_alpha_bounds(alpha_range)
+        self.solver: _JointSolver | None = None
+
+    def step(self, state: dict[str, Tensor]) -> tuple[Tensor, str | None]:
+        # The loss reported is the refinement's own (the images' dtype), that of every optimiser.
+        loss = self.loss_fn(self.theta)[1]
+        if self.solver is None:
+            self.solver = _JointSolver(self.model, _joint_params(self.theta), self.bounds, self.tol, self.floor)
+        _, message = self.solver.iterate(state)
+        if message is None:
+            for name, value in _theta_of(self.solver.params, self.theta["normal"].dtype).items():
+                self.theta[name].copy_(value)
+        return loss, message
 
 
 def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
-                   iterations: int, start: Tensor, restart: bool) -> tuple[Tensor, Tensor]:
-    """The normal each pixel starts the refinement from: among the Lambertian candidates the one the Phong model
-    (``k_s`` and alpha of ``theta`` held) explains best, then polished by :func:`_levenberg_marquardt`.
+                   start: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
+    """The normal each pixel starts the refinement from: its polished ``start``, or for a pixel left far from its
+    data, the best of many candidates (:func:`_restart_stuck`, each polished by ``iterations`` of
+    :func:`_levenberg_marquardt` with ``k_s`` and alpha of ``theta`` held); ``k_d`` in closed form.
 
     Returns ``(normal, diffuse)`` ``(B, 3, H, W)``, in the images' dtype.
     """
     dtype = obs.target.dtype
-    b, c, _, h, w = lamb.candidates.shape
+    b = lamb.candidates.shape[0]
     with torch.no_grad():
-        normal, cost, kd = _levenberg_marquardt(_PixelModel(views, obs, theta, 1), start.double(), iterations)
+        normal, cost, kd = _levenberg_marquardt(_PixelModel(views, obs, theta, 1), start.double(), 0)
         # A pixel left far from its data (its cost far above the typical one: a basin of the highlight) is
         # restarted from every candidate, all of them polished side by side, and keeps the best. The costs are
         # summed over processes, so every process restarts the same pixels.
@@ -515,17 +815,30 @@ def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
         typical = cost[inside].median() if bool(inside.any()) else cost.new_zeros(())
         signal = obs.sync((obs.target.double() ** 2).unflatten(0, (b, -1)).sum((1, 2)))
         stuck = inside & (cost > 9 * typical + 1e-4 * signal)
-        if restart and bool(stuck.any()):
+        if bool(stuck.any()):
             normal, kd = _restart_stuck(views, obs, lamb, theta, iterations, stuck, normal, kd)
         normal = torch.where(obs.pixels, normal, 0.0)
     return normal.to(dtype), kd.to(dtype)
 
 
-# The rings of extra starts around a stuck pixel's own candidates: turns of these angles (degrees) in
-# ``_RING_DIRECTIONS`` directions of the tangent plane (where two highlights, or a highlight and a shadow edge,
-# bias every Lambertian solve the same way, none of them lies in the right basin).
-_RING_ANGLES = (6.0, 12.0, 20.0, 30.0)
-_RING_DIRECTIONS = 8
+# The dense cap screened around a stuck pixel's normals: directions within _CAP_DEGREES of the centre, about
+# _CAP_SPACING degrees apart (a Fibonacci spiral, even in area); _SCREEN_KEEP of the best are polished. The
+# screen renders at most _SCREEN_PIXELS pixels at a time.
+_CAP_DEGREES = 32.0
+_CAP_SPACING = 1.6
+_SCREEN_KEEP = 6
+_SCREEN_PIXELS = 1 << 16
+
+
+def _cap_directions(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(D, 3)`` unit vectors within ``_CAP_DEGREES`` of ``+z``, evenly spread over the cap's area."""
+    top = 1 - math.cos(math.radians(_CAP_DEGREES))  # the cap's height: its area is 2 pi top
+    count = max(1, round(2 * math.pi * top / math.radians(_CAP_SPACING) ** 2))
+    i = torch.arange(count, dtype=dtype, device=device) + 0.5
+    z = 1 - top * i / count
+    phi = i * math.pi * (3 - math.sqrt(5))  # the golden angle
+    r = torch.sqrt((1 - z ** 2).clamp_min(0))
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
 
 
 def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
@@ -534,7 +847,8 @@ def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
 
     Only the stuck pixels are rendered: they are packed into a ``(B, 3, 1, P)`` strip (``P`` the most stuck
     pixels of a view, the shorter views padded with pixels left out), and their candidates laid side by side
-    along it: the Lambertian ones, the polished normal, and rings of turns around both.
+    along it: the Lambertian ones, the polished normal, and the best of a dense cap of directions around both
+    (screened unpolished), all polished.
     """
     b, c0, _, h, w = lamb.candidates.shape
     k = obs.k_images
@@ -552,17 +866,32 @@ def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
     strip_valid = pack(obs.valid, k) & real.repeat_interleave(k, 0)[:, None, None]
     strip = obs._replace(target=pack(obs.target, k), weight=strip_valid.to(obs.weight.dtype), valid=strip_valid,
                          pixels=real[:, None, None])
-    strip_views = views._replace(position=views.position[..., :1, :1].expand(1, 3, 1, p))
+    strip_kw = views.shade_kw
+    if strip_kw["visibility"] is not None:
+        strip_kw = {**strip_kw, "visibility": pack(strip_kw["visibility"], k)}
+    strip_views = views._replace(position=views.position[..., :1, :1].expand(1, 3, 1, p), shade_kw=strip_kw)
     own = pack(normal, 1)  # (B, 3, 1, P)
     starts = [own] + [pack(lamb.candidates[:, j].double(), 1) for j in range(c0)]
+    # Screen a dense cap of directions around the pixel's own normal and its trimmed Lambertian one, unpolished
+    # (one render of every direction, in chunks); the best few join the starts. A highlight's basin can be a
+    # few degrees wide (alpha 50: the lobe falls off within ~4 degrees of turn), narrower than any sparse ring.
+    cap = _cap_directions(own.dtype, own.device)  # (D, 3) in the (t1, t2, n) frame
+    screened = []
     for centre in (own, starts[1]):
         t1, t2 = _tangents(centre)
-        for angle in _RING_ANGLES:
-            a = math.radians(angle)
-            for j in range(_RING_DIRECTIONS):
-                phi = 2 * math.pi * j / _RING_DIRECTIONS
-                turn = math.sin(a) * (math.cos(phi) * t1 + math.sin(phi) * t2)
-                starts.append(safe_normalize(math.cos(a) * centre + turn, dim=1))
+        screened += [cap[j, 0] * t1 + cap[j, 1] * t2 + cap[j, 2] * centre for j in range(cap.shape[0])]
+    chunk = max(1, _SCREEN_PIXELS // max(p, 1))
+    costs = []
+    for i in range(0, len(screened), chunk):
+        part = screened[i:i + chunk]
+        model = _PixelModel(strip_views, strip, theta, len(part), real[:, None].repeat(1, 1, len(part)))
+        costs.append(model(torch.cat(part, -1))[1].reshape(b, len(part), p))
+    costs = torch.where(real[:, None], torch.cat(costs, 1), math.inf)  # (B, D, P)
+    best_screened = costs.topk(_SCREEN_KEEP, dim=1, largest=False).indices  # (B, KEEP, P)
+    every = torch.stack(screened, 1)[:, :, :, 0]  # (B, D, 3, P)
+    for j in range(_SCREEN_KEEP):
+        pick = best_screened[:, j][:, None, None].expand(b, 1, 3, p)
+        starts.append(every.gather(1, pick)[:, 0, :, None])
     c = len(starts)
     side_by_side = torch.cat(starts, -1)  # (B, 3, 1, C * P)
     model = _PixelModel(strip_views, strip, theta, c, real[:, None].repeat(1, 1, c))
@@ -625,7 +954,7 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
 
     Args:
         observed: ``(B, K, 3, H, W)``; valid: ``(B, K, 1, H, W)`` bool; direction: ``(B, K, 3)`` unit;
-        intensity: ``(B, K, 3)`` diffuse intensities.
+        intensity: ``(B, K, 3, 1, 1)`` or ``(B, K, 3, H, W)`` the diffuse intensities reaching each pixel.
 
     Returns:
         ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W), candidates (B, C, 3, H, W), (normal,
@@ -634,7 +963,7 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     """
     b, k, _, h, w = observed.shape
     y = observed.double()
-    inten = intensity.double()[..., None, None]  # (B, K, 3, 1, 1)
+    inten = intensity.double()
     lit_channels = inten > 0
     ratio = torch.where(lit_channels, y / torch.where(lit_channels, inten, 1.0), 0.0)
     grey = ratio.sum(2) / lit_channels.sum(2).clamp_min(1)  # (B, K, H, W): rho L.N, rho the mean albedo

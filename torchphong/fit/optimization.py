@@ -1,4 +1,5 @@
-"""The refinement loop shared by every fit: Adam or L-BFGS, progress bar, NaN guard, checkpoints, DDP.
+"""The refinement loop shared by every fit: Adam, L-BFGS or a fit's own solver (the batched Levenberg-Marquardt of
+``recover_normals``), progress bar, NaN guard, checkpoints, DDP.
 
 The fitted quantities live in a small ``nn.Module`` whose ``forward`` renders through the shading layer and
 returns the loss. With a ``torch.distributed`` process group the module is wrapped in
@@ -20,7 +21,7 @@ import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import torch
 from torch import Tensor, nn
@@ -30,8 +31,8 @@ from .._paths import check_output_file
 if TYPE_CHECKING:
     from .options import FitOptions
 
-__all__ = ["Objective", "Outcome", "Job", "run_optimizer", "load_checkpoint", "check_checkpoint_files", "fingerprint",
-           "make_sync", "rounding_floor"]
+__all__ = ["Objective", "Outcome", "Job", "Solver", "run_optimizer", "load_checkpoint", "check_checkpoint_files",
+           "fingerprint", "make_sync", "rounding_floor"]
 
 # /2: with the problem's fingerprint and the best parameters (/1 files are refused with their own message).
 CHECKPOINT_FORMAT = "torchphong.fit/2"
@@ -62,15 +63,44 @@ def rounding_floor(target: Tensor, weight: Tensor, count: float, sync: Callable[
     return (100 * eps) ** 2 * mean_sq
 
 
+class Solver(Protocol):
+    """A fit's own iteration (optimizer ``"lm"``): run by :func:`run_optimizer` like a torch optimiser.
+
+    ``step(state)`` advances the parameters one iteration in place and returns the loss of the parameters it
+    started from (as ``loss_fn``'s ``total`` computes it) and, when those were converged by its own test, the
+    message saying so (the step then leaves them as they are). ``state`` is a dict of tensors the solver keeps
+    between iterations (e.g. its damping), empty at the start; it is checkpointed and restored with the fit.
+    """
+
+    def step(self, state: dict[str, Tensor]) -> tuple[Tensor, str | None]: ...
+
+
+class _SolverStep(torch.optim.Optimizer):
+    """A :class:`Solver` behind the interface of a torch optimiser, so that the loop, checkpoints and resume treat
+    it as they treat Adam and L-BFGS; its state lives in the optimiser's state of the first parameter."""
+
+    def __init__(self, params, solver: Solver):
+        super().__init__(params, {})
+        self.solver = solver
+        self.converged: str | None = None
+
+    @torch.no_grad()
+    def step(self, closure=None) -> Tensor:  # noqa: ARG002  (the solver evaluates its own model, not the closure)
+        loss, self.converged = self.solver.step(self.state[self.param_groups[0]["params"][0]])
+        return loss
+
+
 class Objective(nn.Module):
     """The fitted quantities (``theta``, unconstrained) and the function that turns them into a loss.
 
     ``loss_fn(theta)`` returns ``(local, total)``: ``local`` is this process's share, to differentiate,
-    ``total`` the (detached) loss over all processes.
+    ``total`` the (detached) loss over all processes. ``solver``: the fit's own iteration, for ``"lm"``.
     """
 
-    def __init__(self, theta: dict[str, Tensor], loss_fn: Callable[[nn.ParameterDict], tuple[Tensor, Tensor]]):
+    def __init__(self, theta: dict[str, Tensor], loss_fn: Callable[[nn.ParameterDict], tuple[Tensor, Tensor]],
+                 solver: Solver | None = None):
         super().__init__()
+        self.solver = solver
         # Contiguous copies: L-BFGS flattens gradients with .view(-1).
         self.theta = nn.ParameterDict({k: nn.Parameter(v.detach().clone(memory_format=torch.contiguous_format))
                                        for k, v in theta.items()})
@@ -104,7 +134,11 @@ def _finite(values: dict[str, Tensor]) -> bool:
     return all(bool(torch.isfinite(v).all()) for v in values.values())
 
 
-def _make_optimizer(name: str, params, lr: float | None) -> torch.optim.Optimizer:
+def _make_optimizer(name: str, params, lr: float | None, solver: Solver | None = None) -> torch.optim.Optimizer:
+    if name == "lm":
+        if solver is None:
+            raise ValueError("optimizer: 'lm' is the batched Levenberg-Marquardt of recover_normals; this fit has none")
+        return _SolverStep(params, solver)
     if name == "lbfgs":
         # Our own stopping rule decides; L-BFGS's absolute tolerances would stop at the tiny losses of
         # noise-free fits before the parameters have converged. max_eval: with max_iter=1 torch's default
@@ -374,7 +408,7 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
     model: nn.Module = objective
     if options.process_group is not None:
         model = nn.parallel.DistributedDataParallel(objective, process_group=options.process_group)
-    opt = _make_optimizer(options.optimizer, list(objective.theta.values()), options.lr)
+    opt = _make_optimizer(options.optimizer, list(objective.theta.values()), options.lr, objective.solver)
     best = _Best()
     if job.resume_state is not None:
         best = _restore(job.resume_state, objective, opt, outcome, options.resume)
@@ -419,7 +453,7 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
                 outcome.status, outcome.message = "callback", "stopped by the callback"
                 break
             quiet = quiet + 1 if prev is not None and abs(prev - loss) <= options.tol * max(abs(prev), 1e-300) else 0
-            if _converged(outcome, loss, job.floor, quiet, options.tol):
+            if _converged(outcome, loss, job.floor, quiet, options.tol, _own_test(opt, loss, options.tol)):
                 break
         resumable = _finish(objective, outcome, best, nan_loss)
         if outcome.status == "max_steps":
@@ -477,7 +511,7 @@ def _finite_state(opt: torch.optim.Optimizer, options: FitOptions) -> dict:
     if all(bool(torch.isfinite(t).all()) for t in tensors):
         return state
     params = [p.detach().clone() for group in opt.param_groups for p in group["params"]]
-    return _make_optimizer(options.optimizer, params, options.lr).state_dict()
+    return _make_optimizer(options.optimizer, params, options.lr, getattr(opt, "solver", None)).state_dict()
 
 
 def _restore(state: dict, objective: Objective, opt: torch.optim.Optimizer, outcome: Outcome,
@@ -540,14 +574,42 @@ def _iteration_callback(user: Callable[..., bool | None] | None, objective: Obje
     return callback
 
 
-def _converged(outcome: Outcome, loss: float, floor: float, quiet: int, tol: float) -> bool:
-    """Whether to stop after an iteration: the loss reached the rounding floor, or it was ``quiet`` (changed by at
-    most ``tol``) 3 iterations in a row; says why in ``outcome``."""
+def _own_test(opt: torch.optim.Optimizer, loss: float, tol: float) -> tuple[bool, str | None]:
+    """The optimiser's own convergence test after a step: ``(whether the loss rule applies, message if met)``.
+
+    A :class:`Solver` judges itself (its test replaces the loss rule: a loss unchanged because every step was
+    rejected is a stall, not convergence). L-BFGS: converged when the decrease its quasi-Newton model predicts
+    for the step it took, ``-g.d`` (``d = -H g``, ``H`` from the curvature pairs), is at most ``tol`` of the loss:
+    the gradient measured in the metric of the curvature seen, which does not depend on how the loss is scaled.
+    Its first step (``H`` the identity) is never judged so.
+    """
+    if isinstance(opt, _SolverStep):
+        return False, opt.converged
+    if isinstance(opt, torch.optim.LBFGS):
+        state = opt.state[opt.param_groups[0]["params"][0]]
+        d, g = state.get("d"), state.get("prev_flat_grad")
+        if d is not None and g is not None and state.get("n_iter", 0) > 1:
+            predicted = -float(g.double().dot(d.double()))
+            if 0 <= predicted <= tol * abs(loss):
+                return True, (f"L-BFGS's predicted decrease {predicted:.2e} is at most {tol:g} of the loss "
+                              f"(gradient tolerance)")
+    return True, None
+
+
+def _converged(outcome: Outcome, loss: float, floor: float, quiet: int, tol: float,
+               own: tuple[bool, str | None] = (True, None)) -> bool:
+    """Whether to stop after an iteration: the loss reached the rounding floor, the optimiser's own test was met
+    (:func:`_own_test`), or, where the loss rule applies, the loss was ``quiet`` (changed by at most ``tol``) 3
+    iterations in a row; says why in ``outcome``."""
+    loss_rule, message = own
     if loss <= floor:
         outcome.status = "converged"
         outcome.message = f"loss {loss:.3e} reached the rounding floor of the data type ({floor:.1e})"
         return True
-    if quiet >= 3:
+    if message is not None:
+        outcome.status, outcome.message = "converged", message
+        return True
+    if loss_rule and quiet >= 3:
         outcome.status = "converged"
         # (for L-BFGS this includes a stalled line search, which finds no decrease either)
         outcome.message = f"loss changed by at most {tol:g} (relative) in 3 iterations"
