@@ -428,6 +428,32 @@ def stereo_scene(size, noise=0.0, k=8, seed=0):
     return g, lights, view, images
 
 
+def random_light_scene(size, seed, noise=0.0, visibility=None):
+    """Issue 12's case: 8 directional lights at random directions (azimuth uniform, elevation 30-75 degrees,
+    seeded), alpha 50, k_s 0.5, k_d (0.6, 0.5, 0.4); ``visibility`` ``(1, 8, H, W)`` shadows the renders."""
+    gen = torch.Generator().manual_seed(seed)
+    az = torch.rand(8, generator=gen, dtype=torch.float64) * 2 * math.pi
+    el = torch.deg2rad(30 + 45 * torch.rand(8, generator=gen, dtype=torch.float64))
+    dirs = torch.stack([torch.cos(az) * torch.cos(el), torch.sin(az) * torch.cos(el), torch.sin(el)], -1)
+    dirs = dirs[None].float()
+    g = sphere_gbuffer(size, size)
+    true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+    view = torch.tensor([[0.0, 0.0, 1.0]])
+    images = torch.stack([tp.shade(g.normal, g.position, None, tp.Lights.directional(
+        dirs[:, i:i + 1], torch.ones(1, 1, 3), torch.ones(1, 1, 3)), true, view_direction=view, mask=g.mask,
+        visibility=None if visibility is None else visibility[:, i:i + 1]) for i in range(8)], 1)
+    if noise:
+        images = images + noise * torch.randn(images.shape, generator=torch.Generator().manual_seed(100 + seed))
+    return g, tp.Lights.directional(dirs, torch.ones(1, 8, 3), torch.ones(1, 8, 3)), view, images
+
+
+def error_stats(r, g, normal=None):
+    """(mean, p99, max) angular error in degrees of ``normal`` (default ``r.normal``) over the solved pixels."""
+    normal = r.normal if normal is None else normal
+    err = torch.rad2deg(torch.acos((normal * g.normal).sum(1).clamp(-1, 1)))[r.solved[:, 0]].double()
+    return float(err.mean()), float(torch.quantile(err, 0.99)), float(err.max())
+
+
 def angular_error(a, b, mask):
     cos = (a * b).sum(1).clamp(-1, 1)
     return float(torch.rad2deg(torch.acos(cos))[mask[:, 0]].mean())
@@ -472,30 +498,87 @@ class TestRecoverNormals:
         assert float(kd_err.max()) < 3e-3
         assert r.final_loss < 5e-7
 
-    @pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+    @pytest.mark.parametrize("optimizer", ["lm", "adam", "lbfgs"])
     @pytest.mark.parametrize("seed", [0, 1])
     def test_random_lights_no_stuck_pixels(self, seed, optimizer):
         # Issue 12: 8 directional lights at random directions (seeded, not chosen), alpha 50, k_s 0.5, noise-free.
         # Seeds 0 and 1 left single pixels 8-12 degrees off before the restarts from rings of candidates (the
         # issue's 96x96 case: p99 29.8, max 39.9 degrees). Targets: mean < 0.3, p99 < 2, max < 5 degrees.
-        gen = torch.Generator().manual_seed(seed)
-        az = torch.rand(8, generator=gen, dtype=torch.float64) * 2 * math.pi
-        el = torch.deg2rad(30 + 45 * torch.rand(8, generator=gen, dtype=torch.float64))
-        dirs = torch.stack([torch.cos(az) * torch.cos(el), torch.sin(az) * torch.cos(el), torch.sin(el)], -1)
-        dirs = dirs[None].float()
-        g = sphere_gbuffer(64, 64)
-        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
-        view = torch.tensor([[0.0, 0.0, 1.0]])
-        images = torch.stack([tp.shade(g.normal, g.position, None, tp.Lights.directional(
-            dirs[:, i:i + 1], torch.ones(1, 1, 3), torch.ones(1, 1, 3)), true, view_direction=view, mask=g.mask)
-            for i in range(8)], 1)
-        lights = tp.Lights.directional(dirs, torch.ones(1, 8, 3), torch.ones(1, 8, 3))
+        g, lights, view, images = random_light_scene(64, seed)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer=optimizer)
-        err = torch.rad2deg(torch.acos((r.normal * g.normal).sum(1).clamp(-1, 1)))[r.solved[:, 0]].double()
-        mean, p99, worst = float(err.mean()), float(torch.quantile(err, 0.99)), float(err.max())
+        mean, p99, worst = error_stats(r, g)
         # measured: mean <= 0.005, p99 <= 0.028, max <= 0.12 degrees (adam and lbfgs)
         assert mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)
         assert angular_error(r.lambertian_normal, g.normal, r.solved) > 1.5  # the classic solve: measured 1.93-1.98
+
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_lm_noise_target(self, seed):
+        # Issue 12 with sigma 0.01: mean < 1 degree; the solver stops because it converged, not at max steps.
+        g, lights, view, images = random_light_scene(40, seed, noise=0.01)
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
+        mean, _, _ = error_stats(r, g)
+        assert r.optimizer == "lm" and r.status == "converged" and r.iterations < 100, (r.status, r.message)
+        assert mean < 1, mean  # measured 0.51 and 0.55 degrees (Lambertian start 2.4)
+        # Converged means at the minimum: the loss is below that of the true normals and material (which the
+        # noise moves the minimum away from), computed here from the truth, not by the fit.
+        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]).view(1, 3, 1, 1), 0.5, 50.0)
+        per = [tp.shade(g.normal, g.position, None, tp.Lights.directional(lights.position[:, i:i + 1, :3],
+                                                                          torch.ones(1, 1, 3), torch.ones(1, 1, 3)),
+                        true, view_direction=view, mask=g.mask) for i in range(8)]
+        inside = r.solved[:, None].expand(1, 8, 3, 40, 40)
+        at_truth = float(((torch.stack(per, 1) - images)[inside] ** 2).double().mean())
+        assert r.final_loss < at_truth, (r.final_loss, at_truth)
+
+    def test_lm_alpha_joint_on_the_reference_scene(self):
+        # The views' k_s and alpha are unknowns of the same Levenberg-Marquardt step as the normals (Schur
+        # complement), not alternated with them: noise-free they come back to rounding (alternating left alpha
+        # at 51.2 for 50 here). Images by the independent float64 reference.
+        g, lights, view, _ = stereo_scene(16)
+        k = lights.num_lights
+        one_each = tp.Lights.directional(lights.position[0, :, None, :3], torch.ones(k, 1, 3), torch.ones(k, 1, 3))
+        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+        images = torch.from_numpy(reference_shade(g.normal, g.position, None, one_each, true, view_direction=view,
+                                                  mask=g.mask)).float()[None]
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer="lm")
+        assert r.status == "converged", r.message
+        assert abs(float(r.material.shininess) - 50) < 0.25, float(r.material.shininess)  # 0.5%
+        assert float((r.material.specular - 0.5).abs().max()) < 2.5e-3
+        assert error_stats(r, g)[2] < 0.05
+
+    def test_status_is_honest(self):
+        # Capped runs report max_steps; converged ones stop early with the reason. polish=0 starts every
+        # optimiser from the trimmed Lambertian solve, far enough that 2 iterations cannot converge.
+        g, lights, view, images = stereo_scene(16, k=4)
+        kw = {"mask": g.mask, "progress": False, "polish": 0}
+        for optimizer in ("lm", "lbfgs"):
+            capped = tp.fit.recover_normals(images, lights, view, optimizer=optimizer, steps=2, **kw)
+            assert capped.status == "max_steps" and capped.iterations == 2, (optimizer, capped.message)
+        lm = tp.fit.recover_normals(images, lights, view, optimizer="lm", **kw)
+        assert lm.status == "converged" and lm.iterations < 100, lm.message
+        # L-BFGS on an easy problem (the polished start, k_d and the normals nearly there): converged by its
+        # tolerance, well before its 150 steps.
+        easy = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer="lbfgs")
+        assert easy.status == "converged" and easy.iterations < 150, (easy.iterations, easy.message)
+
+    def test_visibility(self):
+        # Light 0 is hidden from the left half of the sphere (a visibility map, as tp.gbuffer.visibility casts):
+        # given the map, the fit renders it and the start leaves those observations out; without it, the dark
+        # observations are read as a normal turned away from light 0.
+        size = 40
+        vis = torch.ones(1, 8, size, size)
+        vis[:, 0, :, : size // 2] = 0.0
+        g, lights, view, images = random_light_scene(size, 0, visibility=vis)
+        r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, visibility=vis)
+        mean, p99, worst = error_stats(r, g)
+        assert mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)  # measured 0.001 / 0.02 / 0.03
+        blind = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
+        assert error_stats(blind, g)[2] > 5  # measured 40 degrees
+        with pytest.raises(ValueError, match=r"visibility: expected shape \(1 or 1, 8, 40, 40\)"):
+            tp.fit.recover_normals(images, lights, view, visibility=vis[:, :7], progress=False)
+        with pytest.raises(ValueError, match=r"visibility: expected values in \[0, 1\]"):
+            tp.fit.recover_normals(images, lights, view, visibility=vis * 2, progress=False)
+        with pytest.raises(TypeError, match="visibility: expected a torch.Tensor"):
+            tp.fit.recover_normals(images, lights, view, visibility=vis.numpy(), progress=False)
 
     def test_lambertian_exact_without_highlights(self):
         g, lights, view, images = stereo_scene(32)

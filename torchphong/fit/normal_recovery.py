@@ -545,9 +545,9 @@ class _JointModel:
     """The Phong model of every pixel and view at once, in float64, and its Jacobian: per pixel the normal (2
     degrees of freedom, in its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and ``log alpha``.
 
-    Renders go through :func:`~torchphong.shading.shade_terms` (the model of the refinement), the Jacobian by
-    forward-mode AD through it: the diffuse and specular terms are linear in ``k_d`` and ``k_s``, so only the
-    two turns of the normal and ``log alpha`` need a tangent (3, evaluated together by ``vmap``).
+    Renders go through :func:`~torchphong.shading.shade_terms` (the model of the refinement), the Jacobian too:
+    the diffuse and specular terms are linear in ``k_d`` and ``k_s``, so only the two turns of the normal and
+    ``log alpha`` need a derivative (3 forward differences, one batched render).
     """
 
     def __init__(self, views: _Views, obs: _Observations):
@@ -592,16 +592,22 @@ class _JointModel:
         b, k = self.b, self.k
         alpha = p.log_alpha.exp()
         normal, alpha_img = self._per_image(p.normal, alpha)
-        zero_n, zero_a = torch.zeros_like(normal), torch.zeros_like(alpha_img)
-        tn = torch.stack([t1.repeat_interleave(k, 0), t2.repeat_interleave(k, 0), zero_n])
-        ta = torch.stack([zero_a, zero_a, alpha_img])  # d/d(log alpha) = alpha d/d(alpha)
-
-        def tangent(dn: Tensor, da: Tensor):
-            return torch.func.jvp(self._terms, (normal, alpha_img), (dn, da))
-
-        (diffuse, specular), (d_diffuse, d_specular) = torch.func.vmap(tangent)(tn, ta)
-        diffuse, specular = diffuse[0].unflatten(0, (b, k)), specular[0].unflatten(0, (b, k))
-        d_diffuse, d_specular = d_diffuse.unflatten(1, (b, k)), d_specular.unflatten(1, (b, k))
+        # Forward differences in float64, the three directions rendered as one batch with the point itself
+        # (forward-mode AD through shade_terms gives the same to 1e-7 relative but costs 3 to 9 times as much
+        # here): the step's acceptance is judged on the cost itself, so the fixed point is that of the model.
+        h = _DIFFERENCE_STEP
+        normals = torch.cat([normal, safe_normalize(normal + h * t1.repeat_interleave(k, 0), dim=1),
+                             safe_normalize(normal + h * t2.repeat_interleave(k, 0), dim=1), normal])
+        alphas = torch.cat([alpha_img, alpha_img, alpha_img, alpha_img * math.exp(h)])
+        lights = self.lights.apply(lambda t: t.repeat(4, *([1] * (t.dim() - 1))))
+        kw = {**self.kw, "mask": self.kw["mask"].repeat(4, 1, 1, 1),
+              "view_direction": self.kw["view_direction"].repeat(4, 1)}
+        if kw["visibility"] is not None:
+            kw["visibility"] = kw["visibility"].repeat(4, 1, 1, 1)
+        t = shade_terms(normals, self.position, None, lights, Material(0.0, 1.0, 1.0, alphas), **kw)
+        all_d, all_s = t.diffuse.unflatten(0, (4, b, k)), t.specular.unflatten(0, (4, b, k))
+        diffuse, specular = all_d[0], all_s[0]
+        d_diffuse, d_specular = (all_d[1:] - diffuse) / h, (all_s[1:] - specular) / h  # (3, B, K, 3, H, W)
         w = self.weight
         e = self._error(p, diffuse, specular)
         kd, ks = p.diffuse[:, None], p.specular[:, None, :, None, None]
@@ -625,6 +631,11 @@ class _JointModel:
         off = ~self.pixels[..., None, None]
         a = torch.where(off, torch.eye(5, dtype=a.dtype, device=a.device), a)
         return a, gp, c, g, gg, e, sync((e ** 2).sum((1, 2)))
+
+
+# The forward-difference step of the Jacobian (radians of turn, and of log alpha): float64 leaves it ~1e-9 of
+# rounding, and the terms' curvature ~1e-6 of truncation.
+_DIFFERENCE_STEP = 1e-6
 
 
 class _JointParams(NamedTuple):
@@ -675,7 +686,8 @@ class _JointSolver:
 
     Converged, judged before a step: the decrease the undamped Gauss-Newton step predicts is at most ``tol`` of
     the cost (plus the rounding floor), and that step turns no normal by more than ``sqrt(tol)`` radians and
-    moves ``k_s`` and ``log alpha`` by at most ``sqrt(tol)`` relative.
+    moves ``k_s`` and ``log alpha`` by at most ``sqrt(tol)`` relative; pixels and views whose last step, that
+    short, was refused are left out of the test (settled at a kink of the model).
     """
 
     def __init__(self, model: _JointModel, params: _JointParams, log_alpha_bounds: tuple[float, float],
@@ -688,23 +700,32 @@ class _JointSolver:
         over all processes) before it, and the convergence message when the parameters were converged."""
         m, p = self.model, self.params
         if "damping" not in state:
-            state["damping"] = torch.full(m.pixels.shape, 1e-3, dtype=torch.float64, device=m.pixels.device)
-            state["view_damping"] = torch.full((m.b,), 1e-3, dtype=torch.float64, device=m.pixels.device)
+            zeros = torch.zeros(m.pixels.shape, dtype=torch.float64, device=m.pixels.device)
+            state.update(damping=zeros + 1e-3, view_damping=zeros.new_full((m.b,), 1e-3), settled=zeros,
+                         view_settled=zeros.new_zeros((m.b,)))
         damping, view_damping = state["damping"], state["view_damping"]
         t1, t2 = _tangents(p.normal)
         system = m.normal_equations(p, t1, t2)
         cost = system[-1]
         total = float(cost.sum())
-        # The test of convergence: the undamped Gauss-Newton step, from the same blocks.
+        # The test of convergence: the undamped Gauss-Newton step, from the same blocks. A pixel (or view) whose
+        # last step, no longer than the tolerance, raised its cost sits at a kink of the model (a shadow or
+        # highlight edge: max(0, .) is not differentiable there), where Gauss-Newton's prediction does not hold:
+        # it is settled, as MINPACK's step tolerance judges.
         dp0, dg0 = _damped_solve(system, torch.zeros_like(damping), torch.zeros_like(view_damping), self.free)
-        predicted = float(-(system[1] * dp0).sum() - (system[4] * dg0).sum())
-        step = math.sqrt(self.tol)
-        turn = float(dp0[..., :2].norm(dim=-1).max()) if dp0.numel() else 0.0
-        view_move = float(torch.cat([dg0[:, :3].abs() / p.specular.clamp_min(1e-3), dg0[:, 3:].abs()], 1).max())
-        if predicted <= self.tol * total + self.floor and turn <= step and view_move <= step:
+        settled, view_settled = state["settled"] > 0, state["view_settled"] > 0
+        xtol = math.sqrt(self.tol)
+        predicted = float(torch.where(settled, 0.0, -(system[1] * dp0).sum(-1)).sum()
+                          - torch.where(view_settled, 0.0, (system[4] * dg0).sum(-1)).sum())
+        turn = float(torch.where(settled | ~m.pixels, 0.0, dp0[..., :2].norm(dim=-1)).max())
+        view_move = float(torch.where(view_settled[:, None], 0.0, self._view_move(p, dg0)).max())
+        if predicted <= self.tol * total + self.floor and turn <= xtol and view_move <= xtol:
+            kinks = int((settled & m.pixels).sum())  # (a pixel count, for the message)
             return total, (f"Levenberg-Marquardt converged: the Gauss-Newton step predicts a decrease of "
                            f"{predicted / max(total, 1e-300):.1e} of the cost (tol {self.tol:g}) and turns no "
-                           f"normal by more than {turn:.1e} rad")
+                           f"normal by more than {turn:.1e} rad"
+                           + (f"; {kinks} pixel(s) settled: a step of at most {xtol:.1e} did not lower their cost "
+                              "(a minimum to rounding, or a kink of the model)" if kinks else ""))
         dp, dg = _damped_solve(system, damping, view_damping, self.free)
         trial = self._apply(p, dp, dg, t1, t2)
         _, c_trial = m.residual(trial)
@@ -724,10 +745,20 @@ class _JointSolver:
         else:
             take, specular, log_alpha = c_trial < cost, p.specular, p.log_alpha
         take = take & m.pixels
+        small = (dp[..., :2].norm(dim=-1) <= xtol) & (dp[..., 2:].abs() <= xtol * p.diffuse.permute(0, 2, 3, 1)
+                                                        .clamp_min(1e-3)).all(-1)
+        state["settled"] = (small & ~take).to(torch.float64)
+        if self.free:
+            state["view_settled"] = ((self._view_move(p, dg).amax(1) <= xtol) & ~view_ok).to(torch.float64)
         self.params = _JointParams(torch.where(take[:, None], trial.normal, p.normal),
                                    torch.where(take[:, None], trial.diffuse, p.diffuse), specular, log_alpha)
         state["damping"] = torch.where(take, damping * 0.3, damping * 10).clamp(1e-9, 1e9)
         return total, None
+
+    @staticmethod
+    def _view_move(p: _JointParams, dg: Tensor) -> Tensor:
+        """``(B, 4)``: a view step's ``k_s`` moves relative to ``k_s`` (at least 1e-3) and its ``log alpha`` move."""
+        return torch.cat([dg[:, :3].abs() / p.specular.clamp_min(1e-3), dg[:, 3:].abs()], 1)
 
     def _apply(self, p: _JointParams, dp: Tensor, dg: Tensor, t1: Tensor, t2: Tensor) -> _JointParams:
         du, dv = dp[..., 0], dp[..., 1]
