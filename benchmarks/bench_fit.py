@@ -5,9 +5,12 @@ the parameter errors, the iterations and seconds until the target was first met 
 callback that checks the errors every iteration; iteration 0 is the closed-form start), and the median
 wall-clock seconds of the whole fit over ``--repeats`` runs without callback, after one warm-up run.
 
-    python benchmarks/bench_fit.py [--size 128] [--repeats 3] [--out benchmarks/results]
+    python benchmarks/bench_fit.py [--size 128] [--repeats 3] [--out benchmarks/results] [--only normals]
 
-Writes ``fit.md`` and ``fit.json`` to ``--out``.
+Writes ``fit.md`` and ``fit.json`` to ``--out``. The section "Normals: optimizers" (issue 12: random lights,
+each optimizer of ``recover_normals`` timed on 1 thread and on the default threads, accuracy beside the starts,
+noise-free and sigma 0.01, 2 light seeds; and the seconds of ``torchphong fit`` on its default scene) is
+appended; ``--only normals`` runs that section alone and replaces it in an existing ``fit.md``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,7 +36,9 @@ from test_fit import (  # noqa: E402  (the tests' scene builders: one definition
     AMBIENT,
     CAMERA,
     angular_error,
+    error_stats,
     four_lights,
+    random_light_scene,
     sphere_scene,
     stereo_scene,
     three_spheres,
@@ -171,18 +178,85 @@ def normal_cases(size: int, repeats: int) -> list[dict]:
     return rows
 
 
+NORMALS_HEADER = "## Normals: optimizers (issue 12)"
+
+
+def _slash(values: list[str]) -> str:
+    return " / ".join(values)
+
+
+def normal_optimizer_section(size: int, seeds=(0, 1), optimizers=("lm", "lbfgs", "adam")) -> list[str]:
+    """Issue 12's case at ``size``: seconds per optimizer (seed 0, noise-free; 1 thread and the default threads,
+    one run each after a warm-up of the LM path), accuracy per optimizer and start for every seed and noise."""
+    default_threads = torch.get_num_threads()
+    lines = [NORMALS_HEADER, "",
+             f"Sphere {size}x{size}, K = 8 directional lights at random directions (`random_light_scene` of "
+             "tests/test_fit.py: azimuth uniform, elevation 30-75 deg, seeded), k_d (0.6, 0.5, 0.4), k_s 0.5, "
+             "alpha 50; "
+             "`recover_normals` defaults but `optimizer`. Angular error in degrees over the solved pixels: "
+             "mean / p99 / max. 'classic' is the untrimmed Lambertian solve (`lambertian_normal`), 'start' the "
+             "start every optimizer refines (`start_normal`: trimmed Lambertian, joint LM polish, restarts). "
+             "Targets: noise-free mean < 0.3, p99 < 2, max < 5; sigma 0.01 mean < 1.", "",
+             "| seed | noise | classic | start | optimizer | result | iterations (status) | alpha | s (threads) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    g, lights, view, images = random_light_scene(32, 0)
+    tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)  # warm-up
+    for seed in seeds:
+        for noise in (0.0, 0.01):
+            g, lights, view, images = random_light_scene(size, seed, noise=noise)
+            for opt in optimizers:
+                runs = []
+                for threads in ((1, default_threads) if seed == seeds[0] and noise == 0 else (default_threads,)):
+                    torch.set_num_threads(threads)
+                    t0 = time.perf_counter()
+                    r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer=opt)
+                    runs.append(f"{time.perf_counter() - t0:.1f} ({threads})")
+                torch.set_num_threads(default_threads)
+                stats = [f"{x:.3f}" if i == 0 else f"{x:.2f}" for i, x in enumerate(error_stats(r, g))]
+                classic = [f"{x:.2f}" for x in error_stats(r, g, r.lambertian_normal)]
+                start = [f"{x:.3f}" if i == 0 else f"{x:.2f}" for i, x in enumerate(error_stats(r, g, r.start_normal))]
+                lines.append(f"| {seed} | {noise:g} | {_slash(classic)} | {_slash(start)} | {opt} | {_slash(stats)} | "
+                             f"{r.iterations} ({r.status}) | {float(r.material.shininess):.3f} | {', '.join(runs)} |")
+                print(lines[-1], flush=True)
+    # The CLI's default material fit, as a user runs it.
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "torchphong", "fit", "--out", out], check=True,
+                       capture_output=True)
+        cli = time.perf_counter() - t0
+    lines += ["", f"`torchphong fit --out DIR` (default scene, material fit, process start included): {cli:.1f} s."]
+    return lines
+
+
+def machine_line() -> str:
+    load = os.getloadavg()
+    return (f"Machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__} (default "
+            f"{torch.get_num_threads()} threads), Python {platform.python_version()}, {time.strftime('%Y-%m-%d')}; "
+            f"load average {load[0]:.1f} at the start: the machine was shared with other jobs (seconds are upper "
+            "bounds and vary from run to run).")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    parser.add_argument("--only", choices=("normals",), default=None)
     args = parser.parse_args()
+    out = Path(args.out)
+    if args.only == "normals":
+        header = machine_line()
+        section = normal_optimizer_section(args.size)
+        path = out / "fit.md"
+        text = path.read_text() if path.exists() else ""
+        text = text.split(NORMALS_HEADER)[0].rstrip() + "\n\n" if text else ""
+        path.write_text(text + "\n".join([section[0], "", header, ""] + section[1:]) + "\n")
+        return
     load_before = os.getloadavg()
     rows = material_cases(args.size, args.repeats) + normal_cases(args.size, args.repeats)
     machine = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
                "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "size": args.size,
                "repeats": args.repeats, "load_average_before": load_before, "load_average_after": os.getloadavg()}
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "fit.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 
@@ -203,6 +277,8 @@ def main() -> None:
                      f"{r['seconds']:.2f} |")
     lines += ["", "Iteration 0 is the closed-form start (least squares + alpha search, or the Lambertian solve); "
               "'s to target' then is the time of the start."]
+    section = normal_optimizer_section(args.size)
+    lines += ["", section[0], "", machine_line(), ""] + section[1:]
     (out / "fit.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

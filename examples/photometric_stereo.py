@@ -5,7 +5,8 @@ back into normals: first the Lambertian least-squares solve, then the Phong refi
 layer. The mean angular errors of both are printed; by default ``--out`` writes the normal maps side by side
 (true, Lambertian, Phong) and ``--error-out`` the angular-error maps (Lambertian, Phong) as PNGs.
 
-    python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--out normals.png] [--error-out err.png]
+    python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--optimizer lm|lbfgs|adam]
+                                          [--out normals.png] [--error-out err.png]
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--lights", type=int, default=8)
+    parser.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
+                        help="the refinement: batched Levenberg-Marquardt (default), L-BFGS or Adam")
     parser.add_argument("--out", default="photometric_stereo_normals.png",
                         help="PNG of the normal maps (true, Lambertian, Phong); '' to skip")
     parser.add_argument("--error-out", default="photometric_stereo_error.png",
@@ -54,10 +57,10 @@ def main() -> None:
                  material, view_direction=view, mask=g.mask) for i in range(k)], 1)  # (1, K, 3, H, W)
     images = images + args.noise * torch.randn_like(images)
 
-    fit = tp.fit.recover_normals(images, lights, view, mask=g.mask)
+    fit = tp.fit.recover_normals(images, lights, view, mask=g.mask, optimizer=args.optimizer)
     lam = angular_error(fit.lambertian_normal, g.normal, fit.solved)
     pho = angular_error(fit.normal, g.normal, fit.solved)
-    print(f"{fit}; {int(fit.solved.sum())} pixels solved; notes: {fit.notes or 'none'}")
+    print(f"{fit}; {int(fit.solved.sum())} pixels solved; notes: {fit.notes or 'none'}; {fit.message}")
     print(f"mean angular error: Lambertian {lam:.3f} deg, Phong refinement {pho:.3f} deg "
           f"(k_s {fit.material.specular.flatten().tolist()}, alpha {float(fit.material.shininess):.2f})")
     if args.out:

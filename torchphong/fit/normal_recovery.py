@@ -686,8 +686,8 @@ class _JointSolver:
 
     Converged, judged before a step: the decrease the undamped Gauss-Newton step predicts is at most ``tol`` of
     the cost (plus the rounding floor), and that step turns no normal by more than ``sqrt(tol)`` radians and
-    moves ``k_s`` and ``log alpha`` by at most ``sqrt(tol)`` relative; pixels and views whose last step, that
-    short, was refused are left out of the test (settled at a kink of the model).
+    moves ``k_s`` and ``log alpha`` by at most ``sqrt(tol)`` relative; pixels and views whose last damped step
+    was that short are left out of the test (settled).
     """
 
     def __init__(self, model: _JointModel, params: _JointParams, log_alpha_bounds: tuple[float, float],
@@ -709,9 +709,9 @@ class _JointSolver:
         cost = system[-1]
         total = float(cost.sum())
         # The test of convergence: the undamped Gauss-Newton step, from the same blocks. A pixel (or view) whose
-        # last step, no longer than the tolerance, raised its cost sits at a kink of the model (a shadow or
-        # highlight edge: max(0, .) is not differentiable there), where Gauss-Newton's prediction does not hold:
-        # it is settled, as MINPACK's step tolerance judges.
+        # last (damped) step was no longer than the tolerance is settled, as MINPACK's step tolerance judges: at
+        # a minimum to rounding, or at a kink of the model (a shadow or highlight edge, where max(0, .) is not
+        # differentiable and Gauss-Newton's prediction does not hold), where its damping has grown.
         dp0, dg0 = _damped_solve(system, torch.zeros_like(damping), torch.zeros_like(view_damping), self.free)
         settled, view_settled = state["settled"] > 0, state["view_settled"] > 0
         xtol = math.sqrt(self.tol)
@@ -724,7 +724,7 @@ class _JointSolver:
             return total, (f"Levenberg-Marquardt converged: the Gauss-Newton step predicts a decrease of "
                            f"{predicted / max(total, 1e-300):.1e} of the cost (tol {self.tol:g}) and turns no "
                            f"normal by more than {turn:.1e} rad"
-                           + (f"; {kinks} pixel(s) settled: a step of at most {xtol:.1e} did not lower their cost "
+                           + (f"; {kinks} pixel(s) settled: their last step was at most {xtol:.1e} "
                               "(a minimum to rounding, or a kink of the model)" if kinks else ""))
         dp, dg = _damped_solve(system, damping, view_damping, self.free)
         trial = self._apply(p, dp, dg, t1, t2)
@@ -747,9 +747,9 @@ class _JointSolver:
         take = take & m.pixels
         small = (dp[..., :2].norm(dim=-1) <= xtol) & (dp[..., 2:].abs() <= xtol * p.diffuse.permute(0, 2, 3, 1)
                                                         .clamp_min(1e-3)).all(-1)
-        state["settled"] = (small & ~take).to(torch.float64)
+        state["settled"] = small.to(torch.float64)
         if self.free:
-            state["view_settled"] = ((self._view_move(p, dg).amax(1) <= xtol) & ~view_ok).to(torch.float64)
+            state["view_settled"] = (self._view_move(p, dg).amax(1) <= xtol).to(torch.float64)
         self.params = _JointParams(torch.where(take[:, None], trial.normal, p.normal),
                                    torch.where(take[:, None], trial.diffuse, p.diffuse), specular, log_alpha)
         state["damping"] = torch.where(take, damping * 0.3, damping * 10).clamp(1e-9, 1e9)
