@@ -155,9 +155,9 @@ def recover_normals(
             and accepting its step on its own; ``status="converged"`` when the undamped Gauss-Newton step
             predicts a decrease of at most ``tol`` of the cost and turns no normal (nor moves ``k_s``,
             ``log alpha``, relative) by more than ``sqrt(tol)``, or the loss reached the rounding floor.
-            ``"lbfgs"`` (strong-Wolfe line search; converged also when its predicted decrease is at most ``tol``
-            of the loss) or ``"adam"`` (``lr`` 0.01) through :func:`~torchphong.shade`. ``steps`` default 100
-            (LM), 150 (L-BFGS) or 600 (Adam); ``steps=0`` returns the start (``start_normal``).
+            ``"lbfgs"`` (strong-Wolfe line search) or ``"adam"`` (``lr`` 0.01) through
+            :func:`~torchphong.shade`, converged by the loss rule of ``tol`` or the rounding floor. ``steps``
+            default 100 (LM), 150 (L-BFGS) or 600 (Adam); ``steps=0`` returns the start (``start_normal``).
         callback: ``callback(iteration, loss, normal)`` after every iteration (``normal`` ``(B, 3, H, W)``, unit);
             returning True stops.
         steps, lr, tol, progress, checkpoint, checkpoint_every, resume, process_group, nan_policy: as in

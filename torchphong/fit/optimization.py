@@ -453,7 +453,7 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
                 outcome.status, outcome.message = "callback", "stopped by the callback"
                 break
             quiet = quiet + 1 if prev is not None and abs(prev - loss) <= options.tol * max(abs(prev), 1e-300) else 0
-            if _converged(outcome, loss, job.floor, quiet, options.tol, _own_test(opt, loss, options.tol)):
+            if _converged(outcome, loss, job.floor, quiet, options.tol, _own_test(opt)):
                 break
         resumable = _finish(objective, outcome, best, nan_loss)
         if outcome.status == "max_steps":
@@ -574,25 +574,14 @@ def _iteration_callback(user: Callable[..., bool | None] | None, objective: Obje
     return callback
 
 
-def _own_test(opt: torch.optim.Optimizer, loss: float, tol: float) -> tuple[bool, str | None]:
+def _own_test(opt: torch.optim.Optimizer) -> tuple[bool, str | None]:
     """The optimiser's own convergence test after a step: ``(whether the loss rule applies, message if met)``.
 
     A :class:`Solver` judges itself (its test replaces the loss rule: a loss unchanged because every step was
-    rejected is a stall, not convergence). L-BFGS: converged when the decrease its quasi-Newton model predicts
-    for the step it took, ``-g.d`` (``d = -H g``, ``H`` from the curvature pairs), is at most ``tol`` of the loss:
-    the gradient measured in the metric of the curvature seen, which does not depend on how the loss is scaled.
-    Its first step (``H`` the identity) is never judged so.
+    rejected is a stall, not convergence); Adam and L-BFGS are judged by the loss rule and the rounding floor.
     """
     if isinstance(opt, _SolverStep):
         return False, opt.converged
-    if isinstance(opt, torch.optim.LBFGS):
-        state = opt.state[opt.param_groups[0]["params"][0]]
-        d, g = state.get("d"), state.get("prev_flat_grad")
-        if d is not None and g is not None and state.get("n_iter", 0) > 1:
-            predicted = -float(g.double().dot(d.double()))
-            if 0 <= predicted <= tol * abs(loss):
-                return True, (f"L-BFGS's predicted decrease {predicted:.2e} is at most {tol:g} of the loss "
-                              f"(gradient tolerance)")
     return True, None
 
 

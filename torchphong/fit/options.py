@@ -53,9 +53,9 @@ class FitOptions:
             (Adam) for ``fit_material``, 100 (LM), 150 (L-BFGS) or 600 (Adam) for ``recover_normals``.
         lr: the optimiser's step size. Default ``None``: 1 for L-BFGS, 0.02 for Adam in ``fit_material`` and
             0.01 for Adam in ``recover_normals``.
-        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row, or (L-BFGS) the
-            decrease its quasi-Newton model predicts is at most ``tol`` of the loss, or (LM) the Gauss-Newton
-            step predicts at most ``tol`` and moves the parameters by at most ``sqrt(tol)``. Default 1e-9.
+        tol: stop when the loss changed by at most ``tol`` (relative) in 3 iterations in a row, or (LM, whose
+            own test replaces that one) when the Gauss-Newton step predicts a decrease of at most ``tol`` and
+            moves the parameters by at most ``sqrt(tol)``. Default 1e-9.
         progress: show a ``tqdm`` progress bar with the current loss. Default True.
         callback: ``callback(iteration, loss, current)`` after every iteration, ``current`` the fit's
             :class:`~torchphong.Material` (``fit_material``) or ``(B, 3, H, W)`` unit normals
