@@ -573,7 +573,7 @@ class TestRecoverNormals:
         assert mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)  # measured 0.001 / 0.02 / 0.03
         blind = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
         assert error_stats(blind, g)[2] > 5  # measured 40 degrees
-        with pytest.raises(ValueError, match=r"visibility: expected shape \(1 or 1, 8, 40, 40\)"):
+        with pytest.raises(ValueError, match=r"visibility: expected shape \(1, 8, 40, 40\)"):
             tp.fit.recover_normals(images, lights, view, visibility=vis[:, :7], progress=False)
         with pytest.raises(ValueError, match=r"visibility: expected values in \[0, 1\]"):
             tp.fit.recover_normals(images, lights, view, visibility=vis * 2, progress=False)

@@ -26,9 +26,9 @@ from .._checks import check_shape, check_tensor
 from .._safe_math import safe_normalize
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, check_visibility_values, shade, shade_terms
+from ..shading import check_options, shade, shade_terms
 from .groups import Grouping
-from .inputs import finite_weight
+from .inputs import check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .optimization import (
     Job,
@@ -344,23 +344,16 @@ def _check_lights_and_view(observed: Tensor, lights: Lights, view_direction: Ten
 
 def _check_visibility(visibility: object, observed: Tensor) -> Tensor | None:
     """``visibility`` ``(B or 1, K, H, W)`` in [0, 1], light ``k``'s share reaching each pixel of image ``k``
-    (as :func:`~torchphong.shade`'s), in the images' dtype and on their device; ``None`` stays ``None``."""
-    if visibility is None:
-        return None
-    batch, k_images, _, height, width = observed.shape
-    if not isinstance(visibility, Tensor):
-        raise TypeError(f"visibility: expected a torch.Tensor or None, got {type(visibility).__name__}")
-    if visibility.dim() != 4 or tuple(visibility.shape[1:]) != (k_images, height, width) or \
-            visibility.shape[0] not in (1, batch):
-        raise ValueError(f"visibility: expected shape ({batch} or 1, {k_images}, {height}, {width}) (B, K = M "
-                         f"lights, H, W), got {tuple(visibility.shape)}")
-    if visibility.device != observed.device:
-        raise ValueError(f"visibility: expected device {observed.device} (that of observed), got {visibility.device}")
-    if visibility.dtype == torch.bool:
+    (as :func:`~torchphong.shade`'s), in the images' dtype; ``None`` stays ``None``.
+
+    The checks are :func:`~torchphong.fit.inputs.check_visibility`'s (``fit_material`` uses the same); a bool or
+    other floating point map is first cast to the images' dtype, since no gradient is taken through it here.
+    """
+    if isinstance(visibility, Tensor) and (visibility.dtype == torch.bool or visibility.is_floating_point()):
         visibility = visibility.to(observed.dtype)
-    check_tensor(visibility, "visibility")
-    check_visibility_values(visibility)
-    return visibility.to(observed.dtype)
+    batch, k_images, _, height, width = observed.shape
+    return check_visibility(visibility, batch, k_images, height, width, like=observed)
+
 
 def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: float,
                       visibility: Tensor | None) -> tuple[_Observations, _Lambertian, list[str]]:
