@@ -243,6 +243,37 @@ def test_serve_web_without_onnxruntime_web(tmp_path, capsys):
     assert err.count("\n") == 1 and "onnxruntime-web is not installed" in err and "bash export/web/setup.sh" in err
 
 
+def test_serve_web_reads_its_files_before_serving(tmp_path, parity_files, capsys, monkeypatch):
+    """A file the page could not use is one line and exit 2 before any server starts, never a broken page."""
+
+    def no_server(*args, **kwargs):
+        raise AssertionError("serve-web started a server for a file the page cannot use")
+
+    monkeypatch.setattr("torchphong.onnx.web_server.serve", no_server)
+    x = tponnx.example_inputs(1, 4, 5, 2)
+    good = Path(tponnx.save_inputs(tmp_path / "good.npz", x))
+    (tmp_path / "text.npz").write_text("not a zip")
+    np.savez_compressed(tmp_path / "packed.npz", **{k: v.numpy() for k, v in x.items()})
+    np.savez(tmp_path / "partial.npz", normal=x["normal"].numpy())
+    np.savez(tmp_path / "double.npz", **{k: v.double().numpy() for k, v in x.items()})
+    (tmp_path / "bad.onnx").write_bytes(b"garbage")
+    cases = {
+        ("--gbuffer", "text.npz"): "is not a .npz of graph inputs",
+        ("--gbuffer", "packed.npz"): "is compressed",
+        ("--gbuffer", "partial.npz"): "missing position",
+        ("--gbuffer", "double.npz"): "expected float32 or float16",
+        ("--model", "bad.onnx"): "not a readable ONNX model",
+    }
+    for (option, name), message in cases.items():
+        assert main(["serve-web", "--port", "0", option, str(tmp_path / name)]) == 2, name
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (name, err)
+    # A visibility graph needs a G-buffer with the visibility.
+    args = ["serve-web", "--port", "0", "--gbuffer", str(good), "--model", str(parity_files["phong-visibility"])]
+    assert main(args) == 2
+    assert "takes light_visibility" in capsys.readouterr().err
+
+
 def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     command = re.search(r"Install the test extras and run the tests:\n\n```bash\n(.+)\n```", readme).group(1)

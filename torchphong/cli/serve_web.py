@@ -17,6 +17,7 @@ import signal
 import sys
 import tempfile
 import threading
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -117,6 +118,48 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def _check_gbuffer(path: Path) -> bool:
+    """Raise ``ValueError`` unless ``path`` is a graph-input ``.npz`` the page can read; whether it has the visibility.
+
+    The page reads ``np.savez``'s layout: a zip of stored (uncompressed) ``.npy`` arrays, float32 or float16.
+    """
+    from ..onnx.feed import load_inputs
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            packed = [i.filename for i in archive.infolist() if i.compress_type != zipfile.ZIP_STORED]
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"--gbuffer: {path} is not a .npz of graph inputs ({exc})") from None
+    if packed:
+        raise ValueError(f"--gbuffer: {path} is compressed (np.savez_compressed); the page reads np.savez's "
+                         f"stored arrays: write it with tp.onnx.save_inputs or np.savez")
+    try:
+        x = load_inputs(path)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"--gbuffer: {exc}") from None
+    bad = [k for k, v in x.items() if v.dtype not in (torch.float32, torch.float16)]
+    if bad:
+        raise ValueError(f"--gbuffer: {path}: expected float32 or float16 arrays, got {x[bad[0]].dtype} for {bad[0]}")
+    return "light_visibility" in x
+
+
+def _check_models(paths: list[Path], has_visibility: bool) -> None:
+    """Raise ``ValueError`` unless every path is a readable shading graph the G-buffer can feed (with onnx
+    installed; without it the browser is the first to read them)."""
+    try:
+        from .check import onnx_tools
+
+        tponnx = onnx_tools()
+    except OSError:
+        return
+    for path in paths:
+        proto = tponnx.load(path)  # ValueError naming the file when it is not a readable ONNX model
+        wants = {i.name for i in proto.graph.input}
+        if "light_visibility" in wants and not has_visibility:
+            raise ValueError(f"--model: {path} takes light_visibility: give a --gbuffer written with it "
+                             "(torchphong render --shadows --save-gbuffer)")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..onnx.js_runtime import node_modules
     from ..onnx.web_server import serve
@@ -128,6 +171,10 @@ def run(args: argparse.Namespace) -> int:
     for f in [*(args.model or []), *([args.gbuffer] if args.gbuffer else [])]:
         if not os.path.isfile(f):
             raise FileNotFoundError(f"{f}: no such file")
+    # Every file is read here, before the server starts: a bad one is one line now, not a broken page later.
+    has_visibility = _check_gbuffer(Path(args.gbuffer)) if args.gbuffer else False
+    if args.model:
+        _check_models([Path(m) for m in args.model], has_visibility)
     with tempfile.TemporaryDirectory(prefix="torchphong-serve-") as tmp:
         folder = Path(tmp)
         if args.model:
