@@ -447,6 +447,16 @@ def random_light_scene(size, seed, noise=0.0, visibility=None):
     return g, tp.Lights.directional(dirs, torch.ones(1, 8, 3), torch.ones(1, 8, 3)), view, images
 
 
+def test_four_lights_restart_reaches_a_far_basin():
+    """With 4 lights a highlight held one pixel 34 degrees off, at a residual 1e4 times the true normal's: the
+    restart's screen must reach that far (seed 11, 32x32; the other seeds' four-light cases are not as clean)."""
+    g, lights, view, images = random_light_scene(32, 11)
+    four = tp.Lights.directional(lights.position[:, :4, :3], torch.ones(1, 4, 3), torch.ones(1, 4, 3))
+    r = tp.fit.recover_normals(images[:, :4], four, view_direction=view, mask=g.mask, progress=False)
+    mean, p99, worst = error_stats(r, g)
+    assert mean < 0.1 and p99 < 1.0 and worst < 10.0, (mean, p99, worst)
+
+
 def error_stats(r, g, normal=None):
     """(mean, p99, max) angular error in degrees of ``normal`` (default ``r.normal``) over the solved pixels."""
     normal = r.normal if normal is None else normal

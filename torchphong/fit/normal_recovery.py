@@ -480,7 +480,8 @@ def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
 # The dense cap screened around a stuck pixel's normals: directions within _CAP_DEGREES of the centre, about
 # _CAP_SPACING degrees apart (a Fibonacci spiral, even in area); _SCREEN_KEEP of the best are polished. The
 # screen renders at most _SCREEN_PIXELS pixels at a time.
-_CAP_DEGREES = 32.0
+# 60 degrees: with 4 lights a highlight can hold a pixel 34 degrees from its true normal (32 missed it).
+_CAP_DEGREES = 60.0
 _CAP_SPACING = 1.6
 _SCREEN_KEEP = 6
 _SCREEN_PIXELS = 1 << 16
