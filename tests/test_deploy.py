@@ -37,6 +37,16 @@ def run_without_torch(*args: str | Path, cwd: Path) -> subprocess.CompletedProce
                           capture_output=True, text=True, timeout=300)
 
 
+def shade_inputs(x: dict, visibility=None):
+    """``tp.shade`` on a file of graph inputs (``tponnx.load_inputs``): what the graph must give for them."""
+    lights = tp.Lights(*(x[f"light_{n}"] for n in ("position", "diffuse", "specular", "ambient", "attenuation",
+                                                       "spot_direction", "spot_cos_cutoff", "spot_exponent")))
+    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
+                           x["material_shininess"], x["material_emission"])
+    return tp.shade(x["normal"], x["position"], x["camera_position"], lights, material,
+                    ambient_light=x["ambient_light"], mask=x["mask"], visibility=visibility)
+
+
 @pytest.fixture(scope="module")
 def model(tmp_path_factory) -> Path:
     return Path(tponnx.export(str(tmp_path_factory.mktemp("deploy") / "phong.onnx"), model="phong"))
@@ -72,12 +82,7 @@ def test_render_gbuffer_end_to_end(tmp_path, model):
     assert x["normal"].shape == (2, 3, 24, 32) and x["light_position"].shape[:2] == (2, 3)
     r = run_without_torch(model, "--gbuffer", npz, "--out", "out.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    lights = tp.Lights(*(x[f"light_{n}"] for n in ("position", "diffuse", "specular", "ambient", "attenuation",
-                                                       "spot_direction", "spot_cos_cutoff", "spot_exponent")))
-    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
-                           x["material_shininess"], x["material_emission"])
-    expected = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material,
-                        ambient_light=x["ambient_light"], mask=x["mask"])
+    expected = shade_inputs(x)
     reference = tp.color.to_uint8(tp.color.image_grid(tp.color.to_srgb(expected), columns=2, pad=0))
     assert np.abs(png(tmp_path / "out.png") - reference.astype(int)).max() <= 1
     assert reference.astype(int).sum() > 0
@@ -94,14 +99,7 @@ def test_shadowed_gbuffer_end_to_end(tmp_path):
     graph = Path(tponnx.export(str(tmp_path / "vis.onnx"), model="phong", visibility=True))
     r = run_without_torch(graph, "--gbuffer", npz, "--out", "out.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    lights = tp.Lights(*(x[f"light_{n}"] for n in ("position", "diffuse", "specular", "ambient", "attenuation",
-                                                       "spot_direction", "spot_cos_cutoff", "spot_exponent")))
-    material = tp.Material(x["material_ambient"], x["material_diffuse"], x["material_specular"],
-                           x["material_shininess"], x["material_emission"])
-    kwargs = dict(ambient_light=x["ambient_light"], mask=x["mask"])
-    expected = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material, visibility=visibility,
-                        **kwargs)
-    unshadowed = tp.shade(x["normal"], x["position"], x["camera_position"], lights, material, **kwargs)
+    expected, unshadowed = shade_inputs(x, visibility=visibility), shade_inputs(x)
     reference = tp.color.to_uint8(tp.color.to_srgb(expected)[0]).astype(int)
     lit = tp.color.to_uint8(tp.color.to_srgb(unshadowed)[0]).astype(int)
     out = png(tmp_path / "out.png")
