@@ -428,6 +428,18 @@ def stereo_scene(size, noise=0.0, k=8, seed=0):
     return g, lights, view, images
 
 
+def reference_stereo_scene(size):
+    """:func:`stereo_scene` with its single-light images rendered by the independent float64 reference
+    (tests/reference.py) instead of tp.shade: ``(gbuffer, lights, view, images, true material)``."""
+    g, lights, view, _ = stereo_scene(size)
+    k = lights.num_lights
+    one_each = tp.Lights.directional(lights.position[0, :, None, :3], torch.ones(k, 1, 3), torch.ones(k, 1, 3))
+    true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
+    images = torch.from_numpy(reference_shade(g.normal, g.position, None, one_each, true, view_direction=view,
+                                              mask=g.mask)).float()[None]
+    return g, lights, view, images, true
+
+
 def random_light_scene(size, seed, noise=0.0, visibility=None):
     """Issue 12's case: 8 directional lights at random directions (azimuth uniform, elevation 30-75 degrees,
     seeded), alpha 50, k_s 0.5, k_d (0.6, 0.5, 0.4); ``visibility`` ``(1, 8, H, W)`` shadows the renders."""
@@ -489,12 +501,7 @@ class TestRecoverNormals:
     def test_reference_rendered_target(self):
         # The 8 single-light images come from the independent float64 reference (tests/reference.py), not from
         # tp.shade: a wrong reflection vector in the shading layer would turn the refined normals away.
-        g, lights, view, _ = stereo_scene(16)
-        k = lights.num_lights
-        one_each = tp.Lights.directional(lights.position[0, :, None, :3], torch.ones(k, 1, 3), torch.ones(k, 1, 3))
-        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
-        images = torch.from_numpy(reference_shade(g.normal, g.position, None, one_each, true, view_direction=view,
-                                                  mask=g.mask)).float()[None]
+        g, lights, view, images, true = reference_stereo_scene(16)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, steps=100, lr=0.05)
         assert bool((r.solved == g.mask).all())
         cos = (r.normal * g.normal).sum(1).clamp(-1, 1)
@@ -543,12 +550,7 @@ class TestRecoverNormals:
         # The views' k_s and alpha are unknowns of the same Levenberg-Marquardt step as the normals (Schur
         # complement), not alternated with them: noise-free they come back to rounding (alternating left alpha
         # at 51.2 for 50 here). Images by the independent float64 reference.
-        g, lights, view, _ = stereo_scene(16)
-        k = lights.num_lights
-        one_each = tp.Lights.directional(lights.position[0, :, None, :3], torch.ones(k, 1, 3), torch.ones(k, 1, 3))
-        true = tp.Material(0.0, torch.tensor([0.6, 0.5, 0.4]), 0.5, 50.0)
-        images = torch.from_numpy(reference_shade(g.normal, g.position, None, one_each, true, view_direction=view,
-                                                  mask=g.mask)).float()[None]
+        g, lights, view, images, true = reference_stereo_scene(16)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer="lm")
         assert r.status == "converged", r.message
         assert abs(float(r.material.shininess) - 50) < 0.25, float(r.material.shininess)  # 0.5%
