@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "first_line",
     "check_tensor",
     "check_shape",
     "check_broadcast_dim",
@@ -37,6 +38,13 @@ def format_shape(spec: Sequence[object]) -> str:
         '(B, 3, H, W)'
     """
     return "(" + ", ".join(str(s) for s in spec) + ")"
+
+
+def first_line(exc: BaseException, limit: int | None = None) -> str:
+    """The first line of an exception's message (its type's name when the message is empty), for one-line errors
+    that quote a library's own error; cut to ``limit`` characters when given."""
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0][:limit]
 
 
 def check_tensor(x: object, name: str) -> Tensor:

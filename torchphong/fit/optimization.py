@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import torch
 from torch import Tensor, nn
 
+from .._checks import first_line
 from .._paths import check_output_file
 
 if TYPE_CHECKING:
@@ -300,14 +301,14 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
         # torch's weights-only unpickler refuses both objects (a GLOBAL it does not allow) and damaged data; its
         # own first line says neither, the "WeightsUnpickler error:" line says which.
         detail = next((line.split("WeightsUnpickler error:", 1)[1].strip() for line in str(exc).splitlines()
-                       if "WeightsUnpickler error:" in line), _first_line(exc))
+                       if "WeightsUnpickler error:" in line), first_line(exc))
         if "global" in detail.lower():
             raise ValueError(f"{where} holds objects other than plain tensors, which are never loaded "
                              f"(weights_only=True): {detail}") from exc
         raise ValueError(f"{where} cannot be read: corrupt or truncated (UnpicklingError: {detail})") from exc
     except Exception as exc:  # torch reports a damaged file as EOFError, RuntimeError, IndexError, ...
         raise ValueError(f"{where} cannot be read: corrupt or truncated ({type(exc).__name__}: "
-                         f"{_first_line(exc)})") from exc
+                         f"{first_line(exc)})") from exc
     if isinstance(state, dict) and state.get("format") == "torchphong.fit/1":
         raise ValueError(f"{where} was written by an older torchphong, without the fingerprint of its problem, "
                          "so it cannot be told to belong to this one; start the fit afresh")
@@ -358,11 +359,6 @@ def _check_tensors(value: dict, key: str, shapes: Mapping[str, tuple[int, ...]],
             raise ValueError(f"{where}: {key}[{name!r}] has shape {tuple(t.shape)}, expected {tuple(shape)}")
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{where}: {key}[{name!r}] holds NaN or Inf")
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 class Job(NamedTuple):
@@ -529,7 +525,7 @@ def _restore(state: dict, objective: Objective, opt: torch.optim.Optimizer, outc
         opt.load_state_dict(state["optimizer"])
     except (KeyError, ValueError, RuntimeError, TypeError, IndexError) as exc:
         raise ValueError(f"{where}: its optimizer state does not fit this fit ({type(exc).__name__}: "
-                         f"{_first_line(exc)})") from exc
+                         f"{first_line(exc)})") from exc
     _check_optimizer_state(opt, where)
     outcome.loss_history = [float(x) for x in state["loss_history"]]
     outcome.iterations = outcome.resumed_from = int(state["iteration"])

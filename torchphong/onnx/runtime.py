@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import format_shape
+from .._checks import first_line, format_shape
 from ._optional import require
 
 __all__ = ["load", "session", "run", "to_numpy", "check_path", "check_proto"]
@@ -36,21 +36,16 @@ def check_path(path: object, name: str = "path") -> Path:
     return Path(path)
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip() or type(exc).__name__
-    return text.splitlines()[0][:300]
-
-
 def check_proto(onnx: Any, proto: Any, where: str) -> None:
     """Run the ONNX checker (``full_check``) and strict shape inference; ``ValueError`` naming ``where``."""
     try:
         onnx.checker.check_model(proto, full_check=True)
     except Exception as exc:
-        raise ValueError(f"{where}: fails the ONNX checker: {_first_line(exc)}") from None
+        raise ValueError(f"{where}: fails the ONNX checker: {first_line(exc, 300)}") from None
     try:
         onnx.shape_inference.infer_shapes(proto, check_type=True, strict_mode=True)
     except Exception as exc:
-        raise ValueError(f"{where}: fails strict ONNX shape inference: {_first_line(exc)}") from None
+        raise ValueError(f"{where}: fails strict ONNX shape inference: {first_line(exc, 300)}") from None
 
 
 def load(path: str | os.PathLike) -> Any:
@@ -78,7 +73,7 @@ def load(path: str | os.PathLike) -> Any:
     try:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as exc:
-        raise ValueError(f"{path}: not a readable ONNX model (corrupt or truncated?): {_first_line(exc)}") from None
+        raise ValueError(f"{path}: not a readable ONNX model (corrupt or truncated?): {first_line(exc, 300)}") from None
     if not proto.HasField("graph") or not proto.opset_import:
         raise ValueError(f"{path}: not a readable ONNX model (corrupt or truncated?): no graph or no opset")
     check_proto(onnx, proto, str(path))
@@ -132,7 +127,7 @@ def session(
     try:
         return ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
     except Exception as exc:
-        raise ValueError(f"{path}: onnxruntime cannot load it: {_first_line(exc)}") from None
+        raise ValueError(f"{path}: onnxruntime cannot load it: {first_line(exc, 300)}") from None
 
 
 def to_numpy(value: Tensor | np.ndarray) -> np.ndarray:
@@ -193,5 +188,5 @@ def run(sess: Any, inputs: Mapping[str, Tensor | np.ndarray]) -> dict[str, Tenso
     try:
         outs = sess.run(None, feed)
     except Exception as exc:
-        raise ValueError(f"onnxruntime: {_first_line(exc)}") from None
+        raise ValueError(f"onnxruntime: {first_line(exc, 300)}") from None
     return {o.name: torch.from_numpy(np.asarray(v)) for o, v in zip(sess.get_outputs(), outs)}
