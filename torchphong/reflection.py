@@ -98,13 +98,9 @@ class LightGeometry(NamedTuple):
         return self.length_sq * self.inv_length.square()
 
 
-def _dot(a: Tensor, b: Tensor, dim: int) -> Tensor:
-    return (a * b).sum(dim)
-
-
 def _dot3(a: Tensor, b: Tensor) -> Tensor:
     """``a . b`` over the axis of length 3 just before the pixels: ``(..., 3, P)`` tensors (broadcasting) to
-    ``(..., P)``.
+    ``(..., P)``, for the per-pixel ``(B, 3, P)`` vectors and the per-light ``(B, M, 3, P)`` ones alike.
 
     The three products are summed as they are formed (``addcmul``), instead of forming the ``(..., 3, P)``
     product and reducing it: one pass over each plane and no 3-plane temporary, about 2.5x faster on CPU for
@@ -175,7 +171,7 @@ def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction
     inv_scale = scale.reciprocal()
     scaled = position * inv_scale
     v = safe_normalize(view, dim=1) if view_is_direction else normalize_floored(view * inv_scale - scaled, dim=1)
-    n_dot_v = _dot(n, v, 1).unsqueeze(1)
+    n_dot_v = _dot3(n, v).unsqueeze(1)
     if two_sided:
         # A 0/1 flip rather than sign(): sign() would give 0 at N.V = 0 and kill the pixel.
         flip = 1.0 - 2.0 * (n_dot_v < 0).to(n_dot_v.dtype)
