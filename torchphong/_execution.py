@@ -15,6 +15,10 @@ point's explicit request (``compiled``) and from whether the call is being trace
   backward recomputes one tile at a time and writes its gradients into full-size buffers, so memory stays
   flat in ``M``. With ``create_graph=True`` it differentiates one pass instead, so second derivatives are
   exact.
+- **tiles carrying Jacobians** (``Plan.jacobians``, the same :class:`_TiledShading`): when everything that
+  requires grad is per pixel and reaches the light through N only (normals, materials, shininess), forward
+  also sums over lights the derivatives of the light with respect to N, N.V and alpha
+  (:mod:`torchphong.reflection_partials`), per pixel, so flat in ``M``; backward is then per-pixel arithmetic.
 - **compiled**: the kernel compiled by inductor in its fused form (``Plan.fused``): all lights of a large
   tile at once, each output channel one sum over lights with the material constants folded in.
 """
@@ -33,6 +37,7 @@ from torch import Tensor
 from torch.utils import _pytree as pytree
 
 from .reflection import Surface, attenuation, diffuse_factor, light_geometry, specular_factor, spot_factor, surface
+from .reflection_partials import diffuse_slope, specular_partials
 
 # Work is split into pixel tiles and light chunks so that each per-light intermediate holds at most this many
 # elements (512 KiB in float32). Small intermediates stay in cache and are recycled by the allocator, where
@@ -110,14 +115,35 @@ class SceneInputs(NamedTuple):
     scale: Tensor
 
 
+class Jacobians(NamedTuple):
+    r"""Which per-pixel derivatives a forward pass carries for its backward (:func:`choose_plan` decides).
+
+    The carried rows, each ``(B, 3, P)`` over colour channels: with ``normal``, the diffuse and the
+    specular light with respect to each component of :math:`\hat N` (``3 x 3`` rows each) and the specular
+    light with respect to :math:`\hat N\cdot\hat V` (3 rows); with ``shininess``, the specular light with
+    respect to :math:`\alpha` (3 rows). ``sums`` says which light sums (ambient, diffuse, specular) are carried:
+    those whose material requires grad.
+    """
+
+    normal: bool
+    shininess: bool
+    sums: tuple[bool, bool, bool]
+
+    @property
+    def rows(self) -> int:
+        return 21 * self.normal + 3 * self.shininess
+
+
 class Plan(NamedTuple):
-    """How to cut one call: pixels per tile and lights per chunk (``None``: all at once), the kernel form."""
+    """How to cut one call: pixels per tile and lights per chunk (``None``: all at once), the kernel form, and
+    the derivatives the forward pass carries (``None``: backward recomputes the tiles)."""
 
     tile: int | None
     light_chunk: int | None
     fused: bool
     split_terms: bool
     batch: int
+    jacobians: Jacobians | None = None
 
 
 # ---------------------------------------------------------------------------------------------- the kernel
@@ -132,11 +158,14 @@ def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
     return torch.bmm(intensity, factor)
 
 
-def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor,
-                   opts: ShadingOptions) -> tuple[Tensor | None, Tensor, Tensor]:
-    """``(falloff, diffuse, specular)`` per light and pixel, ``(B, M, P)``; the last two include the falloff.
+def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
+                   jacobians: Jacobians | None = None) -> tuple[Tensor | None, Tensor, Tensor, list[Tensor]]:
+    """``(falloff, diffuse, specular, slopes)`` per light and pixel, ``(B, M, P)``; diffuse and specular include
+    the falloff.
 
     ``falloff`` (attenuation times spot factor) is ``None`` when the lights have neither, i.e. it is 1.
+    ``slopes`` are the derivatives that ``jacobians`` asks for, without the falloff, as
+    :func:`_jacobian_rows` takes them (empty without ``jacobians``).
     """
     geometry = light_geometry(lights.position, surf)
     is_point = lights.position[..., 3:] != 0
@@ -148,15 +177,56 @@ def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor,
                            is_point)
         falloff = spot if falloff is None else falloff * spot
     diffuse = diffuse_factor(geometry.n_dot_l)
-    specular = specular_factor(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess)
+    slopes: list[Tensor] = []
+    if jacobians is None:
+        specular = specular_factor(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess)
+    else:
+        parts = specular_partials(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess,
+                                  normal=jacobians.normal, alpha=jacobians.shininess)
+        specular = parts.value
+        if jacobians.normal:
+            # d(L.N)/dN = L / |L|: the scalar slopes are scaled by 1/|L| here, L itself is mixed in later.
+            slopes += [diffuse_slope(geometry.n_dot_l) * geometry.inv_length, parts.d_n_dot_l * geometry.inv_length,
+                       parts.d_n_dot_v, geometry.to_light]
+        if jacobians.shininess:
+            slopes.append(parts.d_shininess)
     if falloff is not None:
         diffuse, specular = falloff * diffuse, falloff * specular
-    return falloff, diffuse, specular
+    return falloff, diffuse, specular, slopes
+
+
+def _mix_vectors(intensity: Tensor, factor: Tensor, vector: Tensor) -> Tensor:
+    """``sum_m intensity[m, c] factor[m] vector[m, j]``: ``(b, M, 3)``, ``(B, M, P)``, ``(B, M, 3, P)`` to
+    ``(B, 9, P)``, row ``3 j + c`` (component-major, so that each component's rows line up with a ``(B, 3, P)``
+    colour gradient); one batched product with a block matrix, as :func:`_mix` does for scalars."""
+    b, m = intensity.shape[:2]
+    eye = torch.eye(3, dtype=intensity.dtype, device=intensity.device)
+    blocks = (intensity[:, :, None, None, :] * eye[None, None, :, :, None]).reshape(b, 3 * m, 9)
+    planes = factor[:, :, None] * vector
+    return _mix(blocks, planes.reshape(planes.shape[0], 3 * m, planes.shape[-1]))
+
+
+def _jacobian_rows(lights: LightSet, slopes: list[Tensor], weight: Tensor | None,
+                   jacobians: Jacobians) -> list[Tensor]:
+    """One light chunk's rows of :class:`Jacobians`, ``(B, 9 or 3, P)`` each; ``weight`` ``(B, M, P)`` is the
+    falloff times the visibility (``None``: 1), the factor that the slopes of :func:`_light_factors` leave out."""
+    if weight is not None:
+        slopes = [s if s.dim() == 4 else s * weight for s in slopes]
+    rows = []
+    if jacobians.normal:
+        diffuse, specular, n_dot_v, to_light = slopes[:4]
+        rows += [_mix_vectors(lights.diffuse, diffuse, to_light), _mix_vectors(lights.specular, specular, to_light),
+                 _mix(lights.specular, n_dot_v)]
+    if jacobians.shininess:
+        rows.append(_mix(lights.specular, slopes[-1]))
+    return rows
 
 
 def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
-                light_chunk: int | None, visibility: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk.
+                light_chunk: int | None, visibility: Tensor | None = None,
+                jacobians: Jacobians | None = None) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk, and the
+    rows of ``jacobians`` summed the same way (a list of ``(B, 9 or 3, P)``; empty when there are none).
 
     ``visibility`` ``(b, M, P)`` scales each light's diffuse and specular factors (not its ambient, which is
     unshadowed as in OpenGL); it is sliced with the chunk, so that only a chunk's planes are ever formed.
@@ -165,9 +235,11 @@ def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: Shadin
     starts = [0] if light_chunk is None else list(range(0, num, light_chunk))
     size = num if light_chunk is None else light_chunk
     ambient = diffuse = specular = surf.normal.new_zeros(1, 3, 1)
+    rows: list[Tensor] = []
     for start in starts:
         chunk = lights if light_chunk is None else LightSet(*(t[:, start:start + size] for t in lights))
-        falloff, dif, spec = _light_factors(chunk, surf, shininess, opts)
+        falloff, dif, spec, slopes = _light_factors(chunk, surf, shininess, opts, jacobians)
+        vis = None
         if visibility is not None:
             vis = visibility if light_chunk is None else visibility[:, start:start + size]
             dif, spec = dif * vis, spec * vis
@@ -176,7 +248,11 @@ def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: Shadin
         if opts.light_ambient:
             # The lights' ambient intensities, attenuated as their direct light is.
             ambient = ambient + (chunk.ambient.sum(1)[..., None] if falloff is None else _mix(chunk.ambient, falloff))
-    return ambient, diffuse, specular
+        if slopes:
+            weight = falloff if vis is None else (vis if falloff is None else falloff * vis)
+            part = _jacobian_rows(chunk, slopes, weight, jacobians)
+            rows = part if not rows else [r + q for r, q in zip(rows, part)]
+    return ambient, diffuse, specular, rows
 
 
 def _masked(t: Tensor, mask: Tensor | None, fill: Tensor | float) -> Tensor:
@@ -188,13 +264,31 @@ def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
 
     Returns the image with the mask applied (one tensor), or with ``plan.split_terms`` the four masked terms.
     """
-    surf = surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
-                   two_sided=opts.two_sided, scale=scene.scale)
+    surf = _surface(pixels, scene, opts)
     if plan.fused:
         return _fused_output(pixels, scene, surf, opts, plan)
-    ambient, diffuse, specular = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk,
-                                             pixels.visibility)
+    ambient, diffuse, specular, rows = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk,
+                                                   pixels.visibility, plan.jacobians)
+    outs = _combine(pixels, scene, plan, ambient, diffuse, specular)
+    if plan.jacobians is None:
+        return outs
+    # Carried for the backward (see _TiledShading): the light sums the material gradients need, then the
+    # Jacobian rows.
     shape = (plan.batch, 3, surf.normal.shape[2])
+    sums = [t.expand(shape) for t, kept in zip((ambient, diffuse, specular), plan.jacobians.sums) if kept]
+    return (*outs, *sums, *rows)
+
+
+def _surface(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions) -> Surface:
+    return surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
+                   two_sided=opts.two_sided, scale=scene.scale)
+
+
+def _combine(pixels: PixelInputs, scene: SceneInputs, plan: Plan, ambient: Tensor, diffuse: Tensor,
+             specular: Tensor) -> tuple[Tensor, ...]:
+    """The material times the light sums ``(B, 3, P)``, masked: the image, or with ``plan.split_terms`` the
+    four terms."""
+    shape = (plan.batch, 3, pixels.normal.shape[2])
     terms = (pixels.ambient * (scene.ambient_light + ambient), pixels.diffuse * diffuse,
              pixels.specular * specular, pixels.emission)
     if plan.split_terms:
@@ -213,7 +307,7 @@ def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: 
     factors or compute them once per channel.
     """
     lights = scene.lights
-    falloff, dif_f, spec_f = _light_factors(lights, surf, pixels.shininess, opts)
+    falloff, dif_f, spec_f, _ = _light_factors(lights, surf, pixels.shininess, opts)
     if pixels.visibility is not None:
         # Direct light only: ``falloff`` (the lights' ambient) stays unshadowed.
         dif_f, spec_f = dif_f * pixels.visibility, spec_f * pixels.visibility
@@ -344,9 +438,30 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
         return Plan(None, None, compiled, split_terms, batch)
     on_cpu = pixels.normal.device.type == "cpu"
     tile, chunk = _tiling(batch, num_pixels, num_lights, not on_cpu, compiled=compiled)
-    if not compiled:
-        tile = _balanced(tile, num_pixels, on_cpu)
-    return Plan(tile, chunk, compiled, split_terms, batch)
+    if compiled:
+        return Plan(tile, chunk, compiled, split_terms, batch)
+    return Plan(_balanced(tile, num_pixels, on_cpu), chunk, compiled, split_terms, batch,
+                _carried_jacobians(pixels, scene))
+
+
+def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs) -> Jacobians | None:
+    """The derivatives the eager forward carries under autograd, or ``None`` for the recomputing backward.
+
+    Carrying them is possible when everything that requires grad is per pixel and enters the light sums only
+    through N, or not at all: the normals, the material maps and shininess, the ambient light and the background.
+    Then backward is per-pixel arithmetic only. Points, the camera, the lights and visibility enter each light's
+    geometry: their gradients recompute the tiles.
+    """
+    def grad(t: Tensor | None) -> bool:
+        return t is not None and t.requires_grad
+
+    if not torch.is_grad_enabled() or not any(grad(t) for t in pytree.tree_leaves((pixels, scene))):
+        return None
+    per_light = (pixels.position, pixels.view, pixels.visibility, scene.scale, *scene.lights)
+    if any(grad(t) for t in per_light):
+        return None
+    return Jacobians(normal=grad(pixels.normal), shininess=grad(pixels.shininess),
+                     sums=(grad(pixels.ambient), grad(pixels.diffuse), grad(pixels.specular)))
 
 
 Kernel = Callable[[PixelInputs, SceneInputs, ShadingOptions, Plan], tuple[Tensor, ...]]
@@ -381,18 +496,30 @@ def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     Without autograd (the caller is under ``no_grad``) the eager kernel's tiles run on the CPU workers; a
     compiled kernel or a graph being built stays on the calling thread.
     """
+    return _run_tiles_carrying(pixels, scene, opts, plan, kernel, 0)[0]
+
+
+def _run_tiles_carrying(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan, kernel: Kernel,
+                        outputs: int) -> tuple[tuple[Tensor, ...], dict[int, tuple[Tensor, ...]]]:
+    """:func:`_run_tiles`, where only the first ``outputs`` of each tile's results (0: all) are written into the
+    full-size outputs; the others are returned as they are, by tile start (the carried Jacobians: copying them
+    into full-size buffers would cost a pass over memory that the backward reads once)."""
     num_pixels = pixels.normal.shape[2]
     spans = _spans(num_pixels, plan.tile)
     if len(spans) == 1:
-        return kernel(pixels, scene, opts, plan)
+        part = kernel(pixels, scene, opts, plan)
+        return (part, {}) if not outputs else (part[:outputs], {0: part[outputs:]})
     parallel = kernel is shade_tile and not torch.is_grad_enabled()
     outs: list[Tensor] = []
+    carried: dict[int, tuple[Tensor, ...]] = {}
     lock = threading.Lock()
 
     def run(start: int, stop: int) -> None:
         # Grad mode is per thread: workers need no_grad set; the calling thread keeps the caller's mode.
         with torch.no_grad() if parallel else contextlib.nullcontext():
             part = kernel(_pixel_slice(pixels, start, stop), scene, opts, plan)
+        if outputs:
+            part, carried[start] = part[:outputs], part[outputs:]
         with lock:
             if not outs:
                 outs.extend(t.new_empty(t.shape[0], 3, num_pixels) for t in part)
@@ -404,7 +531,7 @@ def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     else:
         for start, stop in spans:
             run(start, stop)
-    return tuple(outs)
+    return tuple(outs), carried
 
 
 class _TiledShading(torch.autograd.Function):
@@ -424,7 +551,9 @@ class _TiledShading(torch.autograd.Function):
         ctx.opts, ctx.plan = opts, plan
         ctx.save_for_backward(*leaves)
         with torch.no_grad():
-            return _run_tiles(*tree, opts, plan, shade_tile)
+            # With carried Jacobians, each tile's light sums and rows are kept for backward (not outputs).
+            outs, ctx.carried = _run_tiles_carrying(*tree, opts, plan, shade_tile, 4 if plan.split_terms else 1)
+        return outs
 
     @staticmethod
     def backward(ctx, *grad_outputs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
@@ -450,7 +579,7 @@ def _one_pass_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
                     grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
     """Gradients with a graph of their own, for a second derivative: one pass over the saved inputs."""
     pixels, scene = pytree.tree_unflatten(list(leaves), ctx.spec)
-    plan = ctx.plan._replace(tile=None)
+    plan = ctx.plan._replace(tile=None, jacobians=None)
     outs = shade_tile(pixels, scene, ctx.opts, plan)
     wanted = [t for t, need in zip(leaves, needs) if need]
     it = iter(_outputs_and_grads(outs, grad_outputs, wanted, create_graph=True))
@@ -473,11 +602,15 @@ def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
     def run(start: int, stop: int) -> list[Tensor | None]:
         pieces = [t[..., start:stop] if cut else t for t, cut in zip(leaves, sliced)]
         pieces = [p.detach().requires_grad_() if need else p for p, need in zip(pieces, needs)]
-        with torch.enable_grad():
-            pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
-            outs = shade_tile(pixels, scene, ctx.opts, ctx.plan)
-        tile_grads = _outputs_and_grads(outs, tuple(g[..., start:stop] for g in grad_outputs),
-                                        [pieces[k] for k in wanted], create_graph=False)
+        tile_grad_outputs = tuple(g[..., start:stop] for g in grad_outputs)
+        if ctx.plan.jacobians is not None:
+            tile_grads = _carried_grads(ctx, pieces, wanted, list(ctx.carried[start]), tile_grad_outputs)
+        else:
+            with torch.enable_grad():
+                pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
+                outs = shade_tile(pixels, scene, ctx.opts, ctx.plan)
+            tile_grads = _outputs_and_grads(outs, tile_grad_outputs, [pieces[k] for k in wanted],
+                                            create_graph=False)
         shared = []
         for k, g in zip(wanted, tile_grads):
             if sliced[k] and g is not None:
@@ -495,3 +628,62 @@ def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
         grads[k] = torch.stack(parts).sum(0) if len(parts) > 1 else (parts[0] if parts else torch.zeros_like(
             leaves[k]))
     return grads
+
+
+_NORMAL = PixelInputs._fields.index("normal")
+_SHININESS = PixelInputs._fields.index("shininess")
+
+
+def _carried_grads(ctx, pieces: list[Tensor], wanted: list[int], carried: list[Tensor],
+                   grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+    """One tile's first-order gradients from the light sums and Jacobian rows its forward carried.
+
+    Only per-pixel arithmetic runs: the material step is differentiated by autograd (the light sums are
+    leaves of it), the light sums' gradients are contracted with the rows into gradients for N̂, N̂.V̂ and
+    alpha, and those go back through the tile's normalisation (:func:`surface`), again by autograd.
+    """
+    jacobians: Jacobians = ctx.plan.jacobians
+    carried_sums = iter(carried[:sum(jacobians.sums)])
+    rows = carried[sum(jacobians.sums):]
+    batch, width = grad_outputs[0].shape[0], grad_outputs[0].shape[2]
+    placeholder = grad_outputs[0].new_zeros(1, 1, 1)
+    with torch.enable_grad():
+        pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
+        # A sum that no material gradient needs is not carried: its value multiplies nothing that needs grad.
+        ambient, diffuse, specular = (next(carried_sums) if kept else placeholder.expand(batch, 3, width)
+                                      for kept in jacobians.sums)
+        if rows:
+            diffuse, specular = diffuse.detach().requires_grad_(), specular.detach().requires_grad_()
+        outs = _combine(pixels, scene, ctx.plan, ambient, diffuse, specular)
+    inputs = [pieces[k] for k in wanted] + ([diffuse, specular] if rows else [])
+    grads = _outputs_and_grads(outs, grad_outputs, inputs, create_graph=False)
+    if not rows:
+        return grads
+    grads, g_diffuse, g_specular = grads[:len(wanted)], grads[-2], grads[-1]
+    zero = rows[0].new_zeros(1, 1, 1)
+    g_diffuse = zero if g_diffuse is None else g_diffuse
+    g_specular = zero if g_specular is None else g_specular
+    offset = 0
+    if jacobians.normal:
+        by_diffuse, by_specular = (r.reshape(batch, 3, 3, width) for r in rows[:2])  # (component, channel)
+        # Broadcast over the outer axis only: a broadcast inner axis runs a slow loop on CPU.
+        g_n = torch.addcmul(g_diffuse[:, None] * by_diffuse, g_specular[:, None], by_specular).sum(2)
+        g_nv = (g_specular * rows[2]).sum(1, keepdim=True)
+        offset = 3
+        normal = pieces[_NORMAL]
+        with torch.enable_grad():
+            surf = _surface(pixels, scene, ctx.opts)
+        (g_normal,) = torch.autograd.grad([surf.normal, surf.n_dot_v], [normal],
+                                          [g_n.sum_to_size(surf.normal.shape), g_nv.sum_to_size(surf.n_dot_v.shape)],
+                                          allow_unused=True)
+        _add_grad(grads, wanted, _NORMAL, g_normal)
+    if jacobians.shininess:
+        g_alpha = (g_specular * rows[offset]).sum(1, keepdim=True)
+        _add_grad(grads, wanted, _SHININESS, g_alpha.sum_to_size(pieces[_SHININESS].shape))
+    return grads
+
+
+def _add_grad(grads: list[Tensor | None], wanted: list[int], key: int, g: Tensor | None) -> None:
+    i = wanted.index(key)
+    if g is not None:
+        grads[i] = g if grads[i] is None else grads[i] + g

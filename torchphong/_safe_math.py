@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["floor_at", "zero_below", "positive_step", "length_floor", "log_floor", "overflow_scale", "safe_normalize",
-           "normalize_floored", "safe_pow"]
+           "normalize_floored", "safe_pow", "safe_pow_parts", "base_floor"]
 
 
 def floor_at(x: Tensor, floor: float) -> Tensor:
@@ -116,7 +116,24 @@ def safe_pow(base: Tensor, exponent: Tensor | float, gate: Tensor) -> Tensor:
     values only for bases below about ``1e-19`` (float32), and passes zero gradient to bases below it. Results
     are held at or above ``exp(log_floor)`` (see :func:`log_floor`).
     """
-    floor = float(torch.finfo(base.dtype).tiny) ** 0.5
+    return safe_pow_parts(base, exponent, gate)[0]
+
+
+def safe_pow_parts(base: Tensor, exponent: Tensor | float, gate: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`safe_pow` with what its derivatives need: ``(power, floored base, log of the floored base)``.
+
+    The power is bit for bit :func:`safe_pow`'s. Its derivatives are then ``power * exponent / floored``
+    (times ``positive_step(base - base_floor(dtype))``) with respect to the base and ``power * log`` with respect
+    to the exponent, as autograd forms them except below ``exp(log_floor)``, where the held value (``1.8e-35``
+    in float32) still passes its own tiny slope.
+    """
     # exp(e * log(b)) rather than pow(b, e): with a tensor exponent ATen's pow runs a scalar loop on CPU.
-    log_power = floor_at(exponent * torch.log(floor_at(base, floor)), log_floor(base.dtype))
-    return torch.exp(log_power) * gate
+    floored = floor_at(base, base_floor(base.dtype))
+    log_base = torch.log(floored)
+    log_power = floor_at(exponent * log_base, log_floor(base.dtype))
+    return torch.exp(log_power) * gate, floored, log_base
+
+
+def base_floor(dtype: torch.dtype) -> float:
+    """The floor :func:`safe_pow` puts under its base: ``sqrt(tiny)``, about ``1e-19`` in float32."""
+    return float(torch.finfo(dtype).tiny) ** 0.5

@@ -41,11 +41,13 @@ __all__ = [
     "diffuse_factor",
     "reflection_dot_view",
     "normal_dot_half",
+    "half_scale",
     "specular_gate",
     "phong_specular",
     "blinn_phong_specular",
     "fast_lambda",
     "fast_specular",
+    "fast_specular_powers",
     "specular_factor",
 ]
 
@@ -280,9 +282,14 @@ def normal_dot_half(geometry: LightGeometry, surf: Surface) -> Tensor:
     :math:`|\hat L+\hat V|^2 = |\hat L|^2 + |\hat V|^2 + 2\hat L\cdot\hat V`, floored at eps squared when L and V
     are opposite; ``(B, M, P)``.
     """
+    return (geometry.n_dot_l + surf.n_dot_v) * half_scale(geometry, surf)
+
+
+def half_scale(geometry: LightGeometry, surf: Surface) -> Tensor:
+    r""":math:`1/|\hat L+\hat V|`, with the squared length floored at eps squared; ``(B, M, P)``."""
     h_sq = geometry.l_sq + surf.view_sq + 2.0 * geometry.l_dot_v
     eps = torch.finfo(h_sq.dtype).eps
-    return (geometry.n_dot_l + surf.n_dot_v) * torch.rsqrt(floor_at(h_sq, eps * eps))
+    return torch.rsqrt(floor_at(h_sq, eps * eps))
 
 
 def specular_gate(n_dot_l: Tensor, dot: Tensor) -> Tensor:
@@ -331,13 +338,26 @@ def fast_specular(lam: Tensor, shininess: Tensor, squarings: int, gate: Tensor) 
         squarings: ``n``.
         gate: see :func:`specular_gate`.
     """
+    return fast_specular_powers(lam, shininess, squarings, gate)[0]
+
+
+def fast_specular_powers(lam: Tensor, shininess: Tensor, squarings: int,
+                         gate: Tensor) -> tuple[Tensor, list[Tensor]]:
+    r""":func:`fast_specular` (bit for bit) and the factors of its slope.
+
+    The factors are the clamped base and its squarings before the last, :math:`b, b^2, \dots, b^{\gamma/2}`;
+    their product :math:`b^{\gamma-1}` is the derivative of :math:`b^\gamma/\gamma` with respect to the
+    unclamped base (for :math:`\gamma = 1`, the one factor is the 0/1 step of the clamp).
+    """
     base = 1.0 - shininess * (2.0 ** -squarings) * lam
     # max(0, .) then a floor, so that the squarings end at exp(log_floor) rather than in subnormals.
     # (Bases in (0, floor] become 0 rather than the floor: the same to well below any tolerance.)
     base = zero_below(base, math.exp(log_floor(base.dtype) * 2.0 ** -squarings))
+    powers = [base]
     for _ in range(squarings):
         base = base.square()  # square(), not base * base: inlined by a compiler, x * x evaluates x twice
-    return base * gate
+        powers.append(base)
+    return base * gate, powers[:-1] if squarings else [positive_step(base)]
 
 
 def specular_factor(model: str, squarings: int, lambda_form: str, geometry: LightGeometry, surf: Surface,
