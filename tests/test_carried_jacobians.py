@@ -1,0 +1,228 @@
+"""The eager backward that carries per-pixel Jacobians from the forward pass (``_execution``, ``Plan.jacobians``).
+
+Where only per-pixel inputs that enter the light through N (normals, material maps, shininess, ambient light,
+background) require grad, forward carries the derivatives of the light sums and backward does no per-light
+work. These tests check that plan is taken exactly then, and that its gradients are those of the recomputing
+backward (itself checked by gradcheck elsewhere) and of finite differences, on random scenes, in every model and
+lambda form, through tiles and light chunks, and at the degenerate inputs.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+import torchphong as tp
+import torchphong._execution as execution
+from torchphong.testing import random_gbuffer, random_lights, random_material
+
+MODELS = [("phong", "dot", 3), ("blinn-phong", "dot", 3), ("phong-fast", "dot", 3), ("phong-fast", "difference", 1),
+          ("phong-fast", "cross", 2), ("phong-fast", "dot", 0)]
+
+
+def _small_tiles(monkeypatch, tile: int = 8, chunk: int = 2) -> None:
+    monkeypatch.setattr(execution, "_LIGHT_CHUNK", chunk)
+    monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", tile)
+    monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1)
+
+
+def _scene(seed, dtype=torch.float64, b=2, h=5, w=7, m=5, kinds=("point", "directional", "spot"), per_pixel=True):
+    normal, position = random_gbuffer(b, h, w, seed=seed, dtype=dtype)
+    lights = random_lights(b, m, kinds=kinds, seed=seed + 1, dtype=dtype)
+    material = random_material(b, h, w, seed=seed + 2, dtype=dtype, per_pixel=per_pixel, max_shininess=16.0)
+    camera = torch.tensor([0.3, -0.2, 4.0], dtype=dtype)
+    return normal, position, camera, lights, material
+
+
+def _gradients(scene, grad_names, *, recompute, terms=False, **options):
+    """Gradients of a random weighting of the output w.r.t. ``grad_names``, by either backward."""
+    normal, position, camera, lights, material = scene
+    leaves = {"normal": normal.clone(), "ambient": material.ambient.clone(), "diffuse": material.diffuse.clone(),
+              "specular": material.specular.clone(), "shininess": material.shininess.clone(),
+              "emission": material.emission.clone(), "ambient_light": torch.full((3,), 0.1, dtype=normal.dtype),
+              "background": torch.full((3,), 0.3, dtype=normal.dtype)}
+    for name in grad_names:
+        leaves[name].requires_grad_()
+    mat = tp.Material(leaves["ambient"], leaves["diffuse"], leaves["specular"], leaves["shininess"],
+                      leaves["emission"])
+    saved = execution._carried_jacobians
+    if recompute:
+        execution._carried_jacobians = lambda *args: None
+    try:
+        if terms:
+            options.pop("background", None)
+            outs = tp.shade_terms(leaves["normal"], position, camera, lights, mat,
+                                  ambient_light=leaves["ambient_light"], **options)
+        else:
+            outs = (tp.shade(leaves["normal"], position, camera, lights, mat, ambient_light=leaves["ambient_light"],
+                             background=leaves["background"], **options),)
+        g = torch.Generator().manual_seed(7)
+        loss = sum((o * torch.randn(o.shape, generator=g, dtype=o.dtype)).sum() for o in outs)
+        grads = torch.autograd.grad(loss, [leaves[n] for n in grad_names])
+    finally:
+        execution._carried_jacobians = saved
+    return [o.detach() for o in outs], grads
+
+
+GRAD_SETS = [("normal",), ("shininess",), ("diffuse", "specular"), ("normal", "diffuse", "shininess"),
+             ("normal", "ambient", "emission", "ambient_light", "background")]
+
+
+class TestPlan:
+    @pytest.mark.parametrize("names", GRAD_SETS)
+    def test_carried_for_per_pixel_inputs(self, names, monkeypatch):
+        calls = []
+        real = execution._carried_grads
+        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+        _gradients(_scene(0), names, recompute=False)
+        assert calls
+
+    @pytest.mark.parametrize("what", ["position", "camera", "light", "visibility"])
+    def test_recomputed_for_per_light_inputs(self, what, monkeypatch):
+        calls = []
+        real = execution._carried_grads
+        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+        normal, position, camera, lights, material = _scene(1)
+        normal = normal.clone().requires_grad_()
+        vis = torch.rand(2, lights.num_lights, 5, 7, dtype=torch.float64)
+        if what == "position":
+            position = position.clone().requires_grad_()
+        elif what == "camera":
+            camera = camera.clone().requires_grad_()
+        elif what == "light":
+            lights = tp.Lights(lights.position, lights.diffuse.clone().requires_grad_(), lights.specular)
+        else:
+            vis.requires_grad_()
+        out = tp.shade(normal, position, camera, lights, material, visibility=vis)
+        leaves = [t for t in (normal, position, camera, lights.diffuse, vis) if t.requires_grad]
+        grads = torch.autograd.grad(out.sum(), leaves)
+        assert not calls
+        assert all(torch.isfinite(g).all() for g in grads)
+
+    def test_no_grad_and_nothing_requiring_grad(self):
+        normal, position, camera, lights, material = _scene(2)
+        # Under autograd with nothing requiring grad, and under no_grad: the plain forward, same bits.
+        with torch.no_grad():
+            a = tp.shade(normal, position, camera, lights, material)
+        b = tp.shade(normal, position, camera, lights, material)
+        assert not b.requires_grad
+        assert torch.equal(a, b)
+
+
+class TestEqualToRecomputed:
+    @pytest.mark.parametrize("model,form,squarings", MODELS)
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+    def test_random_scenes(self, model, form, squarings, dtype, monkeypatch):
+        _small_tiles(monkeypatch)  # 35 pixels in tiles of 8, 5 lights in chunks of 2
+        rtol = 1e-11 if dtype == torch.float64 else 2e-4
+        for seed, (names, two_sided, masked, visible) in enumerate(
+                itertools.product(GRAD_SETS, [False, True], [False, True], [False, True])):
+            scene = _scene(10 * seed, dtype)
+            b, m = scene[0].shape[0], scene[3].num_lights
+            g = torch.Generator().manual_seed(seed)
+            options = dict(model=model, lambda_form=form, squarings=squarings, two_sided=two_sided)
+            if masked:
+                options["mask"] = torch.rand(b, 1, 5, 7, generator=g) > 0.3
+            if visible:
+                options["visibility"] = torch.rand(b, m, 5, 7, generator=g, dtype=torch.float64).to(dtype)
+            outs_r, grads_r = _gradients(scene, names, recompute=True, **options)
+            outs_c, grads_c = _gradients(scene, names, recompute=False, **options)
+            for o_r, o_c in zip(outs_r, outs_c):
+                assert torch.equal(o_r, o_c)
+            for name, a, c in zip(names, grads_r, grads_c):
+                scale = a.abs().max().clamp_min(1e-30)
+                assert ((a - c).abs().max() / scale).item() <= rtol, (name, seed)
+
+    @pytest.mark.parametrize("model,form,squarings", MODELS[:3])
+    def test_terms_batch_broadcast_and_constant_material(self, model, form, squarings, monkeypatch):
+        _small_tiles(monkeypatch, tile=4, chunk=3)
+        # Normals of batch 1 under lights of batch 2, per-batch (not per-pixel) material constants.
+        normal, position, camera, lights, material = _scene(3, b=2, per_pixel=False)
+        scene = (normal[:1], position[:1], camera, lights, material)
+        options = dict(model=model, lambda_form=form, squarings=squarings)
+        for terms in (False, True):
+            names = ("normal", "diffuse", "specular", "shininess", "ambient")
+            outs_r, grads_r = _gradients(scene, names, recompute=True, terms=terms, **options)
+            outs_c, grads_c = _gradients(scene, names, recompute=False, terms=terms, **options)
+            assert all(torch.equal(a, c) for a, c in zip(outs_r, outs_c))
+            for a, c in zip(grads_r, grads_c):
+                assert a.shape == c.shape
+                torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-13)
+
+    def test_module_equals_function(self, monkeypatch):
+        _small_tiles(monkeypatch)
+        normal, position, camera, lights, material = _scene(4)
+        layer = tp.PhongShading(model="blinn-phong")
+        grads = []
+        for fn in (layer, lambda *a: tp.shade(*a, model="blinn-phong")):
+            n = normal.clone().requires_grad_()
+            grads.append(torch.autograd.grad(fn(n, position, camera, lights, material).square().sum(), n)[0])
+        assert torch.equal(grads[0], grads[1])
+
+
+class TestGradcheck:
+    @pytest.mark.parametrize("model,form,squarings", MODELS)
+    def test_normals_materials_shininess(self, model, form, squarings, monkeypatch):
+        _small_tiles(monkeypatch, tile=3, chunk=2)
+        normal, position, camera, lights, material = _scene(5, b=1, h=2, w=3, m=3)
+        mask = torch.tensor([[[[True, False, True], [True, True, True]]]])
+        vis = torch.rand(1, 3, 2, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+        def fn(n, kd, ks, shininess, ambient_light):
+            mat = tp.Material(material.ambient, kd, ks, shininess, material.emission)
+            return tp.shade(n, position, camera, lights, mat, ambient_light=ambient_light, model=model,
+                            lambda_form=form, squarings=squarings, mask=mask, visibility=vis, two_sided=True)
+
+        inputs = [t.clone().requires_grad_() for t in (normal, material.diffuse, material.specular,
+                                                       material.shininess, torch.full((3,), 0.1, dtype=torch.float64))]
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+    def test_scalar_shininess(self, monkeypatch):
+        _small_tiles(monkeypatch, tile=2, chunk=1)
+        normal, position, camera, lights, material = _scene(6, b=2, h=2, w=2, m=2, kinds=("point",))
+
+        def fn(n, shininess):
+            mat = tp.Material(material.ambient, material.diffuse, material.specular, shininess)
+            return tp.shade(n, position, camera, lights, mat)
+
+        inputs = [normal.clone().requires_grad_(), torch.tensor(6.0, dtype=torch.float64, requires_grad=True)]
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+class TestDegenerate:
+    @pytest.mark.parametrize("model,form,squarings", MODELS)
+    def test_finite_and_equal_at_edge_cases(self, model, form, squarings):
+        dtype = torch.float64
+        normal, position, camera, lights, material = _scene(8, b=1, h=2, w=4, m=3, kinds=("point",))
+        normal, position = normal.clone(), position.clone()
+        normal[0, :, 0, 0] = 0.0  # zero-length normal
+        position[0, :, 0, 1] = lights.position[0, 0, :3]  # light 0 exactly on the point
+        normal[0, :, 0, 2] = -normal[0, :, 0, 2]  # facing away from the lights and camera
+        # N.L = 0 for light 1 at pixel 3: a normal perpendicular to the direction toward it.
+        to_light = lights.position[0, 1, :3] - position[0, :, 0, 3]
+        normal[0, :, 0, 3] = torch.linalg.cross(to_light, torch.tensor([0.0, 1.0, 0.0], dtype=dtype))
+        scene = (normal, position, camera, lights, material)
+        names = ("normal", "diffuse", "specular", "shininess")
+        options = dict(model=model, lambda_form=form, squarings=squarings)
+        for two_sided in (False, True):
+            outs_r, grads_r = _gradients(scene, names, recompute=True, two_sided=two_sided, **options)
+            outs_c, grads_c = _gradients(scene, names, recompute=False, two_sided=two_sided, **options)
+            assert all(torch.equal(a, c) for a, c in zip(outs_r, outs_c))
+            for a, c in zip(grads_r, grads_c):
+                assert torch.isfinite(c).all()
+                torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-12)
+
+    def test_empty_image_and_no_lights(self):
+        normal, position, camera, lights, material = _scene(9, b=1, h=2, w=3, m=1)
+        n = normal.clone().requires_grad_()
+        none = tp.Lights(lights.position[:, :0], lights.diffuse[:, :0], lights.specular[:, :0])
+        out = tp.shade(n, position, camera, none, material)
+        (g,) = torch.autograd.grad(out.sum(), n)
+        assert torch.equal(g, torch.zeros_like(g))  # no light: the image does not depend on N
+        empty = torch.zeros(1, 3, 0, 3, dtype=torch.float64, requires_grad=True)
+        out = tp.shade(empty, position[:, :, :0], camera, lights, tp.Material(0.1, 0.5, 0.2, 8.0))
+        assert out.shape == (1, 3, 0, 3)
+        (g,) = torch.autograd.grad(out.sum(), empty)
+        assert g.shape == empty.shape
