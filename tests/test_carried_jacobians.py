@@ -101,6 +101,21 @@ class TestPlan:
         assert not calls
         assert all(torch.isfinite(g).all() for g in grads)
 
+    def test_recomputed_above_the_memory_budget(self, monkeypatch):
+        calls = []
+        real = execution._carried_grads
+        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+        scene = _scene(3)
+        # 2 x 35 pixels x (21 + 3) float64 rows = 13440 bytes carried.
+        monkeypatch.setattr(execution, "_CARRY_BYTES", 13440)
+        carried = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
+        assert len(calls) == 1
+        monkeypatch.setattr(execution, "_CARRY_BYTES", 13439)
+        recomputed = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
+        assert len(calls) == 1
+        for a, c in zip(recomputed, carried):
+            torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-13)
+
     def test_no_grad_and_nothing_requiring_grad(self):
         normal, position, camera, lights, material = _scene(2)
         # Under autograd with nothing requiring grad, and under no_grad: the plain forward, same bits.

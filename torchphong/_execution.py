@@ -48,6 +48,9 @@ _TILE_ELEMENTS_GPU = 1 << 24
 # The compiled path fuses all per-light work into one loop over pixels: tiles there only bound memory.
 _TILE_ELEMENTS_COMPILED = 1 << 24
 _LIGHT_CHUNK = 8
+# The most memory the forward pass may fill with carried Jacobians (24 rows per pixel at most, 100 MiB for
+# B=4 at 512x512 in float32); above it, backward recomputes the tiles, whose memory does not grow with the image.
+_CARRY_BYTES = 1 << 28
 _MIN_TILE_PIXELS = 512
 
 
@@ -441,16 +444,16 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
     if compiled:
         return Plan(tile, chunk, compiled, split_terms, batch)
     return Plan(_balanced(tile, num_pixels, on_cpu), chunk, compiled, split_terms, batch,
-                _carried_jacobians(pixels, scene))
+                _carried_jacobians(pixels, scene, batch))
 
 
-def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs) -> Jacobians | None:
+def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs, batch: int) -> Jacobians | None:
     """The derivatives the eager forward carries under autograd, or ``None`` for the recomputing backward.
 
     Carrying them is possible when everything that requires grad is per pixel and enters the light sums only
     through N, or not at all: the normals, the material maps and shininess, the ambient light and the background.
     Then backward is per-pixel arithmetic only. Points, the camera, the lights and visibility enter each light's
-    geometry: their gradients recompute the tiles.
+    geometry: their gradients recompute the tiles. So do calls whose carried rows would exceed ``_CARRY_BYTES``.
     """
     def grad(t: Tensor | None) -> bool:
         return t is not None and t.requires_grad
@@ -460,8 +463,12 @@ def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs) -> Jacobians | N
     per_light = (pixels.position, pixels.view, pixels.visibility, scene.scale, *scene.lights)
     if any(grad(t) for t in per_light):
         return None
-    return Jacobians(normal=grad(pixels.normal), shininess=grad(pixels.shininess),
-                     sums=(grad(pixels.ambient), grad(pixels.diffuse), grad(pixels.specular)))
+    jacobians = Jacobians(normal=grad(pixels.normal), shininess=grad(pixels.shininess),
+                          sums=(grad(pixels.ambient), grad(pixels.diffuse), grad(pixels.specular)))
+    rows = jacobians.rows + 3 * sum(jacobians.sums)
+    if rows * batch * pixels.normal.shape[2] * pixels.normal.element_size() > _CARRY_BYTES:
+        return None
+    return jacobians
 
 
 Kernel = Callable[[PixelInputs, SceneInputs, ShadingOptions, Plan], tuple[Tensor, ...]]
