@@ -4,10 +4,10 @@
 (``0 * inf = nan`` in the backward of the discarded branch), so each risky op here is made safe on its own
 input before any gating happens.
 
-Every guard is written with ops that are fast on CPU, differentiable twice and exported to ONNX as they are
-(``relu``, products with a 0/1 mask), so that the eager, compiled and exported paths run the same arithmetic:
-on CPU, ``torch.where`` (which ``clamp_min``'s backward also uses) runs about 30x slower than a multiplication
-over the same elements, and these ops run once per pixel and light.
+Every guard is written with ops that are fast on CPU, differentiable twice and exported to ONNX
+(``hardtanh`` as a floor, products with a 0/1 mask), so that the eager, compiled and exported paths run the same
+arithmetic: on CPU, ``torch.where`` (which ``clamp_min``'s backward also uses) runs about 30x slower than a
+multiplication over the same elements, and these ops run once per pixel and light.
 """
 
 from __future__ import annotations
@@ -22,16 +22,13 @@ __all__ = ["floor_at", "zero_below", "positive_step", "length_floor", "log_floor
 
 
 def floor_at(x: Tensor, floor: float) -> Tensor:
-    """``max(x, floor)``, with zero gradient below ``floor``.
+    """``max(x, floor)`` exactly, with zero gradient at and below ``floor``; NaN stays NaN.
 
-    Built from ``relu`` (a mask in the backward, rather than ``clamp_min``'s slower ``torch.where``, and an op
-    ONNX has), in whichever of its two forms is exact where it matters: for the tiny floors of lengths and
-    denominators, ``floor + relu(x - floor)`` returns exactly ``floor`` below it and exactly ``x`` well above
-    it; for the large negative floor of a log, ``x + relu(floor - x)`` returns exactly ``x`` above it.
+    ``hardtanh(x, floor, inf)``: one op, exported as ONNX ``Clip``, whose backward is a mask as ``relu``'s is;
+    ``clamp_min``'s backward runs a ``torch.where`` (about 2.5x slower here) and passes gradient at the floor
+    itself, and the earlier ``floor + relu(x - floor)`` took three passes.
     """
-    if abs(floor) < 1.0:
-        return floor + torch.relu(x - floor)
-    return x + torch.relu(floor - x)
+    return torch.nn.functional.hardtanh(x, floor, math.inf)
 
 
 def positive_step(x: Tensor) -> Tensor:
