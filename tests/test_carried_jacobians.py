@@ -106,11 +106,11 @@ class TestPlan:
         real = execution._carried_grads
         monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
         scene = _scene(3)
-        # 2 x 35 pixels x (21 + 3) float64 rows = 13440 bytes carried.
-        monkeypatch.setattr(execution, "_CARRY_BYTES", 13440)
+        # 2 x 35 pixels x (18 + 3) float64 rows = 11760 bytes carried.
+        monkeypatch.setattr(execution, "_CARRY_BYTES", 11760)
         carried = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
         assert len(calls) == 1
-        monkeypatch.setattr(execution, "_CARRY_BYTES", 13439)
+        monkeypatch.setattr(execution, "_CARRY_BYTES", 11759)
         recomputed = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
         assert len(calls) == 1
         for a, c in zip(recomputed, carried):

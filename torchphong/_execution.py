@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 from torch.utils import _pytree as pytree
 
+from ._safe_math import safe_normalize_vjp
 from .reflection import Surface, attenuation, diffuse_factor, light_geometry, specular_factor, spot_factor, surface
 from .reflection_partials import diffuse_slope, specular_partials
 
@@ -48,8 +49,9 @@ _TILE_ELEMENTS_GPU = 1 << 24
 # The compiled path fuses all per-light work into one loop over pixels: tiles there only bound memory.
 _TILE_ELEMENTS_COMPILED = 1 << 24
 _LIGHT_CHUNK = 8
-# The most memory the forward pass may fill with carried Jacobians (24 rows per pixel at most, 100 MiB for
-# B=4 at 512x512 in float32); above it, backward recomputes the tiles, whose memory does not grow with the image.
+# The most memory the forward pass may fill with carried Jacobians and light sums (30 rows per pixel at most;
+# normals and one material map at B=4, 512x512, float32: 21 rows, 84 MiB); above it, backward recomputes the
+# tiles instead.
 _CARRY_BYTES = 1 << 28
 _MIN_TILE_PIXELS = 512
 
@@ -121,11 +123,11 @@ class SceneInputs(NamedTuple):
 class Jacobians(NamedTuple):
     r"""Which per-pixel derivatives a forward pass carries for its backward (:func:`choose_plan` decides).
 
-    The carried rows, each ``(B, 3, P)`` over colour channels: with ``normal``, the diffuse and the
-    specular light with respect to each component of :math:`\hat N` (``3 x 3`` rows each) and the specular
-    light with respect to :math:`\hat N\cdot\hat V` (3 rows); with ``shininess``, the specular light with
-    respect to :math:`\alpha` (3 rows). ``sums`` says which light sums (ambient, diffuse, specular) are carried:
-    those whose material requires grad.
+    The carried rows, each ``(B, 3, P)`` over colour channels: with ``normal``, the diffuse and the specular
+    light with respect to each component of the unit normal before the two-sided flip, through
+    :math:`\hat L\cdot\hat N` and (specular) :math:`\hat N\cdot\hat V` (``3 x 3`` rows each); with
+    ``shininess``, the specular light with respect to :math:`\alpha` (3 rows). ``sums`` says which light sums
+    (ambient, diffuse, specular) are carried: those whose material requires grad.
     """
 
     normal: bool
@@ -134,7 +136,7 @@ class Jacobians(NamedTuple):
 
     @property
     def rows(self) -> int:
-        return 21 * self.normal + 3 * self.shininess
+        return 18 * self.normal + 3 * self.shininess
 
 
 class Plan(NamedTuple):
@@ -279,7 +281,24 @@ def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, pl
     # Jacobian rows.
     shape = (plan.batch, 3, surf.normal.shape[2])
     sums = [t.expand(shape) for t, kept in zip((ambient, diffuse, specular), plan.jacobians.sums) if kept]
+    if plan.jacobians.normal:
+        rows = [*_unit_normal_rows(rows[:3], surf), *rows[3:]]
     return (*outs, *sums, *rows)
+
+
+def _unit_normal_rows(rows: list[Tensor], surf: Surface) -> list[Tensor]:
+    """The diffuse and specular rows with respect to the unit normal before the flip, from those with respect
+    to the flipped unit normal N and to N.V: ``N.V`` is ``N . V``, so its rows join the specular ones along V,
+    and the flip (a constant) multiplies both. Backward then needs neither V nor the flip."""
+    by_diffuse, by_specular, by_n_dot_v = rows
+    batch, _, width = by_diffuse.shape
+    by_diffuse, by_specular = by_diffuse.view(batch, 3, 3, width), by_specular.view(batch, 3, 3, width)
+    by_specular.addcmul_(surf.view[:, :, None], by_n_dot_v[:, None])  # (component, channel)
+    if surf.flip is not None:
+        flip = surf.flip[:, None]
+        by_diffuse.mul_(flip)
+        by_specular.mul_(flip)
+    return [by_diffuse.view(batch, 9, width), by_specular.view(batch, 9, width)]
 
 
 def _surface(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions) -> Surface:
@@ -674,16 +693,11 @@ def _carried_grads(ctx, pieces: list[Tensor], wanted: list[int], carried: list[T
     if jacobians.normal:
         by_diffuse, by_specular = (r.reshape(batch, 3, 3, width) for r in rows[:2])  # (component, channel)
         # Broadcast over the outer axis only: a broadcast inner axis runs a slow loop on CPU.
-        g_n = torch.addcmul(g_diffuse[:, None] * by_diffuse, g_specular[:, None], by_specular).sum(2)
-        g_nv = (g_specular * rows[2]).sum(1, keepdim=True)
-        offset = 3
+        g_unit = torch.addcmul(g_diffuse[:, None] * by_diffuse, g_specular[:, None], by_specular).sum(2)
+        offset = 2
+        # Back through the normalisation by hand (per pixel; autograd would rebuild the tile's surface graph).
         normal = pieces[_NORMAL]
-        with torch.enable_grad():
-            surf = _surface(pixels, scene, ctx.opts)
-        (g_normal,) = torch.autograd.grad([surf.normal, surf.n_dot_v], [normal],
-                                          [g_n.sum_to_size(surf.normal.shape), g_nv.sum_to_size(surf.n_dot_v.shape)],
-                                          allow_unused=True)
-        _add_grad(grads, wanted, _NORMAL, g_normal)
+        _add_grad(grads, wanted, _NORMAL, safe_normalize_vjp(normal, g_unit, dim=1).sum_to_size(normal.shape))
     if jacobians.shininess:
         g_alpha = (g_specular * rows[offset]).sum(1, keepdim=True)
         _add_grad(grads, wanted, _SHININESS, g_alpha.sum_to_size(pieces[_SHININESS].shape))

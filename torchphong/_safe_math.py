@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["floor_at", "zero_below", "positive_step", "length_floor", "log_floor", "overflow_scale", "safe_normalize",
-           "normalize_floored", "safe_pow", "safe_pow_parts", "base_floor"]
+           "normalize_floored", "safe_normalize_vjp", "safe_pow", "safe_pow_parts", "base_floor"]
 
 
 def floor_at(x: Tensor, floor: float) -> Tensor:
@@ -81,6 +81,24 @@ def safe_normalize(v: Tensor, dim: int) -> Tensor:
     result is bit for bit :func:`normalize_floored`'s.
     """
     return normalize_floored(v / overflow_scale(v.detach().abs().amax(dim, keepdim=True)), dim)
+
+
+def safe_normalize_vjp(v: Tensor, grad: Tensor, dim: int) -> Tensor:
+    """The gradient of :func:`safe_normalize` ``(v, dim)`` with respect to ``v``, given ``grad`` for its result.
+
+    What autograd forms from the same arithmetic, without its graph: ``(g - u (u . g)) / |v|`` for the unit
+    vector ``u``, with the radial part dropped where the length is at its floor (``g / eps`` there, bounded);
+    the overflow scale is a constant. ``grad`` may have a larger batch than ``v`` (it broadcasts; sum the result
+    to ``v``'s shape).
+    """
+    scale = overflow_scale(v.detach().abs().amax(dim, keepdim=True))
+    u = v / scale
+    eps = length_floor(v.dtype)
+    sq = u.square().sum(dim, keepdim=True)
+    length = torch.sqrt(floor_at(sq, eps * eps))
+    unit = u / length  # bit for bit normalize_floored's
+    along = (unit * grad).sum(dim, keepdim=True) * positive_step(sq - eps * eps)
+    return (grad - unit * along) / (length * scale)
 
 
 def normalize_floored(v: Tensor, dim: int) -> Tensor:

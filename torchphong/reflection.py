@@ -58,7 +58,8 @@ class Surface(NamedTuple):
     ``normal`` and ``view`` are ``(B, 3, P)`` unit vectors (zero where the input was zero-length);
     ``n_dot_v`` is ``(B, 1, P)``; ``view_sq`` ``(B, 1, P)`` is :math:`|\\hat V|^2`, 1 or 0. ``position`` is the
     points divided by ``scale`` ``(B, 1, 1)`` (detached), as the camera and the lights: see
-    :func:`coordinate_scale`.
+    :func:`coordinate_scale`. ``flip`` ``(B, 1, P)`` is the two-sided flip (1 or -1) that ``normal`` and ``n_dot_v``
+    include, ``None`` for one-sided shading.
     """
 
     normal: Tensor
@@ -67,6 +68,7 @@ class Surface(NamedTuple):
     n_dot_v: Tensor
     view_sq: Tensor
     scale: Tensor
+    flip: Tensor | None = None
 
 
 class LightGeometry(NamedTuple):
@@ -174,11 +176,12 @@ def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction
     scaled = position * inv_scale
     v = safe_normalize(view, dim=1) if view_is_direction else normalize_floored(view * inv_scale - scaled, dim=1)
     n_dot_v = _dot3(n, v).unsqueeze(1)
+    flip = None
     if two_sided:
         # A 0/1 flip rather than sign(): sign() would give 0 at N.V = 0 and kill the pixel.
         flip = 1.0 - 2.0 * (n_dot_v < 0).to(n_dot_v.dtype)
         n, n_dot_v = n * flip, n_dot_v * flip
-    return Surface(n, v, scaled, n_dot_v, v.square().sum(1, keepdim=True), scale)
+    return Surface(n, v, scaled, n_dot_v, v.square().sum(1, keepdim=True), scale, flip)
 
 
 def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
@@ -195,8 +198,9 @@ def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
     """
     xyz, w = light_position[..., :3, None], light_position[..., 3:, None]  # (B, M, 3, 1), (B, M, 1, 1)
     # Points and lights in units of the surface's scale (1 up to coordinates of 2^60: see coordinate_scale).
-    # xyz - w P in one op: w P is exact for w in {0, 1}, so the bits are those of the subtraction.
-    to_light = torch.addcmul(xyz * surf.scale.reciprocal()[..., None], w, surf.position[:, None], value=-1.0)
+    # w P is exact for w in {0, 1}, so the bits are those of the subtraction. (Two ops: an addcmul with two
+    # per-light operands runs a slower broadcasting loop, 1.3x the time of the pair on CPU.)
+    to_light = xyz * surf.scale.reciprocal()[..., None] - w * surf.position[:, None]
     length_sq = _dot3(to_light, to_light)  # (B, M, 3, P) -> (B, M, P)
     eps = length_floor(to_light.dtype)
     # Flooring the squared length keeps sqrt's derivative finite; the floor passes zero gradient below it.
