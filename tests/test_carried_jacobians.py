@@ -229,6 +229,25 @@ class TestDegenerate:
                 assert torch.isfinite(c).all()
                 torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-12)
 
+    def test_huge_normals_and_view_directions(self, monkeypatch):
+        _small_tiles(monkeypatch, tile=4, chunk=2)
+        normal, position, camera, lights, material = _scene(11, b=2, h=2, w=4, m=3)
+        normal = normal.clone()
+        normal[0, :, 0, 0] *= 1e30  # divided by the overflow scale before its squared length
+        normal[1, :, 1, 1] = torch.tensor([0.0, 0.0, 3e38], dtype=torch.float64)
+        g = torch.Generator().manual_seed(1)
+        per_pixel = torch.randn(2, 3, 2, 4, generator=g, dtype=torch.float64)
+        per_pixel[:, 2] = per_pixel[:, 2].abs() + 0.5
+        for view in (None, torch.tensor([[0.2, -0.1, 1.0]], dtype=torch.float64), per_pixel):
+            scene = (normal, position, None if view is not None else camera, lights, material)
+            for two_sided in (False, True):
+                options = dict(view_direction=view, two_sided=two_sided, model="blinn-phong")
+                _, grads_r = _gradients(scene, ("normal", "shininess"), recompute=True, **options)
+                _, grads_c = _gradients(scene, ("normal", "shininess"), recompute=False, **options)
+                for a, c in zip(grads_r, grads_c):
+                    assert torch.isfinite(c).all()
+                    torch.testing.assert_close(c, a, rtol=1e-11, atol=0.0)
+
     def test_empty_image_and_no_lights(self):
         normal, position, camera, lights, material = _scene(9, b=1, h=2, w=3, m=1)
         n = normal.clone().requires_grad_()
