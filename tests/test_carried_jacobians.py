@@ -260,3 +260,33 @@ class TestDegenerate:
         assert out.shape == (1, 3, 0, 3)
         (g,) = torch.autograd.grad(out.sum(), empty)
         assert g.shape == empty.shape
+
+
+class TestWorkers:
+    @pytest.mark.parametrize("grad_names", [("normal", "diffuse"), ("normal", "shininess", "specular")])
+    def test_pool_gradients_plain_and_equal_to_one_thread(self, grad_names, monkeypatch):
+        # Tiles run on the worker pool when torch has 2 threads; a worker's grad mode is on by default, so its
+        # backward arithmetic must not build graphs (gradients would carry one, and filling the shared
+        # gradient buffers from two workers raced).
+        monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1 << 13)  # 12 tiles of 1024 pixels, 2 lights each
+        threads = torch.get_num_threads()
+        normal, position, camera, lights, material = _scene(12, dtype=torch.float32, b=4, h=96, w=128, m=2)
+        results = {}
+        try:
+            for count in (1, 2):
+                torch.set_num_threads(count)
+                for _ in range(6):
+                    n = normal.clone().requires_grad_("normal" in grad_names)
+                    kd, ks, shininess = (getattr(material, k).clone().requires_grad_(k in grad_names)
+                                         for k in ("diffuse", "specular", "shininess"))
+                    mat = tp.Material(material.ambient, kd, ks, shininess)
+                    leaves = [t for t in (n, mat.diffuse, mat.specular, mat.shininess) if t.requires_grad]
+                    grads = torch.autograd.grad(tp.shade(n, position, camera, lights, mat).square().sum(), leaves)
+                    assert all(not g.requires_grad and g.grad_fn is None for g in grads)
+                    results.setdefault(count, grads)
+                    for a, b in zip(results[count], grads):
+                        assert torch.equal(a, b)  # deterministic: shared gradients are summed in tile order
+        finally:
+            torch.set_num_threads(threads)
+        for a, b in zip(results[1], results[2]):
+            assert torch.equal(a, b)

@@ -626,6 +626,12 @@ def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
     wanted = [k for k, need in enumerate(needs) if need]
 
     def run(start: int, stop: int) -> list[Tensor | None]:
+        # Grad mode is per thread, and a worker's is on: without no_grad, arithmetic on the pieces (which
+        # require grad) would build graphs, and copying its results into the shared gradients would race.
+        with torch.no_grad():
+            return run_tile(start, stop)
+
+    def run_tile(start: int, stop: int) -> list[Tensor | None]:
         pieces = [t[..., start:stop] if cut else t for t, cut in zip(leaves, sliced)]
         pieces = [p.detach().requires_grad_() if need else p for p, need in zip(pieces, needs)]
         tile_grad_outputs = tuple(g[..., start:stop] for g in grad_outputs)
