@@ -6,8 +6,9 @@ point's explicit request (``compiled``) and from whether the call is being trace
 ``torch.compile``, exported to ONNX, traced by ``torch.jit``):
 
 - **one pass**: every pixel and every light at once under plain autograd. Traced and exported graphs get it,
-  so that they keep ``B``, ``H``, ``W`` and ``M`` dynamic with nothing unrolled; it is also what the
-  recomputing backward differentiates when a second derivative is asked for.
+  so that they keep ``B``, ``H``, ``W`` and ``M`` dynamic with nothing unrolled, and so do calls under
+  ``torch.func`` transforms; it is also what the recomputing backward differentiates when a second derivative
+  is asked for.
 - **tiles**: pixel tiles and light chunks small enough that every per-light intermediate stays in cache
   (``_TILE_ELEMENTS``), so that memory does not grow with ``B * H * W * M``. Without autograd the tiles are
   written into a preallocated output.
@@ -448,12 +449,25 @@ def _traced() -> bool:
     return torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
 
 
+def _transformed(pixels: PixelInputs, scene: SceneInputs) -> bool:
+    """Whether the call runs under a ``torch.func`` transform (``grad``, ``vmap``, ``jvp``, ``jacrev``...).
+
+    Its tensors are then functorch wrappers: the transform's state is per thread (the tile workers would not
+    see it), and a ``torch.autograd.Function`` needs rules that transforms can use. Such calls run as one pass of
+    plain torch ops on the calling thread, which every transform differentiates and batches as it is.
+    """
+    wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
+    return wrapped is not None and any(t is not None and wrapped(t) for t in pytree.tree_leaves((pixels, scene)))
+
+
 def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms: bool, compiled: bool) -> Plan:
     """The one place that decides how a call runs (see the module docstring)."""
     if _traced():
         # One tile and one chunk: the traced graph keeps B, H, W and M dynamic, with no loop unrolled into it.
         # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
         return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
+    if _transformed(pixels, scene):
+        return Plan(None, None, False, split_terms, batch)
     num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
     if batch * num_pixels == 0:
         # An empty batch or image: one empty tile (the tile arithmetic below would divide by zero counts).
@@ -502,7 +516,7 @@ def execute(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan:
     """
     leaves = pytree.tree_leaves((pixels, scene))  # tensors, and None for an absent mask
     grads = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in leaves)
-    if grads and kernel is shade_tile and not _traced():
+    if grads and kernel is shade_tile and not _traced() and not _transformed(pixels, scene):
         return _TiledShading.apply((pixels, scene), opts, plan, *leaves)
     return _run_tiles(pixels, scene, opts, plan, kernel)
 
