@@ -449,15 +449,16 @@ def _traced() -> bool:
     return torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
 
 
-def _transformed(pixels: PixelInputs, scene: SceneInputs) -> bool:
+def _transformed(leaves: list[Tensor | None]) -> bool:
     """Whether the call runs under a ``torch.func`` transform (``grad``, ``vmap``, ``jvp``, ``jacrev``...).
 
     Its tensors are then functorch wrappers: the transform's state is per thread (the tile workers would not
     see it), and a ``torch.autograd.Function`` needs rules that transforms can use. Such calls run as one pass of
     plain torch ops on the calling thread, which every transform differentiates and batches as it is.
+    ``leaves``: ``pytree.tree_leaves((pixels, scene))``.
     """
     wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
-    return wrapped is not None and any(t is not None and wrapped(t) for t in pytree.tree_leaves((pixels, scene)))
+    return wrapped is not None and any(t is not None and wrapped(t) for t in leaves)
 
 
 def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms: bool, compiled: bool) -> Plan:
@@ -466,7 +467,8 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
         # One tile and one chunk: the traced graph keeps B, H, W and M dynamic, with no loop unrolled into it.
         # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
         return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
-    if _transformed(pixels, scene):
+    leaves = pytree.tree_leaves((pixels, scene))
+    if _transformed(leaves):
         return Plan(None, None, False, split_terms, batch)
     num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
     if batch * num_pixels == 0:
@@ -477,10 +479,11 @@ def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms
     if compiled:
         return Plan(tile, chunk, compiled, split_terms, batch)
     return Plan(_balanced(tile, num_pixels, on_cpu), chunk, compiled, split_terms, batch,
-                _carried_jacobians(pixels, scene, batch))
+                _carried_jacobians(pixels, scene, batch, leaves))
 
 
-def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs, batch: int) -> Jacobians | None:
+def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs, batch: int,
+                       leaves: list[Tensor | None]) -> Jacobians | None:
     """The derivatives the eager forward carries under autograd, or ``None`` for the recomputing backward.
 
     Carrying them is possible when everything that requires grad is per pixel and enters the light sums only
@@ -491,7 +494,7 @@ def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs, batch: int) -> J
     def grad(t: Tensor | None) -> bool:
         return t is not None and t.requires_grad
 
-    if not torch.is_grad_enabled() or not any(grad(t) for t in pytree.tree_leaves((pixels, scene))):
+    if not torch.is_grad_enabled() or not any(grad(t) for t in leaves):
         return None
     per_light = (pixels.position, pixels.view, pixels.visibility, scene.scale, *scene.lights)
     if any(grad(t) for t in per_light):
@@ -511,12 +514,13 @@ def execute(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan:
             kernel: Kernel = shade_tile) -> tuple[Tensor, ...]:
     """Run ``kernel`` as ``plan`` says; returns flat ``(B, 3, P)`` outputs (one image, or four terms).
 
-    The eager kernel under autograd goes through the recomputing backward; a compiled kernel's graph is
-    differentiated by AOTAutograd, whose partitioner already recomputes the cheap per-light values.
+    The eager kernel under autograd goes through :class:`_TiledShading` (carried or recomputing backward, as
+    ``plan.jacobians`` says); a compiled kernel's graph is differentiated by AOTAutograd, whose partitioner
+    already recomputes the cheap per-light values, and traced or transformed calls by plain autograd.
     """
     leaves = pytree.tree_leaves((pixels, scene))  # tensors, and None for an absent mask
     grads = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in leaves)
-    if grads and kernel is shade_tile and not _traced() and not _transformed(pixels, scene):
+    if grads and kernel is shade_tile and not _traced() and not _transformed(leaves):
         return _TiledShading.apply((pixels, scene), opts, plan, *leaves)
     return _run_tiles(pixels, scene, opts, plan, kernel)
 
@@ -685,8 +689,9 @@ def _carried_grads(ctx, pieces: list[Tensor], wanted: list[int], carried: list[T
     """One tile's first-order gradients from the light sums and Jacobian rows its forward carried.
 
     Only per-pixel arithmetic runs: the material step is differentiated by autograd (the light sums are
-    leaves of it), the light sums' gradients are contracted with the rows into gradients for N̂, N̂.V̂ and
-    alpha, and those go back through the tile's normalisation (:func:`surface`), again by autograd.
+    leaves of it), the light sums' gradients are contracted with the rows into gradients for the unit normal
+    (before the flip) and alpha, and the former goes back through the normalisation by
+    :func:`~torchphong._safe_math.safe_normalize_vjp`.
     """
     jacobians: Jacobians = ctx.plan.jacobians
     carried_sums = iter(carried[:sum(jacobians.sums)])
@@ -705,10 +710,8 @@ def _carried_grads(ctx, pieces: list[Tensor], wanted: list[int], carried: list[T
     grads = _outputs_and_grads(outs, grad_outputs, inputs, create_graph=False)
     if not rows:
         return grads
+    # The sums require grad and every output uses them: their gradients are never None.
     grads, g_diffuse, g_specular = grads[:len(wanted)], grads[-2], grads[-1]
-    zero = rows[0].new_zeros(1, 1, 1)
-    g_diffuse = zero if g_diffuse is None else g_diffuse
-    g_specular = zero if g_specular is None else g_specular
     offset = 0
     if jacobians.normal:
         by_diffuse, by_specular = (r.reshape(batch, 3, 3, width) for r in rows[:2])  # (component, channel)

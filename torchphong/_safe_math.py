@@ -80,7 +80,11 @@ def safe_normalize(v: Tensor, dim: int) -> Tensor:
     ``(0, 0, 2e19)`` would otherwise square to infinity in float32 and normalise to zero. Below ``2^32`` the
     result is bit for bit :func:`normalize_floored`'s.
     """
-    return normalize_floored(v / overflow_scale(v.detach().abs().amax(dim, keepdim=True)), dim)
+    return normalize_floored(v / _normalize_scale(v, dim), dim)
+
+
+def _normalize_scale(v: Tensor, dim: int) -> Tensor:
+    return overflow_scale(v.detach().abs().amax(dim, keepdim=True))
 
 
 def safe_normalize_vjp(v: Tensor, grad: Tensor, dim: int) -> Tensor:
@@ -91,12 +95,9 @@ def safe_normalize_vjp(v: Tensor, grad: Tensor, dim: int) -> Tensor:
     the overflow scale is a constant. ``grad`` may have a larger batch than ``v`` (it broadcasts; sum the result
     to ``v``'s shape).
     """
-    scale = overflow_scale(v.detach().abs().amax(dim, keepdim=True))
-    u = v / scale
+    scale = _normalize_scale(v, dim)
+    unit, sq, length = _normalize_parts(v / scale, dim)
     eps = length_floor(v.dtype)
-    sq = u.square().sum(dim, keepdim=True)
-    length = torch.sqrt(floor_at(sq, eps * eps))
-    unit = u / length  # bit for bit normalize_floored's
     along = (unit * grad).sum(dim, keepdim=True) * positive_step(sq - eps * eps)
     return (grad - unit * along) / (length * scale)
 
@@ -107,8 +108,15 @@ def normalize_floored(v: Tensor, dim: int) -> Tensor:
     ``sqrt`` has an infinite derivative at 0; flooring its argument at ``eps**2`` makes the derivative finite,
     and the floor itself passes zero gradient below it: a zero vector maps to a zero vector.
     """
+    return _normalize_parts(v, dim)[0]
+
+
+def _normalize_parts(v: Tensor, dim: int) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`normalize_floored` with what its derivative needs: ``(unit, squared length, floored length)``."""
     eps = length_floor(v.dtype)
-    return v / torch.sqrt(floor_at(v.square().sum(dim, keepdim=True), eps * eps))
+    sq = v.square().sum(dim, keepdim=True)
+    length = torch.sqrt(floor_at(sq, eps * eps))
+    return v / length, sq, length
 
 
 def log_floor(dtype: torch.dtype) -> float:
