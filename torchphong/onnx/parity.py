@@ -21,6 +21,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 import numbers
@@ -472,8 +473,8 @@ def validate_many(
     Returns:
         One :class:`ParityReport` per file, in order.
     """
-    unknown = set(options) - {"shapes", "inputs", "rtol", "atol", "seed", "optimize", "model", "squarings",
-                              "lambda_form", "two_sided"}
+    # The keywords of one file's plan (those of validate), less its path.
+    unknown = set(options) - (set(inspect.signature(_validation_plan).parameters) - {"path"})
     if unknown:
         raise TypeError(f"validate_many: unexpected keyword {', '.join(sorted(unknown))}")
     if isinstance(paths, (str, os.PathLike)) or not paths:
