@@ -203,6 +203,47 @@ class TestFromMesh:
         cos = (auto.normal * smooth.normal).sum(1)[auto.mask[:, 0]]
         assert float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).max()) < 0.5
 
+    @pytest.mark.parametrize("backend", BACKENDS)
+    @pytest.mark.parametrize("normals", ["flat", "smooth"])
+    def test_open_mesh_normals_face_the_camera(self, backend, normals):
+        """An open triangle in z = 0 (wound for +z) seen from both sides: the normal faces the camera each time,
+        so a one-sided shade lights the side seen with the closed form k_d N.L, as the two-sided shade does."""
+        tri = trimesh.Trimesh([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.0, 0.0]], [[0, 1, 2]], process=False)
+        assert np.allclose(tri.face_normals, [[0.0, 0.0, 1.0]])
+        kd = 0.8
+        for side in (1.0, -1.0):
+            cam = look_at((0.0, 0.0, 3.0 * side), height=12, width=12, dtype=torch.float64)
+            g = from_mesh(tri, cam, materials=tp.Material(0.0, kd, 0.0, 1.0), normals=normals, backend=backend,
+                          dtype=torch.float64)
+            fg = g.mask[0, 0]
+            assert int(fg.sum()) > 20
+            expected = torch.tensor([0.0, 0.0, side], dtype=torch.float64)[:, None].expand(3, int(fg.sum()))
+            assert torch.equal(g.normal[0][:, fg], expected), side
+            # a point light on the camera's side of the plane
+            light = torch.tensor([[[0.3, -0.2, 2.0 * side]]], dtype=torch.float64)
+            lights = tp.Lights.point(light, torch.ones(1, 1, 3, dtype=torch.float64),
+                                     torch.zeros(1, 1, 3, dtype=torch.float64))
+            eye = camera_position(cam)
+            image = g.shade(eye, lights)
+            to_light = light[0, 0][:, None] - g.position[0][:, fg]
+            closed = kd * side * to_light[2] / to_light.norm(dim=0)
+            torch.testing.assert_close(image[0][:, fg], closed.expand(3, -1), rtol=0, atol=1e-14)
+            assert torch.equal(image, g.shade(eye, lights, two_sided=True))
+
+    def test_closed_mesh_keeps_its_orientation(self):
+        """The hit face decides the flip: smooth normals of a box's large top face lean away from a grazing
+        camera (N.V < 0 at many pixels) and must stay outward, not turn into the box."""
+        floor = trimesh.creation.box((8.0, 8.0, 0.2))
+        cam = look_at((0.5, -4.0, 3.5), (0.0, 0.0, 0.4), (0.0, 0.0, 1.0), height=24, width=32, fov_degrees=50.0,
+                      dtype=torch.float64)
+        g = from_mesh(floor, cam, normals="smooth", dtype=torch.float64)
+        fg = g.mask[0, 0]
+        face_normal = torch.from_numpy(floor.face_normals[g.face_index[0, 0][fg].numpy()]).T
+        n = g.normal[0][:, fg]
+        assert bool(((n * face_normal).sum(0) > 0).all())
+        n_dot_v = (n * (camera_position(cam)[0][:, None] - g.position[0][:, fg])).sum(0)
+        assert int((n_dot_v < 0).sum()) > 10  # the case this test is about is present
+
     def test_per_mesh_materials_and_ids(self):
         cam = look_at((0.0, 0.0, 6.0), height=24, width=48, fov_degrees=40, dtype=torch.float64)
         left = trimesh.creation.icosphere(2).apply_translation((-1.2, 0, 0))

@@ -326,7 +326,10 @@ class _PackedScene:
             self.parts = [(_intersector(soup, backend), 0)]
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
-        """Ray cast ``n`` rays; return per-ray arrays (float64 geometry, -1 ids where nothing was hit)."""
+        """Ray cast ``n`` rays; return per-ray arrays (float64 geometry, -1 ids where nothing was hit).
+
+        ``normal`` faces the rays' side of the surface: it is flipped where the hit face is seen from behind.
+        """
         trimesh = _trimesh()
         n = len(origins)
         best = np.full(n, np.inf)
@@ -363,6 +366,11 @@ class _PackedScene:
         length = np.linalg.norm(smooth, axis=1, keepdims=True)
         # Where interpolated corner normals cancel out (degenerate smoothing) the face normal stands in.
         normal = np.where(length < 1e-8, self.face_normals[tri], smooth / np.maximum(length, 1e-12))
+        # Face the side of the surface the ray comes from: an open mesh seen from behind is lit on the side seen.
+        # The hit face decides, not the interpolated normal, which on a closed mesh can lean slightly away from
+        # the ray near a silhouette (or across a coarse face): flipping it there would turn it inside the mesh.
+        behind = np.einsum("nc,nc->n", self.face_normals[tri], directions[ray]) > 0
+        normal = np.where(behind[:, None], -normal, normal)
         out["position"][ray] = loc
         out["normal"][ray] = normal
         out["bary"][ray] = bary
@@ -509,8 +517,9 @@ def from_mesh(
         dtype: floating point dtype of the result.
 
     Returns:
-        A :class:`GBuffer` with ``(B, 3, H, W)`` ``position`` (world frame) and unit ``normal`` (the mesh's
-        orientation: outward for a closed mesh; 0 on background), ``(B, 1, H, W)`` bool ``mask``, ``depth``
+        A :class:`GBuffer` with ``(B, 3, H, W)`` ``position`` (world frame) and unit ``normal`` (on the side
+        the camera sees: flipped where the hit face is seen from behind, so outward for a closed mesh seen from
+        outside and toward the camera on an open one; 0 on background), ``(B, 1, H, W)`` bool ``mask``, ``depth``
         (camera-frame z, 0 on background), int64 ``face_index`` (index into the scene's faces, sources
         concatenated in order; -1 on background) and ``material_id`` (index of the mesh source; -1 on
         background), ``(B, 3, H, W)`` ``barycentric``, and per-pixel ``material`` maps (0 on background).
