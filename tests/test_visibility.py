@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -34,13 +36,15 @@ def _lights():
 
 
 def _closed_form(p, n, lights):
-    """1 unless the segment (or half-line) from each point toward each light passes through the exact sphere.
+    """1 unless the segment (or half-line) from each point toward each light passes through the exact sphere;
+    and ``(M, N)`` bool, True where the ray enters the sphere only beyond a point light.
 
     Every front-facing point of this scene is above z = 0 and every light is above the floor, so only the ball
     can block; a point of the convex ball never blocks its own front-facing light.
     """
     pos = lights.position[0].numpy()
     out = np.ones((len(pos), len(p)))
+    beyond = np.zeros((len(pos), len(p)), dtype=bool)
     for m, (x, y, z, w) in enumerate(pos):
         to = np.array([x, y, z])[None] - p if w else np.broadcast_to([x, y, z], p.shape)
         reach = np.linalg.norm(to, axis=1) if w else np.full(len(p), np.inf)
@@ -52,7 +56,8 @@ def _closed_form(p, n, lights):
         # Blocked where the ray enters the ball ahead of the point and before the light.
         blocked = (disc > 0) & (near > 1e-9) & (near < reach)
         out[m, blocked] = 0.0
-    return out
+        beyond[m] = (disc > 0) & (near >= reach)
+    return out, beyond
 
 
 @pytest.mark.parametrize("backend", available_backends())
@@ -67,7 +72,7 @@ def test_matches_closed_form_shadow(backend):
     p = g.position[0].reshape(3, -1).T.numpy()
     n = g.normal[0].reshape(3, -1).T.numpy()
     fg = g.mask[0, 0].reshape(-1).numpy()
-    expected = _closed_form(p, n, lights)
+    expected, _ = _closed_form(p, n, lights)
     got = vis[0].reshape(3, -1).numpy()
     for m in range(3):
         xyz, w = lights.position[0, m, :3].numpy(), lights.position[0, m, 3].item()
@@ -79,6 +84,34 @@ def test_matches_closed_form_shadow(backend):
         shadowed = (expected[m, front] == 0).sum()
         assert shadowed > 100, (m, shadowed)  # the test has shadows to find, on the floor
         assert (got[m, ~front] == 1).all()  # no ray for background and back-facing pixel-lights
+
+
+def _front(p, n, lights):
+    """``(M, N)`` bool: the pixel-lights with N.L > 0, the ones a shadow ray is cast for."""
+    out = []
+    for x, y, z, w in lights.position[0].numpy():
+        to = np.array([x, y, z])[None] - p if w else np.broadcast_to([x, y, z], p.shape)
+        out.append(np.einsum("nc,nc->n", n, to) > 0)
+    return np.stack(out)
+
+
+def test_shadow_rays_end_at_the_light():
+    """A point light between the floor and the ball: it shadows nothing, yet many of the rays toward it, from
+    the floor around and under it, would enter the ball if they went on past the light."""
+    cam = look_at((0.5, -4.0, 3.5), (0.0, 0.0, 0.4), (0.0, 0.0, 1.0), height=48, width=64, fov_degrees=50.0,
+                  dtype=torch.float64)
+    scene = _scene()
+    lights = tp.Lights.point(torch.tensor([[[0.2, -0.1, 0.3]]], dtype=torch.float64),
+                             torch.ones(1, 1, 3, dtype=torch.float64), torch.ones(1, 1, 3, dtype=torch.float64))
+    g = from_mesh(scene, cam, normals="flat", dtype=torch.float64)
+    vis = visibility(g, lights, scene)
+    p = g.position[0].reshape(3, -1).T.numpy()
+    n = g.normal[0].reshape(3, -1).T.numpy()
+    front = _front(p, n, lights)[0] & g.mask[0, 0].reshape(-1).numpy()
+    expected, beyond = _closed_form(p, n, lights)
+    assert (expected[0] == 1).all() and beyond[0, front].sum() > 30
+    shadowed = int((vis == 0).sum())
+    assert shadowed == 0, f"{shadowed} of {int(front.sum())} lit pixels shadowed from beyond the light"
 
 
 def test_shadowed_pixels_shade_to_ambient_plus_emission():
@@ -98,11 +131,37 @@ def test_shadowed_pixels_shade_to_ambient_plus_emission():
 
 
 def test_bias_batch_and_errors():
+    # The bias against a closed form. Sink every hit point a depth d into its mesh along its normal, as a
+    # rounded hit point may lie: a shadow ray then starts inside the closed floor or ball, and every ray cast is
+    # blocked (acne) unless the bias lifts its start out again, by bias - d. Above d the rays see what the exact
+    # scene casts from those starts.
+    cam = look_at((0.5, -4.0, 3.5), (0.0, 0.0, 0.4), (0.0, 0.0, 1.0), height=24, width=32, dtype=torch.float64)
+    scene, lights = _scene(), _lights()
+    g = from_mesh(scene, cam, normals="flat", dtype=torch.float64)
+    p = g.position[0].reshape(3, -1).T.numpy()
+    n = g.normal[0].reshape(3, -1).T.numpy()
+    front = _front(p, n, lights) & g.mask[0, 0].reshape(-1).numpy()
+    vertices = np.concatenate([m.vertices for m in scene])
+    # visibility's documented default: 1e-4 times the larger of the bounding-box diagonal and largest coordinate
+    size = max(np.linalg.norm(vertices.max(0) - vertices.min(0)), np.abs(vertices).max())
+    default = tp.gbuffer.SHADOW_BIAS * size
+    for depth, bias in [(1e-2, 0.0), (1e-2, 0.9e-2), (1e-2, 1.1e-2), (1e-2, 2e-2), (2 * default, None),
+                        (0.5 * default, None)]:
+        sunk = dataclasses.replace(g, position=g.position - depth * g.normal)
+        got = visibility(sunk, lights, scene, bias=bias)[0].reshape(3, -1).numpy()
+        lifted = (bias if bias is not None else default) - depth
+        if lifted < 0:
+            assert (got[front] == 0).all(), (depth, bias)  # acne: every lit pixel shadows itself
+        else:
+            expected, _ = _closed_form(p + lifted * n, n, lights)
+            assert (expected[front] == 1).mean() > 0.5  # so that acne would show
+            agree = (got[front] == expected[front]).mean()
+            assert agree >= 0.99, (depth, bias, agree)
+        assert (got[~front] == 1).all()
+
     cam = look_at([(0.5, -4.0, 3.5), (3.0, 2.0, 3.0)], (0.0, 0.0, 0.4), (0.0, 0.0, 1.0), height=24, width=32,
                   dtype=torch.float64)
-    scene = _scene()
     g = from_mesh(scene, cam, dtype=torch.float64)
-    lights = _lights()
     vis = visibility(g, lights, scene, bias=1e-3)
     assert vis.shape == (2, 3, 24, 32)
     second = from_mesh(scene, look_at((3.0, 2.0, 3.0), (0.0, 0.0, 0.4), (0.0, 0.0, 1.0), height=24, width=32,
