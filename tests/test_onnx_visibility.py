@@ -1,4 +1,5 @@
-"""The ONNX graph with the optional input light_visibility: export, metadata, parity, inputs and the CLI."""
+"""The ONNX graph with the optional input light_visibility: export, metadata, parity, inputs and the CLI; and the
+interface's zero spot axis, in the default graph."""
 
 from __future__ import annotations
 
@@ -84,6 +85,28 @@ def test_example_inputs_and_feed():
     ref = tp.shade(g.normal, g.position, torch.tensor([0.0, 0.0, 5.0]), lights, mat, mask=g.mask,
                    visibility=v)
     torch.testing.assert_close(image, ref)
+
+
+def test_zero_spot_axis_is_no_spot(plain):
+    # The interface's "light_spot_direction ... zero: no spot" in onnxruntime and torch: point lights with a
+    # zero axis shade as with no cone at all, under exponents and cutoffs that darken a zero axis taken as a spot.
+    x = tponnx.example_inputs(1, 4, 5, 3, seed=11)
+    x["light_position"][..., 3] = 1.0
+    x["light_spot_direction"][:] = 0.0
+    x["light_spot_exponent"][:] = torch.tensor([[2.0, 0.0, 2.0]])
+    x["light_spot_cos_cutoff"][:] = torch.tensor([[-1.0, 0.5, 0.5]])
+    no_cone = {**x, "light_spot_cos_cutoff": torch.full((1, 3), -1.0), "light_spot_exponent": torch.zeros(1, 3)}
+    sess = tponnx.session(plain, threads=1)
+    out = tponnx.run(sess, x)["image"]
+    graph = tponnx.ShadingGraph()
+    expected = graph(**no_cone)
+    torch.testing.assert_close(out, tponnx.run(sess, no_cone)["image"], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(graph(**x), expected, rtol=0, atol=0)
+    # and the direct light is there: without lights the image is darker everywhere in the mask
+    dark = graph(**{**x, "light_diffuse": torch.zeros(1, 3, 3), "light_specular": torch.zeros(1, 3, 3)})
+    inside = x["mask"].bool().expand_as(out)
+    assert bool((out[inside] > dark[inside] + 1e-3).any())
 
 
 def test_errors(shadowed, plain):

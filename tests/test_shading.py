@@ -218,6 +218,34 @@ class TestShade:
                            spot_cos_cutoff=torch.tensor([[-1.0]], **kw))
         assert (tp.shade(n, p, cam, lights, mat) == 1).all()
 
+    def test_unit_zero_spot_axis_is_no_spot(self, device, dtype):
+        # A zero spot_direction means no spot (Lights, the ONNX interface): a plain point light whatever the
+        # exponent and cutoff, while an axis of any other length is a spot. Diffuse only: k_d N.L, times the
+        # spot's cos^e = (-L.S)^e = (2 / sqrt(4.09))^e for the axis straight down.
+        kw = dict(device=device, dtype=dtype)
+        n = torch.tensor([0.0, 0.0, 1.0], **kw).view(1, 3, 1, 1)
+        p = torch.zeros(1, 3, 1, 1, **kw)
+        one = torch.ones(1, 1, 3, **kw)
+        cam = torch.tensor([0.0, 0.0, 5.0], **kw)
+        n_dot_l = 2.0 / math.sqrt(0.3 ** 2 + 2.0 ** 2)
+        cases = [  # (axis, cos cutoff, exponent, factor)
+            ((0.0, 0.0, 0.0), -1.0, 2.0, 1.0),
+            ((0.0, 0.0, 0.0), 0.5, 0.0, 1.0),
+            ((0.0, 0.0, 0.0), 0.995, 7.0, 1.0),
+            ((0.0, 0.0, -1.0), 0.5, 2.0, n_dot_l ** 2),
+            ((0.0, 0.0, -1e-3), 0.5, 2.0, n_dot_l ** 2),
+            ((0.0, 0.0, -1.0), 0.995, 2.0, 0.0),  # outside a narrower cone (cos = 0.989)
+        ]
+        for axis, cutoff, exponent, factor in cases:
+            lights = tp.Lights(torch.tensor([[[0.3, 0.0, 2.0, 1.0]]], **kw), one, 0 * one,
+                               spot_direction=torch.tensor([[axis]], **kw),
+                               spot_cos_cutoff=torch.tensor([[cutoff]], **kw),
+                               spot_exponent=torch.tensor([[exponent]], **kw))
+            for model in tp.MODELS:
+                out = tp.shade(n, p, cam, lights, tp.Material(0.0, 0.8, 0.0, 1.0), model=model)
+                torch.testing.assert_close(out.flatten(), torch.full((3,), 0.8 * n_dot_l * factor, **kw),
+                                           **tol(dtype), msg=f"{axis} {cutoff} {exponent} {model}")
+
     def test_unit_two_sided(self, device, dtype):
         # The normal points away from the viewer; two_sided flips it and the light (on the viewer's side) lights it.
         n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 0.0, -1.0), view=(0.0, 0.0, -1.0))
@@ -592,6 +620,38 @@ class TestGradients:
         for fn in (terms, module):
             inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess)]
             assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+    def test_zero_spot_axis_gradients(self):
+        # Lights with a zero spot axis (no spot) beside real spots: gradcheck through every continuous input at
+        # such a light, and finite gradients (zero: the factor is 1 there) for the axis and exponent themselves.
+        f64 = dict(dtype=torch.float64)
+        n, p = random_gbuffer(1, 2, 3, seed=17)
+        lights = random_lights(1, 4, kinds=("spot",), seed=18)
+        zero = torch.tensor([True, False, True, False])
+        direction = torch.where(zero[None, :, None], 0.0, lights.spot_direction)
+        exponent = lights.spot_exponent + 1.0  # e > 0 and cutoffs above 0: a zero axis taken as a spot is dark
+        cutoff = lights.spot_cos_cutoff
+        assert (cutoff > 0).all()
+        mat = random_material(1, 2, 3, seed=19, max_shininess=8.0)
+        cam = torch.tensor([[0.2, 0.1, 3.0]], **f64)
+
+        def fn(n, xyz, diffuse, direction, exponent):
+            lt = tp.Lights(torch.cat([xyz, lights.position[..., 3:]], -1), diffuse, lights.specular,
+                           spot_direction=direction, spot_cos_cutoff=cutoff, spot_exponent=exponent)
+            return tp.shade(n, p, cam, lt, mat)
+
+        inputs = [t.clone().requires_grad_() for t in (n, lights.position[..., :3], lights.diffuse, direction,
+                                                       exponent)]
+        out = fn(*inputs)
+        grads = torch.autograd.grad(out.sum(), inputs)
+        assert all(torch.isfinite(g).all() for g in grads)
+        assert (grads[3][0, zero] == 0).all() and (grads[4][0, zero] == 0).all()
+        assert (grads[2][0, zero] != 0).all()  # the zero-axis lights do light the pixels
+
+        def continuous(n, xyz, diffuse):
+            return fn(n, xyz, diffuse, direction, exponent)
+
+        assert torch.autograd.gradcheck(continuous, inputs[:3], eps=1e-6, atol=1e-5, rtol=1e-4)
 
     def test_gradcheck_view_direction_and_mask(self, device):
         f64 = dict(device=device, dtype=torch.float64)

@@ -248,7 +248,8 @@ def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, 
 
     Args:
         geometry: the lights seen from the pixels.
-        direction: ``(B, M, 3)`` the spot axis :math:`S`, any length.
+        direction: ``(B, M, 3)`` the spot axis :math:`S`, any length; zero (a vector that normalises to zero):
+            no spot (factor 1), whatever the cutoff and exponent.
         cos_cutoff: ``(B, M)`` cosine of the half-angle; -1 for no cone.
         exponent: ``(B, M)`` ``e >= 0`` (negative values count as 0); :math:`0^0 = 1`.
         is_point: ``(B, M, 1)`` bool: directional lights are never spots (factor 1).
@@ -256,12 +257,16 @@ def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, 
     Returns:
         ``(B, M, P)``.
     """
-    point = is_point.to(geometry.length.dtype)
-    s_hat = safe_normalize(direction, dim=-1) * point
+    s_hat = safe_normalize(direction, dim=-1)
+    # 1 for a point light with an axis, 0 for a directional light or a zero axis: one number per light, so that
+    # "no spot" costs no per-pixel work. Without it a zero axis gives cos = 0, dark under any exponent or cutoff
+    # above 0.
+    spot = is_point.to(geometry.length.dtype) * positive_step(s_hat.square().sum(-1, keepdim=True))
+    s_hat = s_hat * spot
     cos_angle = -_dot3(geometry.to_light, s_hat[..., None]) * geometry.inv_length
-    e = torch.relu(exponent[..., None]) * point
-    # Directional lights: cutoff -2, so that cos = 0 >= cutoff and 0^0 = 1 leave them unchanged.
-    cutoff = point * cos_cutoff[..., None] - 2.0 * (1.0 - point)
+    e = torch.relu(exponent[..., None]) * spot
+    # Lights that are no spot: cutoff -2, so that cos = 0 >= cutoff and 0^0 = 1 leave them unchanged.
+    cutoff = spot * cos_cutoff[..., None] - 2.0 * (1.0 - spot)
     positive = positive_step(cos_angle)
     in_cone = safe_pow(cos_angle, e, positive) + (1.0 - positive) * (e == 0).to(e.dtype)
     return in_cone * (1.0 - positive_step(cutoff - cos_angle))  # cos >= cutoff: the boundary is inside
