@@ -254,6 +254,27 @@ class TestShade:
         out = tp.shade(n, p, None, lights, mat, view_direction=vd, two_sided=True)
         torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype), **tol(dtype))
 
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_unit_two_sided_at_grazing_view(self, model, device, dtype):
+        # N.V = 0 exactly: the viewer sees the surface edge-on, so there is no back side to flip to and two-sided
+        # shading must equal one-sided. Normal +x, viewer along +z (a direction, and a camera on the z axis),
+        # a directional light along (1, 0, 1): diffuse k_d N.L = k_d / sqrt(2).
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(1.0, 0.0, 1.0))
+        n = torch.tensor([1.0, 0.0, 0.0], device=device, dtype=dtype).view(1, 3, 1, 1)
+        mat = tp.Material(0.0, 0.8, 0.5, 4.0)
+        cam = torch.tensor([0.0, 0.0, 5.0], device=device, dtype=dtype)
+        for form in tp.LAMBDA_FORMS if model == "phong-fast" else ("dot",):
+            for view in (dict(camera_position=None, view_direction=vd), dict(camera_position=cam)):
+                camera = view.pop("camera_position")
+                kw = dict(model=model, lambda_form=form, **view)
+                one_sided = tp.shade_terms(n, p, camera, lights, mat, **kw)
+                two_sided = tp.shade_terms(n, p, camera, lights, mat, two_sided=True, **kw)
+                torch.testing.assert_close(two_sided.diffuse.flatten(),
+                                           torch.full((3,), 0.8 / math.sqrt(2.0), device=device, dtype=dtype),
+                                           **tol(dtype), msg=f"{model} {form} {sorted(view)}")
+                for name, a, b in zip(tp.ShadingTerms._fields, one_sided, two_sided):
+                    assert torch.equal(a, b), (model, form, sorted(view), name)
+
     def test_unit_zero_intensity_light_is_padding(self, device):
         n, p = random_gbuffer(2, 3, 4, device=device)
         lights = random_lights(2, 3, device=device)
