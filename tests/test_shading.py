@@ -280,7 +280,8 @@ class TestShade:
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 3, 4, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        pad = tp.Lights.point(torch.randn(2, 2, 3, device=device, dtype=torch.float64),
+        xyz = torch.randn(2, 2, 3, generator=torch.Generator().manual_seed(70), dtype=torch.float64).to(device)
+        pad = tp.Lights.point(xyz,
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64),
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64))
         torch.testing.assert_close(tp.shade(n, p, cam, tp.Lights.cat([lights, pad]), mat),
@@ -316,11 +317,16 @@ class TestShade:
         n, p = random_gbuffer(3, 3, 5, device=device, seed=9)
         lights = random_lights(1, 2, device=device, seed=10)
         f64 = dict(device=device, dtype=torch.float64)
-        mat = tp.Material(0.2, torch.tensor([0.9, 0.5, 0.1], **f64), torch.rand(1, 3, 1, 1, **f64),
-                          torch.rand(3, 1, 3, 5, **f64) * 30, emission=torch.rand(3, 3, 3, 5, **f64) * 0.1)
-        vd = torch.randn(3, 3, 3, 5, **f64)
+        g = torch.Generator().manual_seed(71)
+
+        def draw(fn, *shape):
+            return fn(*shape, generator=g, dtype=torch.float64).to(device)
+
+        mat = tp.Material(0.2, torch.tensor([0.9, 0.5, 0.1], **f64), draw(torch.rand, 1, 3, 1, 1),
+                          draw(torch.rand, 3, 1, 3, 5) * 30, emission=draw(torch.rand, 3, 3, 3, 5) * 0.1)
+        vd = draw(torch.randn, 3, 3, 3, 5)
         vd[:, 2] = vd[:, 2].abs() + 0.5
-        mask = torch.rand(3, 1, 3, 5, device=device) > 0.3
+        mask = draw(torch.rand, 3, 1, 3, 5) > 0.3
         bg = torch.tensor([[0.1, 0.2, 0.3]], **f64).expand(3, 3)
         for model in tp.MODELS:
             kw = dict(view_direction=vd, model=model, mask=mask, background=bg, two_sided=True)
@@ -333,8 +339,8 @@ class TestShade:
         # Normal, position and view each with their own batch size of 1 or B (photometric-stereo layouts).
         n, _ = random_gbuffer(b_n, 3, 4, device=device, seed=30)
         _, p = random_gbuffer(b_p, 3, 4, device=device, seed=31)
-        vd = torch.randn(b_v, 3, device=device, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], device=device,
-                                                                                   dtype=torch.float64)
+        vd = torch.randn(b_v, 3, generator=torch.Generator().manual_seed(72), dtype=torch.float64).to(device) + \
+            torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64)
         lights = random_lights(1, 3, device=device, seed=32)
         mat = random_material(1, 3, 4, device=device, seed=33)
         for model in tp.MODELS:
@@ -347,7 +353,7 @@ class TestShade:
         lights = random_lights(2, 3, device=device, dtype=dtype)
         mat = random_material(2, 3, 4, device=device, dtype=dtype)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=dtype)
-        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(73)) > 0.5).to(device)
         terms = tp.shade_terms(n, p, cam, lights, mat, mask=mask)
         image = tp.shade(n, p, cam, lights, mat, mask=mask)
         torch.testing.assert_close(sum(terms), image, **tol(dtype))
@@ -394,7 +400,7 @@ class TestShade:
         lights = random_lights(2, 7, device=device)
         mat = random_material(2, 8, 9, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        mask = torch.rand(2, 1, 8, 9, device=device) > 0.3
+        mask = (torch.rand(2, 1, 8, 9, generator=torch.Generator().manual_seed(74)) > 0.3).to(device)
         f64 = dict(device=device, dtype=torch.float64)
         fn = tp.shade_terms if split else tp.shade
         extra = {} if split else {"background": torch.tensor([0.1, 0.2, 0.3], **f64)}
@@ -513,7 +519,7 @@ class TestEmpty:
         position = torch.zeros(b, 3, h, w, dtype=torch.float64)
         lights = random_lights(light_batch, m)
         # Per-pixel maps of batch 1 (they broadcast against B = 0) and per-batch constants.
-        kd = torch.rand(1, 3, h, w, dtype=torch.float64, requires_grad=True)
+        kd = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(75), dtype=torch.float64).requires_grad_()
         mat = tp.Material(0.1, kd, 0.3, torch.full((1, 1, 1, 1), 8.0, dtype=torch.float64))
         cam = torch.zeros(3, dtype=torch.float64)
         mask = torch.ones(b, 1, h, w, dtype=torch.bool)
@@ -554,7 +560,7 @@ class TestModule:
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 3, 4, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(76)) > 0.5).to(device)
         bg = torch.tensor([0.2, 0.3, 0.4], device=device, dtype=torch.float64)
         layer = tp.PhongShading(model=model, squarings=sq, lambda_form=form, two_sided=True)
         out = layer(n, p, cam, lights, mat, mask=mask, background=bg)
@@ -692,7 +698,7 @@ class TestGradients:
         n, p = random_gbuffer(1, 3, 3, device=device)
         lights = random_lights(1, 2, device=device)
         diffuse = lights.diffuse.clone().requires_grad_()
-        kd = torch.rand(3, device=device, dtype=torch.float64, requires_grad=True)
+        kd = torch.rand(3, generator=torch.Generator().manual_seed(77), dtype=torch.float64).to(device).requires_grad_()
         shin = torch.full((1, 1, 1, 1), 10.0, device=device, dtype=torch.float64, requires_grad=True)
         lights = tp.Lights(lights.position, diffuse, lights.specular)
         mat = tp.Material(0.1, kd, 0.5, shin)
@@ -707,7 +713,7 @@ class TestGradients:
         p.requires_grad_()
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 4, 4, device=device)
-        mask = torch.rand(2, 1, 4, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 4, 4, generator=torch.Generator().manual_seed(78)) > 0.5).to(device)
         out = tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64), lights, mat,
                        mask=mask)
         out.sum().backward()
@@ -1088,7 +1094,7 @@ class TestException:
 
 class TestLights:
     def test_constructors_agree(self):
-        pos = torch.randn(2, 3, 3)
+        pos = torch.randn(2, 3, 3, generator=torch.Generator().manual_seed(79))
         one = torch.ones(2, 3, 3)
         point = tp.Lights.point(pos, one, one)
         assert torch.equal(point.position[..., 3], torch.ones(2, 3))
@@ -1113,7 +1119,7 @@ class TestLights:
             tp.shade(n, p, cam, a, emissionless) + tp.shade(n, p, cam, b, emissionless), **tol(torch.float64))
 
     def test_to_and_gradients(self):
-        pos = torch.randn(1, 2, 3, requires_grad=True)
+        pos = torch.randn(1, 2, 3, generator=torch.Generator().manual_seed(80)).requires_grad_()
         lights = tp.Lights.point(pos, torch.ones(1, 2, 3), torch.ones(1, 2, 3)).to(torch.float64)
         assert lights.dtype == torch.float64
         (lights.position * torch.arange(8.0, dtype=torch.float64).view(1, 2, 4)).sum().backward()
@@ -1131,7 +1137,7 @@ class TestCompile:
     @pytest.mark.parametrize("model", tp.MODELS)
     def test_dynamo_fullgraph(self, model):
         n, p, cam, lights, mat = self._inputs()
-        mask = torch.rand(2, 1, 4, 5) > 0.2
+        mask = torch.rand(2, 1, 4, 5, generator=torch.Generator().manual_seed(81)) > 0.2
         eager = tp.shade(n, p, cam, lights, mat, model=model, mask=mask)
         compiled = torch.compile(tp.shade, fullgraph=True, backend="eager")
         torch.testing.assert_close(compiled(n, p, cam, lights, mat, model=model, mask=mask), eager)
@@ -1166,8 +1172,9 @@ class TestCompile:
         def inputs(b, h, w, m, seed):
             n, p = random_gbuffer(b, h, w, dtype=torch.float32, seed=seed)
             lights = random_lights(b, m, kinds=("point", "directional"), dtype=torch.float32, seed=seed)
-            return (n, p, torch.rand(b, 3) + 2, lights.position, lights.diffuse, lights.specular,
-                    torch.rand(b, 3, h, w))
+            g = torch.Generator().manual_seed(seed)
+            return (n, p, torch.rand(b, 3, generator=g) + 2, lights.position, lights.diffuse, lights.specular,
+                    torch.rand(b, 3, h, w, generator=g))
 
         B, H, W, M = (torch.export.Dim(k, min=2, max=64) for k in "BHWM")
         pixel = {0: B, 2: H, 3: W}
@@ -1330,7 +1337,7 @@ class TestVisibility:
         # Apart from the visibility input itself, what autograd keeps must not scale with M: it is read per chunk.
         def saved_bytes(m):
             n, p = random_gbuffer(1, 64, 64, dtype=torch.float32)
-            vis = torch.rand(1, m, 64, 64).requires_grad_()
+            vis = torch.rand(1, m, 64, 64, generator=torch.Generator().manual_seed(m)).requires_grad_()
             lights = random_lights(1, m, dtype=torch.float32)
             mat = random_material(1, 64, 64, dtype=torch.float32)
             total = 0
