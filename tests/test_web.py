@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import signal
 import subprocess
 import sys
@@ -110,18 +111,42 @@ def test_cli_web_pass_and_missing_chromium(parity_files, tmp_path, monkeypatch, 
     assert err.count("\n") == 1 and "Chromium is not installed" in err and "bash export/web/setup.sh" in err
 
 
+def _wait_group_exit(pgid: int, timeout: float) -> list[int]:
+    """Wait until every process of group ``pgid`` has exited, or ``timeout`` s; the ones still running.
+
+    Each wait is on a process's own exit (a pidfd turns readable when it exits, child or not), so the timeout is
+    only a bound for a browser that never goes: the call returns as soon as the group is gone.
+    """
+    deadline = time.monotonic() + timeout
+    while (alive := _group_alive(pgid)) and time.monotonic() < deadline:
+        try:
+            fd = os.pidfd_open(alive[0])
+        except ProcessLookupError:  # exited between the listing and here
+            continue
+        except (AttributeError, OSError):  # no pidfd (before Linux 5.3): poll
+            time.sleep(0.05)
+            continue
+        try:
+            select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        finally:
+            os.close(fd)
+    return alive
+
+
 def test_browser_never_outlives_its_block():
-    with Chromium(js_runtime.find_chromium(), timeout=20) as browser:
-        pid = browser.pid
-        page = browser.open("about:blank")
-        assert browser.evaluate(page, "1 + 1") == 2
-        assert len(_group_alive(pid)) >= 2  # the browser and its helpers, one process group
-        with pytest.raises(BrowserError, match="did not get to"):
-            browser.wait_for(page, "false", timeout=1)
-    deadline = time.monotonic() + 5
-    while _group_alive(pid) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert _group_alive(pid) == []
+    # No wall-clock guess can fail this test on a loaded machine: the deadlines are bounds for a browser that
+    # never answers (a generous 120 s) and a command that cannot be answered (a promise that never settles,
+    # given 1 s), and the exit of the group is waited for process by process (up to 60 s).
+    pid = None
+    with pytest.raises(BrowserError, match="did not answer"):
+        with Chromium(js_runtime.find_chromium(), timeout=120) as browser:
+            pid = browser.pid
+            page = browser.open("about:blank")
+            assert browser.evaluate(page, "1 + 1") == 2
+            assert len(_group_alive(pid)) >= 2  # the browser and its helpers, one process group
+            browser.evaluate(page, "new Promise(() => {})", timeout=1)  # raises out of the block
+    assert pid is not None and browser.pid is None
+    assert _wait_group_exit(pid, timeout=60) == []
 
 
 def _srgb8(linear: torch.Tensor) -> np.ndarray:
