@@ -100,7 +100,7 @@ def reference_shade(normal, position, camera_position, lights, material, *, view
                             d = np.linalg.norm(Lv)
                             f = 1.0 / (latt[m, 0] + latt[m, 1] * d + latt[m, 2] * d * d)
                             L = _unit(Lv)
-                            if lsd is not None:
+                            if lsd is not None and np.any(lsd[m] != 0):  # a zero axis: no spot
                                 cos = -np.dot(L, _unit(lsd[m]))
                                 cutoff = lsc[m] if lsc is not None else -1.0
                                 e = lse[m] if lse is not None else 0.0

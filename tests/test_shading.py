@@ -670,6 +670,10 @@ class TestGradients:
         inputs = [t.clone().requires_grad_() for t in (n, lights.position[..., :3], lights.diffuse, direction,
                                                        exponent)]
         out = fn(*inputs)
+        ref = reference_shade(n, p, cam, tp.Lights(lights.position, lights.diffuse, lights.specular,
+                                                   spot_direction=direction, spot_cos_cutoff=cutoff,
+                                                   spot_exponent=exponent), mat)
+        torch.testing.assert_close(out.detach(), torch.from_numpy(ref), **tol(torch.float64))
         grads = torch.autograd.grad(out.sum(), inputs)
         assert all(torch.isfinite(g).all() for g in grads)
         assert (grads[3][0, zero] == 0).all() and (grads[4][0, zero] == 0).all()
