@@ -218,6 +218,34 @@ class TestShade:
                            spot_cos_cutoff=torch.tensor([[-1.0]], **kw))
         assert (tp.shade(n, p, cam, lights, mat) == 1).all()
 
+    def test_unit_zero_spot_axis_is_no_spot(self, device, dtype):
+        # A zero spot_direction means no spot (Lights, the ONNX interface): a plain point light whatever the
+        # exponent and cutoff, while an axis of any other length is a spot. Diffuse only: k_d N.L, times the
+        # spot's cos^e = (-L.S)^e = (2 / sqrt(4.09))^e for the axis straight down.
+        kw = dict(device=device, dtype=dtype)
+        n = torch.tensor([0.0, 0.0, 1.0], **kw).view(1, 3, 1, 1)
+        p = torch.zeros(1, 3, 1, 1, **kw)
+        one = torch.ones(1, 1, 3, **kw)
+        cam = torch.tensor([0.0, 0.0, 5.0], **kw)
+        n_dot_l = 2.0 / math.sqrt(0.3 ** 2 + 2.0 ** 2)
+        cases = [  # (axis, cos cutoff, exponent, factor)
+            ((0.0, 0.0, 0.0), -1.0, 2.0, 1.0),
+            ((0.0, 0.0, 0.0), 0.5, 0.0, 1.0),
+            ((0.0, 0.0, 0.0), 0.995, 7.0, 1.0),
+            ((0.0, 0.0, -1.0), 0.5, 2.0, n_dot_l ** 2),
+            ((0.0, 0.0, -1e-3), 0.5, 2.0, n_dot_l ** 2),
+            ((0.0, 0.0, -1.0), 0.995, 2.0, 0.0),  # outside a narrower cone (cos = 0.989)
+        ]
+        for axis, cutoff, exponent, factor in cases:
+            lights = tp.Lights(torch.tensor([[[0.3, 0.0, 2.0, 1.0]]], **kw), one, 0 * one,
+                               spot_direction=torch.tensor([[axis]], **kw),
+                               spot_cos_cutoff=torch.tensor([[cutoff]], **kw),
+                               spot_exponent=torch.tensor([[exponent]], **kw))
+            for model in tp.MODELS:
+                out = tp.shade(n, p, cam, lights, tp.Material(0.0, 0.8, 0.0, 1.0), model=model)
+                torch.testing.assert_close(out.flatten(), torch.full((3,), 0.8 * n_dot_l * factor, **kw),
+                                           **tol(dtype), msg=f"{axis} {cutoff} {exponent} {model}")
+
     def test_unit_two_sided(self, device, dtype):
         # The normal points away from the viewer; two_sided flips it and the light (on the viewer's side) lights it.
         n, p, lights, vd = flat_scene(device, dtype, light_dir=(0.0, 0.0, -1.0), view=(0.0, 0.0, -1.0))
@@ -226,12 +254,34 @@ class TestShade:
         out = tp.shade(n, p, None, lights, mat, view_direction=vd, two_sided=True)
         torch.testing.assert_close(out.flatten(), torch.ones(3, device=device, dtype=dtype), **tol(dtype))
 
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_unit_two_sided_at_grazing_view(self, model, device, dtype):
+        # N.V = 0 exactly: the viewer sees the surface edge-on, so there is no back side to flip to and two-sided
+        # shading must equal one-sided. Normal +x, viewer along +z (a direction, and a camera on the z axis),
+        # a directional light along (1, 0, 1): diffuse k_d N.L = k_d / sqrt(2).
+        n, p, lights, vd = flat_scene(device, dtype, light_dir=(1.0, 0.0, 1.0))
+        n = torch.tensor([1.0, 0.0, 0.0], device=device, dtype=dtype).view(1, 3, 1, 1)
+        mat = tp.Material(0.0, 0.8, 0.5, 4.0)
+        cam = torch.tensor([0.0, 0.0, 5.0], device=device, dtype=dtype)
+        for form in tp.LAMBDA_FORMS if model == "phong-fast" else ("dot",):
+            for view in (dict(camera_position=None, view_direction=vd), dict(camera_position=cam)):
+                camera = view.pop("camera_position")
+                kw = dict(model=model, lambda_form=form, **view)
+                one_sided = tp.shade_terms(n, p, camera, lights, mat, **kw)
+                two_sided = tp.shade_terms(n, p, camera, lights, mat, two_sided=True, **kw)
+                torch.testing.assert_close(two_sided.diffuse.flatten(),
+                                           torch.full((3,), 0.8 / math.sqrt(2.0), device=device, dtype=dtype),
+                                           **tol(dtype), msg=f"{model} {form} {sorted(view)}")
+                for name, a, b in zip(tp.ShadingTerms._fields, one_sided, two_sided):
+                    assert torch.equal(a, b), (model, form, sorted(view), name)
+
     def test_unit_zero_intensity_light_is_padding(self, device):
         n, p = random_gbuffer(2, 3, 4, device=device)
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 3, 4, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        pad = tp.Lights.point(torch.randn(2, 2, 3, device=device, dtype=torch.float64),
+        xyz = torch.randn(2, 2, 3, generator=torch.Generator().manual_seed(70), dtype=torch.float64).to(device)
+        pad = tp.Lights.point(xyz,
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64),
                               torch.zeros(2, 2, 3, device=device, dtype=torch.float64))
         torch.testing.assert_close(tp.shade(n, p, cam, tp.Lights.cat([lights, pad]), mat),
@@ -267,11 +317,16 @@ class TestShade:
         n, p = random_gbuffer(3, 3, 5, device=device, seed=9)
         lights = random_lights(1, 2, device=device, seed=10)
         f64 = dict(device=device, dtype=torch.float64)
-        mat = tp.Material(0.2, torch.tensor([0.9, 0.5, 0.1], **f64), torch.rand(1, 3, 1, 1, **f64),
-                          torch.rand(3, 1, 3, 5, **f64) * 30, emission=torch.rand(3, 3, 3, 5, **f64) * 0.1)
-        vd = torch.randn(3, 3, 3, 5, **f64)
+        g = torch.Generator().manual_seed(71)
+
+        def draw(fn, *shape):
+            return fn(*shape, generator=g, dtype=torch.float64).to(device)
+
+        mat = tp.Material(0.2, torch.tensor([0.9, 0.5, 0.1], **f64), draw(torch.rand, 1, 3, 1, 1),
+                          draw(torch.rand, 3, 1, 3, 5) * 30, emission=draw(torch.rand, 3, 3, 3, 5) * 0.1)
+        vd = draw(torch.randn, 3, 3, 3, 5)
         vd[:, 2] = vd[:, 2].abs() + 0.5
-        mask = torch.rand(3, 1, 3, 5, device=device) > 0.3
+        mask = draw(torch.rand, 3, 1, 3, 5) > 0.3
         bg = torch.tensor([[0.1, 0.2, 0.3]], **f64).expand(3, 3)
         for model in tp.MODELS:
             kw = dict(view_direction=vd, model=model, mask=mask, background=bg, two_sided=True)
@@ -284,8 +339,8 @@ class TestShade:
         # Normal, position and view each with their own batch size of 1 or B (photometric-stereo layouts).
         n, _ = random_gbuffer(b_n, 3, 4, device=device, seed=30)
         _, p = random_gbuffer(b_p, 3, 4, device=device, seed=31)
-        vd = torch.randn(b_v, 3, device=device, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], device=device,
-                                                                                   dtype=torch.float64)
+        vd = torch.randn(b_v, 3, generator=torch.Generator().manual_seed(72), dtype=torch.float64).to(device) + \
+            torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64)
         lights = random_lights(1, 3, device=device, seed=32)
         mat = random_material(1, 3, 4, device=device, seed=33)
         for model in tp.MODELS:
@@ -298,7 +353,7 @@ class TestShade:
         lights = random_lights(2, 3, device=device, dtype=dtype)
         mat = random_material(2, 3, 4, device=device, dtype=dtype)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=dtype)
-        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(73)) > 0.5).to(device)
         terms = tp.shade_terms(n, p, cam, lights, mat, mask=mask)
         image = tp.shade(n, p, cam, lights, mat, mask=mask)
         torch.testing.assert_close(sum(terms), image, **tol(dtype))
@@ -345,7 +400,7 @@ class TestShade:
         lights = random_lights(2, 7, device=device)
         mat = random_material(2, 8, 9, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        mask = torch.rand(2, 1, 8, 9, device=device) > 0.3
+        mask = (torch.rand(2, 1, 8, 9, generator=torch.Generator().manual_seed(74)) > 0.3).to(device)
         f64 = dict(device=device, dtype=torch.float64)
         fn = tp.shade_terms if split else tp.shade
         extra = {} if split else {"background": torch.tensor([0.1, 0.2, 0.3], **f64)}
@@ -464,7 +519,7 @@ class TestEmpty:
         position = torch.zeros(b, 3, h, w, dtype=torch.float64)
         lights = random_lights(light_batch, m)
         # Per-pixel maps of batch 1 (they broadcast against B = 0) and per-batch constants.
-        kd = torch.rand(1, 3, h, w, dtype=torch.float64, requires_grad=True)
+        kd = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(75), dtype=torch.float64).requires_grad_()
         mat = tp.Material(0.1, kd, 0.3, torch.full((1, 1, 1, 1), 8.0, dtype=torch.float64))
         cam = torch.zeros(3, dtype=torch.float64)
         mask = torch.ones(b, 1, h, w, dtype=torch.bool)
@@ -505,7 +560,7 @@ class TestModule:
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 3, 4, device=device)
         cam = torch.tensor([0.0, 0.0, 4.0], device=device, dtype=torch.float64)
-        mask = torch.rand(2, 1, 3, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(76)) > 0.5).to(device)
         bg = torch.tensor([0.2, 0.3, 0.4], device=device, dtype=torch.float64)
         layer = tp.PhongShading(model=model, squarings=sq, lambda_form=form, two_sided=True)
         out = layer(n, p, cam, lights, mat, mask=mask, background=bg)
@@ -593,6 +648,42 @@ class TestGradients:
             inputs = [t.clone().requires_grad_() for t in (n, mat.diffuse, mat.shininess)]
             assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
 
+    def test_zero_spot_axis_gradients(self):
+        # Lights with a zero spot axis (no spot) beside real spots: gradcheck through every continuous input at
+        # such a light, and finite gradients (zero: the factor is 1 there) for the axis and exponent themselves.
+        f64 = dict(dtype=torch.float64)
+        n, p = random_gbuffer(1, 2, 3, seed=17)
+        lights = random_lights(1, 4, kinds=("spot",), seed=18)
+        zero = torch.tensor([True, False, True, False])
+        direction = torch.where(zero[None, :, None], 0.0, lights.spot_direction)
+        exponent = lights.spot_exponent + 1.0  # e > 0 and cutoffs above 0: a zero axis taken as a spot is dark
+        cutoff = lights.spot_cos_cutoff
+        assert (cutoff > 0).all()
+        mat = random_material(1, 2, 3, seed=19, max_shininess=8.0)
+        cam = torch.tensor([[0.2, 0.1, 3.0]], **f64)
+
+        def fn(n, xyz, diffuse, direction, exponent):
+            lt = tp.Lights(torch.cat([xyz, lights.position[..., 3:]], -1), diffuse, lights.specular,
+                           spot_direction=direction, spot_cos_cutoff=cutoff, spot_exponent=exponent)
+            return tp.shade(n, p, cam, lt, mat)
+
+        inputs = [t.clone().requires_grad_() for t in (n, lights.position[..., :3], lights.diffuse, direction,
+                                                       exponent)]
+        out = fn(*inputs)
+        ref = reference_shade(n, p, cam, tp.Lights(lights.position, lights.diffuse, lights.specular,
+                                                   spot_direction=direction, spot_cos_cutoff=cutoff,
+                                                   spot_exponent=exponent), mat)
+        torch.testing.assert_close(out.detach(), torch.from_numpy(ref), **tol(torch.float64))
+        grads = torch.autograd.grad(out.sum(), inputs)
+        assert all(torch.isfinite(g).all() for g in grads)
+        assert (grads[3][0, zero] == 0).all() and (grads[4][0, zero] == 0).all()
+        assert (grads[2][0, zero] != 0).all()  # the zero-axis lights do light the pixels
+
+        def continuous(n, xyz, diffuse):
+            return fn(n, xyz, diffuse, direction, exponent)
+
+        assert torch.autograd.gradcheck(continuous, inputs[:3], eps=1e-6, atol=1e-5, rtol=1e-4)
+
     def test_gradcheck_view_direction_and_mask(self, device):
         f64 = dict(device=device, dtype=torch.float64)
         n, p = random_gbuffer(1, 2, 3, seed=14, **f64)
@@ -611,7 +702,7 @@ class TestGradients:
         n, p = random_gbuffer(1, 3, 3, device=device)
         lights = random_lights(1, 2, device=device)
         diffuse = lights.diffuse.clone().requires_grad_()
-        kd = torch.rand(3, device=device, dtype=torch.float64, requires_grad=True)
+        kd = torch.rand(3, generator=torch.Generator().manual_seed(77), dtype=torch.float64).to(device).requires_grad_()
         shin = torch.full((1, 1, 1, 1), 10.0, device=device, dtype=torch.float64, requires_grad=True)
         lights = tp.Lights(lights.position, diffuse, lights.specular)
         mat = tp.Material(0.1, kd, 0.5, shin)
@@ -626,7 +717,7 @@ class TestGradients:
         p.requires_grad_()
         lights = random_lights(2, 3, device=device)
         mat = random_material(2, 4, 4, device=device)
-        mask = torch.rand(2, 1, 4, 4, device=device) > 0.5
+        mask = (torch.rand(2, 1, 4, 4, generator=torch.Generator().manual_seed(78)) > 0.5).to(device)
         out = tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0], device=device, dtype=torch.float64), lights, mat,
                        mask=mask)
         out.sum().backward()
@@ -1007,7 +1098,7 @@ class TestException:
 
 class TestLights:
     def test_constructors_agree(self):
-        pos = torch.randn(2, 3, 3)
+        pos = torch.randn(2, 3, 3, generator=torch.Generator().manual_seed(79))
         one = torch.ones(2, 3, 3)
         point = tp.Lights.point(pos, one, one)
         assert torch.equal(point.position[..., 3], torch.ones(2, 3))
@@ -1032,7 +1123,7 @@ class TestLights:
             tp.shade(n, p, cam, a, emissionless) + tp.shade(n, p, cam, b, emissionless), **tol(torch.float64))
 
     def test_to_and_gradients(self):
-        pos = torch.randn(1, 2, 3, requires_grad=True)
+        pos = torch.randn(1, 2, 3, generator=torch.Generator().manual_seed(80)).requires_grad_()
         lights = tp.Lights.point(pos, torch.ones(1, 2, 3), torch.ones(1, 2, 3)).to(torch.float64)
         assert lights.dtype == torch.float64
         (lights.position * torch.arange(8.0, dtype=torch.float64).view(1, 2, 4)).sum().backward()
@@ -1050,7 +1141,7 @@ class TestCompile:
     @pytest.mark.parametrize("model", tp.MODELS)
     def test_dynamo_fullgraph(self, model):
         n, p, cam, lights, mat = self._inputs()
-        mask = torch.rand(2, 1, 4, 5) > 0.2
+        mask = torch.rand(2, 1, 4, 5, generator=torch.Generator().manual_seed(81)) > 0.2
         eager = tp.shade(n, p, cam, lights, mat, model=model, mask=mask)
         compiled = torch.compile(tp.shade, fullgraph=True, backend="eager")
         torch.testing.assert_close(compiled(n, p, cam, lights, mat, model=model, mask=mask), eager)
@@ -1085,8 +1176,9 @@ class TestCompile:
         def inputs(b, h, w, m, seed):
             n, p = random_gbuffer(b, h, w, dtype=torch.float32, seed=seed)
             lights = random_lights(b, m, kinds=("point", "directional"), dtype=torch.float32, seed=seed)
-            return (n, p, torch.rand(b, 3) + 2, lights.position, lights.diffuse, lights.specular,
-                    torch.rand(b, 3, h, w))
+            g = torch.Generator().manual_seed(seed)
+            return (n, p, torch.rand(b, 3, generator=g) + 2, lights.position, lights.diffuse, lights.specular,
+                    torch.rand(b, 3, h, w, generator=g))
 
         B, H, W, M = (torch.export.Dim(k, min=2, max=64) for k in "BHWM")
         pixel = {0: B, 2: H, 3: W}
@@ -1249,7 +1341,7 @@ class TestVisibility:
         # Apart from the visibility input itself, what autograd keeps must not scale with M: it is read per chunk.
         def saved_bytes(m):
             n, p = random_gbuffer(1, 64, 64, dtype=torch.float32)
-            vis = torch.rand(1, m, 64, 64).requires_grad_()
+            vis = torch.rand(1, m, 64, 64, generator=torch.Generator().manual_seed(m)).requires_grad_()
             lights = random_lights(1, m, dtype=torch.float32)
             mat = random_material(1, 64, 64, dtype=torch.float32)
             total = 0
