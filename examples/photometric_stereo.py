@@ -3,21 +3,23 @@
 Eight images of two overlapping spheres (shininess 50, k_s 0.5), each lit by one directional light, are turned
 back into normals: first the Lambertian least-squares solve, then the Phong refinement through the shading
 layer. The mean angular errors of both are printed; by default ``--out`` writes the normal maps side by side
-(true, Lambertian, Phong) and ``--error-out`` the angular-error maps (Lambertian, Phong) as PNGs.
+(true, Lambertian, Phong) and ``--error-out`` the angular-error maps (Lambertian, Phong) as PNGs, each panel
+titled, the error maps with a colour bar in degrees (matplotlib, the ``[fit]`` extra).
 
     python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--optimizer lm|lbfgs|adam]
-                                          [--out normals.png] [--error-out err.png]
+                                          [--out normals.png] [--error-out err.png] [--error-max 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 
+import numpy as np
 import torch
 
 import torchphong as tp
-from torchphong.color import save_png
 from torchphong.synthetic import sphere_gbuffer
 
 
@@ -36,8 +38,22 @@ def main() -> None:
     parser.add_argument("--out", default="photometric_stereo_normals.png",
                         help="PNG of the normal maps (true, Lambertian, Phong); '' to skip")
     parser.add_argument("--error-out", default="photometric_stereo_error.png",
-                        help="PNG of the angular error (Lambertian, Phong), white = 5 degrees or more; '' to skip")
+                        help="PNG of the angular error maps (Lambertian, Phong); '' to skip")
+    parser.add_argument("--error-max", type=float, default=5.0,
+                        help="degrees at the top of the error colour bar; larger errors show its top colour")
     args = parser.parse_args()
+    if not args.error_max > 0:
+        parser.error(f"--error-max: expected a positive number of degrees, got {args.error_max}")
+    plt = None
+    if args.out or args.error_out:
+        try:  # before the fit, so that a missing extra costs no work
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            sys.exit("photometric_stereo.py: the figures need matplotlib, the [fit] extra: "
+                     "pip install 'torchphong[fit]' (or --out '' --error-out '')")
 
     g = sphere_gbuffer(args.size, args.size, centers=((-0.45, 0.1, -3.2), (0.5, -0.2, -3.6)), radii=(0.75, 0.8))
     k = args.lights
@@ -63,19 +79,52 @@ def main() -> None:
     print(f"{fit}; {int(fit.solved.sum())} pixels solved; notes: {fit.notes or 'none'}; {fit.message}")
     print(f"mean angular error: Lambertian {lam:.3f} deg, Phong refinement {pho:.3f} deg "
           f"(k_s {fit.material.specular.flatten().tolist()}, alpha {float(fit.material.shininess):.2f})")
+    mask = g.mask[0, 0].numpy()
+    optimizer = {"lm": "Levenberg-Marquardt", "lbfgs": "L-BFGS", "adam": "Adam"}[args.optimizer]
     if args.out:
-        maps = torch.cat([g.normal, fit.lambertian_normal, fit.normal]) * 0.5 + 0.5
-        save_png(maps * g.mask, args.out, linear=False, columns=3)
-        print(f"wrote {args.out}")
+        panels = [("true normals", g.normal), ("Lambertian least squares", fit.lambertian_normal),
+                  (f"Phong refinement\n({optimizer})", fit.normal)]
+        fig, axes = _figure(plt, len(panels), args.size)
+        for ax, (title, n) in zip(axes, panels):
+            rgb = (n[0].permute(1, 2, 0).clamp(-1, 1).numpy() * 0.5 + 0.5)
+            ax.imshow(np.where(mask[..., None], rgb, 1.0), interpolation="nearest")
+            ax.set_title(title, fontsize=9)
+        fig.suptitle("normal n as colour: (R, G, B) = (n + 1) / 2, x right, y up, z toward the viewer; "
+                     "white: background", fontsize=9)
+        _save(fig, plt, args.out)
     if args.error_out:
-        def error_map(n: torch.Tensor) -> torch.Tensor:
-            deg = torch.rad2deg(torch.acos((n * g.normal).sum(1, keepdim=True).clamp(-1, 1)))
-            return (deg / 5.0).clamp(0, 1).expand(-1, 3, -1, -1) * g.mask  # grey: 0 (black) to 5 degrees (white)
+        cmap = plt.get_cmap("magma").with_extremes(bad=(0.85, 0.85, 0.85))
+        panels = [("Lambertian least squares", fit.lambertian_normal, lam),
+                  (f"Phong refinement ({optimizer})", fit.normal, pho)]
+        fig, axes = _figure(plt, len(panels), args.size, bar=True)
+        for ax, (title, n, mean) in zip(axes, panels):
+            deg = torch.rad2deg(torch.acos((n * g.normal).sum(1).clamp(-1, 1)))[0].numpy()
+            shown = ax.imshow(np.ma.masked_where(~mask, deg), cmap=cmap, vmin=0.0, vmax=args.error_max,
+                              interpolation="nearest")
+            ax.set_title(f"{title}\nmean error {mean:.3g} degrees", fontsize=9)
+        bar = fig.colorbar(shown, ax=list(axes), fraction=0.04, pad=0.02, extend="max")
+        bar.set_label("angular error (degrees)", fontsize=9)
+        bar.ax.tick_params(labelsize=7)
+        fig.suptitle(f"angle to the true normal: 0 (black) to {args.error_max:g} degrees, "
+                     f"{args.error_max:g} or more the top colour; grey: background", fontsize=9)
+        _save(fig, plt, args.error_out)
 
-        save_png(torch.cat([error_map(fit.lambertian_normal), error_map(fit.normal)]), args.error_out, linear=False,
-                 columns=2)
-        print(f"wrote {args.error_out}")
 
+def _figure(plt, panels: int, size: int, bar: bool = False):
+    """A row of ``panels`` square panels of at least 256 pixels, no ticks."""
+    side = max(size, 256) / 100
+    fig, axes = plt.subplots(1, panels, figsize=(panels * side + (1.2 if bar else 0.2), side + 0.9), dpi=100,
+                             squeeze=False, layout="constrained")
+    for ax in axes[0]:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return fig, axes[0]
+
+
+def _save(fig, plt, path: str) -> None:
+    fig.savefig(path)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 if __name__ == "__main__":
     main()
