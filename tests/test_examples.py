@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +32,12 @@ def _run_example(name: str, args: list[str], monkeypatch, tmp_path) -> dict[str,
     monkeypatch.setattr(Figure, "savefig", savefig)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", [name, *args])
-    runpy.run_path(str(ROOT / "examples" / name), run_name="__main__")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny images: more threads only wait for each other, on a busy machine for long
+    try:
+        runpy.run_path(str(ROOT / "examples" / name), run_name="__main__")
+    finally:
+        torch.set_num_threads(threads)
     return saved
 
 
