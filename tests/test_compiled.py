@@ -7,6 +7,8 @@ in one xdist worker (``xdist_group``), whose process keeps the compiled graphs.
 
 from __future__ import annotations
 
+import types
+
 import pytest
 import torch
 import torch._functorch.config as functorch_config
@@ -122,3 +124,30 @@ class TestCompiled:
         inputs = [t.clone().requires_grad_() for t in values]
         assert torch.autograd.gradcheck(compiled, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
+
+
+class TestLearnableTexture:
+    # tp.shade itself under torch.compile, with an nn.Parameter texture as k_d: Dynamo keeps a parameter's sizes
+    # static while the G-buffer's are symbolic, and the size checks must treat them alike. backend="eager" traces
+    # with Dynamo exactly as the default backend does (the checks run there) without an inductor compilation.
+    @pytest.mark.parametrize("dynamic", [True, False, None], ids=["dynamic", "static", "default"])
+    def test_texture_parameter_under_compile(self, dynamic):
+        def render(n, p, cam, lights, texture):
+            return tp.shade(n, p, cam, lights, tp.Material(0.1, texture, 0.4, 8.0), model="blinn-phong")
+
+        # Dynamo keeps its graphs, and the sizes it has seen, per code object: a code object of its own per mode
+        # starts each from a cold cache (the default turns sizes dynamic only on a recompile), and unlike
+        # torch._dynamo.reset() it keeps the other tests' compiled graphs.
+        fresh = types.FunctionType(render.__code__.replace(co_name=f"render_{dynamic}"), globals())
+        compiled = torch.compile(fresh, fullgraph=True, dynamic=dynamic, backend="eager")
+        # Two sizes, each with its own texture: the second call recompiles, with dynamic sizes by default.
+        for seed, (h, w) in enumerate(((3, 4), (5, 6))):
+            n, p, cam, lights, _ = scene(2, h, w, 2, seed=30 + seed)
+            texture = torch.nn.Parameter(torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(seed)))
+            out = compiled(n, p, cam, lights, texture)
+            (grad,) = torch.autograd.grad(out.square().sum(), texture)
+            expected = render(n, p, cam, lights, texture)
+            (expected_grad,) = torch.autograd.grad(expected.square().sum(), texture)
+            torch.testing.assert_close(out, expected, **FWD)
+            torch.testing.assert_close(grad, expected_grad, **grad_tol(torch.float32))
+            assert expected_grad.abs().sum() > 0

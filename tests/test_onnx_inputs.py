@@ -1,6 +1,9 @@
-"""``tp.onnx.inputs``: the graph's input dict from Lights, Material and G-buffer tensors equals ``tp.shade``."""
+"""``tp.onnx.inputs``: the graph's input dict from Lights, Material and G-buffer tensors equals ``tp.shade`` and
+refuses what it refuses, with its messages."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,9 +18,13 @@ B, H, W = 2, 6, 7
 
 
 @pytest.fixture(scope="module")
-def sess(tmp_path_factory):
-    path = tponnx.export(str(tmp_path_factory.mktemp("onnx") / "phong.onnx"), model="phong")
-    return tponnx.session(path, optimize=True)
+def model(tmp_path_factory) -> Path:
+    return Path(tponnx.export(str(tmp_path_factory.mktemp("onnx") / "phong.onnx"), model="phong"))
+
+
+@pytest.fixture(scope="module")
+def sess(model):
+    return tponnx.session(model, optimize=True)
 
 
 def _gbuffer() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -98,3 +105,47 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="float32 or torch.float16"):
         tponnx.inputs(normal, position, torch.zeros(3), _lights(False), tp.Material(0.1, 0.5, 0.5, 1.0),
                       dtype=torch.float64)
+
+
+def _bad_arguments() -> dict[str, tuple]:
+    """Arguments ``tp.shade`` refuses, by case: (normal, position, camera, lights, material, keywords)."""
+    normal, position, mask = _gbuffer()
+    camera, lights, material = torch.zeros(3), _lights(False), MATERIALS["maps"]()
+    ok = (normal, position, camera, lights, material)
+
+    def but(index, value, **kw):
+        args = list(ok)
+        if index is not None:
+            args[index] = value
+        return (*args, kw)
+
+    soft = mask.float()
+    soft[0, 0, 0, 0] = 0.5
+    return {
+        "4-channel normal": but(0, torch.randn(B, 4, H, W)),
+        "3-d normal": but(0, normal[0]),
+        "position size": but(1, torch.rand(B, 3, H + 1, W)),
+        "position dtype": but(1, position.double()),
+        "camera (4,)": but(2, torch.zeros(4)),
+        "camera batch": but(2, torch.zeros(3, 3)),
+        "lights None": but(3, None),
+        "material str": but(4, "shiny"),
+        "material map size": but(4, tp.Material(0.1, torch.rand(B, 3, H, W + 1), 0.3, 8.0)),
+        "material 1e39": but(4, tp.Material(0.1, 0.5, 1e39, 8.0)),
+        "mask size": but(None, None, mask=mask[..., :-1]),
+        "soft mask": but(None, None, mask=soft),
+        "ambient (4,)": but(None, None, ambient_light=torch.zeros(4)),
+        "visibility lights": but(None, None, visibility=torch.ones(B, 3, H, W)),  # the scene has 2 lights
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_arguments()))
+def test_inputs_refuse_what_shade_refuses_with_its_message(case):
+    *args, kw = _bad_arguments()[case]
+    with pytest.raises((TypeError, ValueError)) as shade_error:
+        tp.shade(*args, **kw)
+    with pytest.raises((TypeError, ValueError)) as inputs_error:
+        tponnx.inputs(*args, **kw)
+    assert type(inputs_error.value) is type(shade_error.value)
+    assert str(inputs_error.value) == str(shade_error.value)
+

@@ -20,6 +20,7 @@ __all__ = [
     "check_tensor",
     "check_shape",
     "check_broadcast_dim",
+    "one_or",
     "common_batch",
     "check_same_dtype_device",
     "compute_dtype",
@@ -94,6 +95,20 @@ def check_broadcast_dim(
         f"{name}: expected shape {format_shape(spec)} with {symbol}={bound}"
         f"{' (or 1)' if allow_one else ''}, got {shape}"
     )
+
+
+def one_or(size: int, full: int) -> bool:
+    """Whether ``size`` is 1 or ``full``: an axis that broadcasts to ``full``.
+
+    Written as two comparisons, never ``size in (1, full)``: under ``torch.compile(dynamic=True)`` Dynamo finds a
+    static size (an ``nn.Parameter``'s) not in a tuple holding an equal symbolic size (an input's), so a
+    learnable texture would be refused with a message that contradicts itself.
+
+    Example:
+        >>> one_or(1, 4), one_or(4, 4), one_or(2, 4)
+        (True, True, False)
+    """
+    return size == 1 or size == full
 
 
 def common_batch(batches: dict[str, int]) -> int:

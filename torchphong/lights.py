@@ -23,6 +23,7 @@ from ._checks import (
     check_tensor,
     common_batch,
     first_bad,
+    one_or,
     values_readable,
 )
 
@@ -271,6 +272,9 @@ class Lights:
             check_finite_number(exponent, "exponent")
             if float(exponent) < 0:
                 raise ValueError(f"exponent: expected >= 0, got {exponent}")
+            if float(exponent) > torch.finfo(position.dtype).max:  # torch.full would fail on it
+                raise ValueError(f"exponent: expected at most {torch.finfo(position.dtype).max:.6g} (the "
+                                 f"{str(position.dtype).removeprefix('torch.')} range), got {exponent:.6g}")
             exponent = torch.full((b, m), float(exponent), **kw)
         return cls(_homogeneous(position, 1.0), diffuse, specular, ambient, attenuation,
                    direction, cos_cutoff, exponent)
@@ -292,7 +296,7 @@ class Lights:
                 raise TypeError(f"lights[{i}]: expected Lights, got {type(item).__name__}")
         batch = max(item.batch_size for item in lights)
         for i, item in enumerate(lights):
-            if item.batch_size not in (1, batch):
+            if not one_or(item.batch_size, batch):
                 raise ValueError(f"lights[{i}]: batch size {item.batch_size} does not match {batch}")
         if len(lights) == 1:
             return lights[0]

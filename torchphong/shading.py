@@ -35,7 +35,7 @@ from ._checks import (
 )
 from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
 from .lights import Lights
-from .material import Material, material_to_pixels
+from .material import Material, check_constant_range, check_map_shapes, material_to_pixels
 from .reflection import coordinate_scale
 
 __all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
@@ -132,8 +132,13 @@ def check_visibility_values(visibility: Tensor) -> None:
         raise ValueError(f"visibility: expected values in [0, 1], got {bad}")
 
 
-def _prepare(args: _Arguments) -> _Call:
-    """Check every input (metadata only, before any arithmetic), flatten to ``(B, C, P)``, resolve defaults."""
+def check_arguments(args: _Arguments) -> int:
+    """Check every input of one call (metadata, Python numbers and the values that are free to read), before any
+    arithmetic; the broadcast batch size.
+
+    The one copy of the checks behind :func:`shade`, :func:`shade_terms`, the compiled path and
+    :func:`torchphong.onnx.inputs`, so that all of them refuse the same inputs with the same messages.
+    """
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
      model, squarings, lambda_form, two_sided, visibility) = args
     check_options(model, squarings, lambda_form)
@@ -200,7 +205,17 @@ def _prepare(args: _Arguments) -> _Call:
         others.append(("visibility", visibility))
     check_same_dtype_device(others, "normal", normal.dtype, normal.device)
     batch = common_batch(batches)
+    check_map_shapes(material, batch, height, width)
+    check_constant_range(material, compute_dtype(normal.dtype))
+    return batch
 
+
+def _prepare(args: _Arguments) -> _Call:
+    """Check every input (:func:`check_arguments`), flatten to ``(B, C, P)``, resolve defaults."""
+    batch = check_arguments(args)
+    (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
+     model, squarings, lambda_form, two_sided, visibility) = args
+    _, _, height, width = normal.shape
     cdt = compute_dtype(normal.dtype)
     pixels = height * width
 

@@ -29,7 +29,8 @@ from torch import Tensor
 
 from ..gbuffer import GBuffer
 from ..lights import Lights
-from ..material import Material
+from ..material import Material, check_constant_range
+from ..shading import _Arguments, check_arguments
 from .interface import INPUT_NAMES, INPUTS, VISIBILITY, Port, check_inputs, dtype_name
 
 __all__ = ["inputs", "save_inputs", "load_inputs"]
@@ -108,8 +109,9 @@ def inputs(
         :func:`~torchphong.onnx.run` and :class:`~torchphong.onnx.ShadingGraph`.
 
     Raises:
-        TypeError: a missing argument, or one of the wrong kind.
-        ValueError: shapes the graph cannot take.
+        TypeError, ValueError: what :func:`torchphong.shade` refuses, checked by the same code with the same
+            messages (a missing argument or one of the wrong kind, shapes, dtypes, devices, Python numbers); a
+            material constant beyond the range of ``dtype``; shapes the graph cannot take.
 
     Example:
         >>> import torch
@@ -132,14 +134,13 @@ def inputs(
         material = material if material is not None else normal.material
         mask = mask if mask is not None else normal.mask
         normal, position = normal.normal, normal.position
-    for name, value, kind in (("normal", normal, Tensor), ("position", position, Tensor),
-                              ("camera_position", camera_position, Tensor), ("lights", lights, Lights),
-                              ("material", material, Material)):
-        if not isinstance(value, kind):
-            raise TypeError(f"{name}: expected a {kind.__name__}, got {type(value).__name__}")
-    if normal.dim() != 4 or position.dim() != 4:
-        raise ValueError(f"normal, position: expected (B, 3, H, W), got {tuple(normal.shape)} and "
-                         f"{tuple(position.shape)}")
+    if not isinstance(camera_position, Tensor):
+        # tp.shade would take view_direction instead; the graph has no such input.
+        raise TypeError(f"camera_position: expected a torch.Tensor, got {type(camera_position).__name__}")
+    # tp.shade's own checks, so that what it refuses is refused here with the same message.
+    check_arguments(_Arguments(normal, position, camera_position, lights, material, None, ambient_light, mask,
+                               None, "phong", 3, "dot", False, visibility))
+    check_constant_range(material, dtype)
     full = lights.resolved()
     batch = max(normal.shape[0], position.shape[0], full.batch_size,
                 camera_position.shape[0] if camera_position.dim() == 2 else 1,

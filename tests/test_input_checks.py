@@ -1,0 +1,142 @@
+"""Input checks at the front door: material constants and the compute dtype's range, light fields whose light
+count is 1 where the scene has more. Each bad input is a ValueError naming the argument, raised before any
+work."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torchphong as tp
+from torchphong.onnx.interface import check_inputs
+from torchphong.testing import example_inputs
+
+FIELDS = ("ambient", "diffuse", "specular", "shininess", "emission")
+FLOAT32_MAX = float(torch.finfo(torch.float32).max)
+
+
+def flat_scene(dtype):
+    """One pixel with normal +z lit and seen along +z: the image is k_e + k_d + k_s exactly (i_d = i_s = 1)."""
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=dtype).view(1, 3, 1, 1)
+    lights = tp.Lights.directional(torch.tensor([[[0.0, 0.0, 1.0]]], dtype=dtype), torch.ones(1, 1, 3, dtype=dtype),
+                                   torch.ones(1, 1, 3, dtype=dtype))
+    return n, torch.zeros(1, 3, 1, 1, dtype=dtype), torch.tensor([0.0, 0.0, 5.0], dtype=dtype), lights
+
+
+def material_with(field: str, value: float) -> tp.Material:
+    values = dict(ambient=0.1, diffuse=0.5, specular=0.25, shininess=8.0, emission=0.0)
+    values[field] = value
+    return tp.Material(**values)
+
+
+class TestMaterialConstantRange:
+    @pytest.mark.parametrize("field", FIELDS)
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16], ids=str)
+    def test_beyond_the_compute_dtype_is_an_error(self, field, dtype):
+        # float16 and bfloat16 are computed in float32, so the float32 range is what counts for all three.
+        n, p, cam, lights = flat_scene(dtype)
+        too_large = float(np.nextafter(np.float64(FLOAT32_MAX), np.inf))
+        for value in (1e39, too_large, *(() if field == "shininess" else (-1e39,))):
+            material = material_with(field, value)
+            for shade in (tp.shade, tp.shade_terms):
+                with pytest.raises(ValueError, match=rf"^material\.{field}: expected a float of magnitude at most "
+                                                     r"3\.40282e\+38 \(the float32 range\), got "):
+                    shade(n, p, cam, lights, material)
+
+    @pytest.mark.parametrize("field", ["diffuse", "specular", "emission"])
+    def test_float64_takes_it(self, field):
+        # Within float64's range: the closed form k_e + k_d + k_s, with the large constant in it.
+        n, p, cam, lights = flat_scene(torch.float64)
+        image = tp.shade(n, p, cam, lights, material_with(field, 1e39))
+        rest = {"diffuse": 0.25, "specular": 0.5, "emission": 0.75}[field]
+        torch.testing.assert_close(image, torch.full_like(image, 1e39 + rest), rtol=1e-15, atol=0.0)
+
+    def test_the_largest_float32_passes(self):
+        n, p, cam, lights = flat_scene(torch.float32)
+        image = tp.shade(n, p, cam, lights, material_with("shininess", FLOAT32_MAX))
+        # cos = 1 exactly on this pixel, so the specular factor stays 1 at any shininess.
+        torch.testing.assert_close(image, torch.full_like(image, 0.75))
+
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 10**400], ids=["nan", "inf", "-inf", "int"])
+    @pytest.mark.parametrize("field", FIELDS)
+    def test_not_finite_is_refused_at_construction(self, field, value):
+        with pytest.raises(ValueError, match=rf"^material\.{field}: expected a finite float, got "):
+            material_with(field, value)
+
+    def test_onnx_inputs_check_the_graph_dtype(self):
+        n, p, cam, lights = flat_scene(torch.float32)
+        with pytest.raises(ValueError, match=r"^material\.diffuse: .* \(the float32 range\), got 1e\+39"):
+            tp.onnx.inputs(n, p, cam, lights, material_with("diffuse", 1e39))
+        # 7e4 is a float32 but not a float16 (largest 65504): the float16 graph would hold inf.
+        assert tp.onnx.inputs(n, p, cam, lights, material_with("specular", 7e4))["material_specular"].item() == 7e4
+        with pytest.raises(ValueError, match=r"^material\.specular: .* 65504 \(the float16 range\), got 70000"):
+            tp.onnx.inputs(n, p, cam, lights, material_with("specular", 7e4), dtype=torch.float16)
+
+    def test_spot_exponent_beyond_the_dtype(self):
+        p = torch.tensor([[[0.0, 0.0, 3.0]]])
+        with pytest.raises(ValueError, match=r"^exponent: expected at most 3\.40282e\+38 \(the float32 range\)"):
+            tp.Lights.spot(p, -p, 30.0, 1e39, torch.ones(1, 1, 3), torch.ones(1, 1, 3))
+        assert tp.Lights.spot(p.double(), -p.double(), 30.0, 1e39, torch.ones(1, 1, 3, dtype=torch.float64),
+                              torch.ones(1, 1, 3, dtype=torch.float64)).spot_exponent.item() == 1e39
+
+
+LIGHT_FIELDS = {"diffuse": (3,), "specular": (3,), "ambient": (3,), "attenuation": (3,), "spot_direction": (3,),
+                "spot_cos_cutoff": (), "spot_exponent": ()}
+
+
+def light_fields(b: int, m: int) -> dict[str, torch.Tensor]:
+    """Valid values of every Lights field for ``b`` scenes of ``m`` point lights."""
+    position = torch.tensor([0.0, 0.0, 3.0, 1.0]).expand(b, m, 4)
+    fields = {name: torch.full((b, m, *tail), 0.5) for name, tail in LIGHT_FIELDS.items()}
+    fields["attenuation"] = torch.tensor([1.0, 0.0, 0.0]).expand(b, m, 3)
+    return {"position": position, **fields}
+
+
+class TestLightsLightCount:
+    # M must match exactly; only B broadcasts. A field of one light where there are three would otherwise pass
+    # construction and fail inside the shading's matrix products.
+    @pytest.mark.parametrize("field", list(LIGHT_FIELDS))
+    def test_one_light_where_there_are_three(self, field):
+        fields = light_fields(1, 3)
+        fields[field] = fields[field][:, :1]
+        with pytest.raises(ValueError, match=rf"^lights\.{field}: expected shape \(B, M.*\) with M=3, got \(1, 1"):
+            tp.Lights(**fields)
+
+    @pytest.mark.parametrize("field", list(LIGHT_FIELDS))
+    def test_three_lights_where_the_position_has_one(self, field):
+        fields = light_fields(1, 1)
+        fields[field] = light_fields(1, 3)[field]
+        with pytest.raises(ValueError, match=rf"^lights\.{field}: expected shape \(B, M.*\) with M=1, got \(1, 3"):
+            tp.Lights(**fields)
+
+    def test_batch_of_one_still_broadcasts(self):
+        n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(2, 3, 1, 1)
+        fields = light_fields(2, 3)
+        fields["diffuse"] = torch.tensor([0.5, 0.25, 0.125]).expand(1, 3, 3)  # B = 1: shared by both scenes
+        fields["spot_direction"] = torch.tensor([0.0, 0.0, -1.0]).expand(1, 3, 3)  # straight down at the pixel
+        lights = tp.Lights(**fields)
+        out = tp.shade(n, torch.zeros(2, 3, 1, 1), torch.tensor([0.0, 0.0, 3.0]), lights,
+                       tp.Material(0.0, 1.0, 0.0, 1.0))
+        # Three lights straight above the normal, inside their cones with spot factor 1: k_d sum(i_d) per channel.
+        expected = torch.tensor([1.5, 0.75, 0.375]).view(1, 3, 1, 1).expand(2, 3, 1, 1)
+        torch.testing.assert_close(out, expected)
+
+
+class TestCheckInputsLightCount:
+    LIGHT_PORTS = ("light_diffuse", "light_specular", "light_ambient", "light_attenuation", "light_spot_direction",
+                   "light_spot_cos_cutoff", "light_spot_exponent")
+
+    @pytest.mark.parametrize("name", LIGHT_PORTS)
+    def test_one_light_where_there_are_three(self, name):
+        x = example_inputs(2, 3, 4, 3)
+        with pytest.raises(ValueError, match=rf"^x: {name}: expected shape \(B, M.*\) with M=3, got \(2, 1"):
+            check_inputs({**x, name: x[name][:, :1]}, torch.float32, "x")
+
+    def test_position_of_one_light_where_the_others_have_three(self):
+        x = example_inputs(2, 3, 4, 3)
+        with pytest.raises(ValueError, match=r"^x: light_diffuse: expected shape \(B, M, 3\) with M=1, got \(2, 3"):
+            check_inputs({**x, "light_position": x["light_position"][:, :1]}, torch.float32, "x")
+
