@@ -1,10 +1,16 @@
 """``tp.onnx.inputs``: the graph's input dict from Lights, Material and G-buffer tensors equals ``tp.shade`` and
-refuses what it refuses, with its messages."""
+refuses what it refuses; ``load_inputs`` and ``export/run_numpy.py`` on files that are not graph-input ``.npz``."""
 
 from __future__ import annotations
 
+import importlib.util
+import re
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -149,3 +155,93 @@ def test_inputs_refuse_what_shade_refuses_with_its_message(case):
     assert type(inputs_error.value) is type(shade_error.value)
     assert str(inputs_error.value) == str(shade_error.value)
 
+
+def _not_graph_inputs(folder: Path) -> dict[str, Path]:
+    """Files that are not graph-input .npz, by case; each named .npz."""
+    good = {n: v.numpy() for n, v in tponnx.example_inputs(1, 2, 3, 1).items()}
+    files = {}
+
+    def path(case: str) -> Path:
+        files[case] = folder / f"{case}.npz"
+        return files[case]
+
+    path("text").write_text("normal,position\n1,2\n")
+    path("empty").write_bytes(b"")
+    with open(path("pickled object array"), "wb") as f:  # a file object: numpy appends .npy to a name
+        np.save(f, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with open(path("object array member"), "wb") as f:
+        np.savez(f, **{**good, "normal": np.array([{"a": 1}], dtype=object)})
+    with zipfile.ZipFile(path("zip of other files"), "w") as z:
+        z.writestr("readme.txt", "not arrays")
+    with zipfile.ZipFile(path("members not .npy"), "w") as z:
+        for name in good:
+            z.writestr(f"{name}.npy", "not an array")
+    with open(path("string array member"), "wb") as f:
+        np.savez(f, **{**good, "mask": np.array(["yes"])})
+    with open(folder / "whole.npz", "wb") as f:
+        np.savez(f, **good)
+    whole = (folder / "whole.npz").read_bytes()
+    path("truncated").write_bytes(whole[: len(whole) // 2])
+    return files
+
+
+CASES = ["text", "empty", "pickled object array", "object array member", "zip of other files",
+         "members not .npy", "string array member", "truncated"]
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory) -> dict[str, Path]:
+    files = _not_graph_inputs(tmp_path_factory.mktemp("npz"))
+    assert sorted(files) == sorted(CASES)
+    return files
+
+
+def _run_numpy_module():
+    """``export/run_numpy.py`` imported as a module (it needs onnxruntime, numpy and Pillow only)."""
+    spec = importlib.util.spec_from_file_location("run_numpy", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+SCRIPT = Path(__file__).resolve().parents[1] / "export" / "run_numpy.py"
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_load_inputs_names_a_file_that_is_not_graph_inputs(bad_files, case):
+    path = bad_files[case]
+    for load in (tponnx.load_inputs, _run_numpy_module().load_gbuffer):
+        with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: not a graph-input .npz: ") as info:
+            load(path)
+        assert "\n" not in str(info.value) and "unsafely" not in str(info.value)  # no advice to unpickle it
+
+
+def test_load_inputs_open_errors_stay_os_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        tponnx.load_inputs(tmp_path / "missing.npz")
+    with pytest.raises(IsADirectoryError):
+        tponnx.load_inputs(tmp_path)
+
+
+def _run_numpy(*args, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("case", ["missing model", "text model", "bad npz", "out in a file", "out a folder"])
+def test_run_numpy_errors_are_one_line_and_exit_2(tmp_path, model, bad_files, case):
+    (tmp_path / "text.onnx").write_text("not a model\n")
+    (tmp_path / "plain").write_text("")
+    args, named = {
+        "missing model": ((tmp_path / "missing.onnx",), "missing.onnx: no such file"),
+        "text model": ((tmp_path / "text.onnx",), "text.onnx: onnxruntime cannot load it as a model"),
+        "bad npz": ((model, "--gbuffer", bad_files["object array member"]),
+                    "object array member.npz: not a graph-input .npz: normal: "),
+        "out in a file": ((model, "--out", tmp_path / "plain" / "x.png"), "x.png: "),
+        "out a folder": ((model, "--out", tmp_path), "is a folder"),
+    }[case]
+    r = _run_numpy(*args, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert r.stdout == "" and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith("run_numpy.py: error: ") and named in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain", "text.onnx"]  # nothing written

@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import first_line
 from ..gbuffer import GBuffer
 from ..lights import Lights
 from ..material import Material, check_constant_range
@@ -211,14 +213,38 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
 def load_inputs(path: str | os.PathLike) -> dict[str, Tensor]:
     """Read a file written by :func:`save_inputs` as tensors in :data:`~torchphong.onnx.INPUT_NAMES` order.
 
-    ``light_visibility`` follows when the file has it.
+    ``light_visibility`` follows when the file has it. Arrays are read without pickle.
 
     Raises:
-        ValueError: the file lacks one of the inputs.
+        FileNotFoundError, IsADirectoryError, PermissionError: the path cannot be opened.
+        ValueError: the file is not a graph-input ``.npz`` (not a zip archive, a member that is not a readable
+            ``.npy``, pickled object arrays, non-numeric arrays, or one of the inputs missing); the message
+            names the file and the reason.
     """
-    with np.load(os.fspath(path), allow_pickle=False) as data:
+    path = os.fspath(path)
+    where = f"{path}: not a graph-input .npz"
+    with open(path, "rb") as f:  # a missing file or a folder raises as it is
+        # Checked first: numpy takes any other file for a pickle and suggests loading it with pickle.
+        if not zipfile.is_zipfile(f):
+            raise ValueError(f"{where}: not a zip archive (np.savez writes one)")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy's reasons for an unreadable archive vary: zip, format and EOF errors
+        raise ValueError(f"{where}: {first_line(exc, 200)}") from None
+    with data:
         missing = [n for n in INPUT_NAMES if n not in data.files]
         if missing:
-            raise ValueError(f"{os.fspath(path)}: not a graph input file: missing {', '.join(missing)}")
+            raise ValueError(f"{where}: missing {', '.join(missing)}")
         names = [*INPUT_NAMES, *([VISIBILITY.name] if VISIBILITY.name in data.files else [])]
-        return {n: torch.from_numpy(data[n].copy()) for n in names}
+        out = {}
+        for name in names:
+            try:
+                array = data[name]
+            except Exception as exc:
+                raise ValueError(f"{where}: {name}: {first_line(exc, 200)}") from None
+            if not isinstance(array, np.ndarray):  # numpy returns a member without the .npy header as bytes
+                raise ValueError(f"{where}: {name}: not a .npy array")
+            if array.dtype.kind not in "biuf":
+                raise ValueError(f"{where}: {name}: expected a numeric array, got dtype {array.dtype}")
+            out[name] = torch.from_numpy(array.copy())
+        return out
