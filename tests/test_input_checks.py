@@ -1,6 +1,6 @@
 """Input checks at the front door: material constants and the compute dtype's range, light fields whose light
-count is 1 where the scene has more. Each bad input is a ValueError naming the argument, raised before any
-work."""
+count is 1 where the scene has more, mirror-image cameras. Each bad input is a ValueError naming the argument,
+raised before any work."""
 
 from __future__ import annotations
 
@@ -9,8 +9,12 @@ import math
 import numpy as np
 import pytest
 import torch
+import trimesh
+from kornia.geometry.camera import PinholeCamera
 
 import torchphong as tp
+from torchphong.camera import check_camera, look_at
+from torchphong.gbuffer import from_depth, from_mesh
 from torchphong.onnx.interface import check_inputs
 from torchphong.testing import example_inputs
 
@@ -140,3 +144,42 @@ class TestCheckInputsLightCount:
         with pytest.raises(ValueError, match=r"^x: light_diffuse: expected shape \(B, M, 3\) with M=1, got \(2, 3"):
             check_inputs({**x, "light_position": x["light_position"][:, :1]}, torch.float32, "x")
 
+
+def mirrored(cam: PinholeCamera, flip: tuple[float, float, float], noise: float = 0.0) -> PinholeCamera:
+    """``cam`` with its rotation's rows scaled by ``flip`` (and rounding-size noise added): ``det`` times
+    ``prod(flip)``."""
+    ext = cam.extrinsics.clone()
+    ext[:, :3, :] = torch.tensor(flip).view(1, 3, 1) * ext[:, :3, :]
+    ext[:, :3, :3] += noise * torch.randn(3, 3, generator=torch.Generator().manual_seed(0))
+    return PinholeCamera(cam.intrinsics, ext, cam.height, cam.width)
+
+
+class TestCameraReflection:
+    @pytest.mark.parametrize("flip", [(-1.0, 1.0, 1.0), (1.0, -1.0, 1.0), (-1.0, -1.0, -1.0)],
+                             ids=["mirror-x", "mirror-y", "point-reflection"])
+    def test_reflection_is_an_error(self, flip):
+        cam = look_at((1.0, 2.0, 4.0), height=8, width=8)
+        for bad in (mirrored(cam, flip), mirrored(cam, flip, noise=1e-3)):
+            for fn in (check_camera, lambda c: from_mesh(trimesh.creation.icosphere(1), c),
+                       lambda c: from_depth(torch.ones(1, 1, 8, 8), c)):
+                with pytest.raises(ValueError, match=r"^camera: expected .* R a rotation \(det R = \+1\), got a "
+                                                     r"reflection: det R = \[-[01]\.\d+\]$"):
+                    fn(bad)
+
+    def test_rotations_beside_it_pass(self):
+        cam = look_at((1.0, 2.0, 4.0), height=8, width=8)
+        # Two rows flipped: a rotation by 180 degrees about the third axis, one sign away from mirror-x.
+        for good in (cam, mirrored(cam, (-1.0, -1.0, 1.0)), mirrored(cam, (1.0, -1.0, -1.0), noise=1e-3)):
+            assert check_camera(good) == (8, 8)
+        for low in (torch.float16, torch.bfloat16):  # stored once in low precision, read back as float32
+            rounded = [x.to(low).float() for x in (cam.intrinsics, cam.extrinsics)]
+            assert check_camera(PinholeCamera(*rounded, cam.height, cam.width)) == (8, 8)
+            with pytest.raises(ValueError, match="reflection"):
+                check_camera(mirrored(PinholeCamera(*rounded, cam.height, cam.width), (1.0, 1.0, -1.0)))
+
+    def test_batch_names_the_mirrored_camera(self):
+        cams = look_at(torch.tensor([[1.0, 2.0, 4.0], [0.0, 1.0, 3.0]]), height=8, width=8)
+        ext = cams.extrinsics.clone()
+        ext[1, 0] = -ext[1, 0]
+        with pytest.raises(ValueError, match=r"det R = \[1\.0, -1\.0\]"):
+            check_camera(PinholeCamera(cams.intrinsics, ext, cams.height, cams.width))

@@ -195,7 +195,8 @@ def check_camera(camera: object, name: str = "camera") -> tuple[int, int]:
 
     Raises ``TypeError`` for another type and ``ValueError`` for a batch whose image sizes differ, a zero-size
     image, a non-positive focal length, non-finite intrinsics or extrinsics, or extrinsics that are not a
-    world-to-camera rigid transform (a 3x3 rotation, so also not singular, and the bottom row ``(0, 0, 0, 1)``:
+    world-to-camera rigid transform (a 3x3 rotation, so also not singular and not a reflection, which would
+    mirror the image, and the bottom row ``(0, 0, 0, 1)``:
     :func:`camera_position` and kornia's unprojection rely on it). It reads values of the small camera tensors
     (a host sync), so it runs once per G-buffer, not per pixel.
 
@@ -248,3 +249,9 @@ def _check_extrinsics(camera: PinholeCamera, name: str) -> None:
         raise ValueError(f"{name}: expected world-to-camera extrinsics [R | t; 0 0 0 1] with R a rotation, got "
                          f"singular values of R {torch.linalg.svdvals(rot).tolist()} and bottom row "
                          f"{ext[:, 3].tolist()}")
+    # R R^T = I holds for reflections too; det R = -1 would render the scene mirrored. Past the check above,
+    # det R is within a few per cent of +1 or -1, so its sign alone decides.
+    det = torch.linalg.det(rot)
+    if bool((det < 0).any()):
+        raise ValueError(f"{name}: expected world-to-camera extrinsics with R a rotation (det R = +1), got a "
+                         f"reflection: det R = {[round(d, 4) for d in det.tolist()]}")
