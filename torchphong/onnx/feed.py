@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -27,9 +28,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import first_line
 from ..gbuffer import GBuffer
 from ..lights import Lights
-from ..material import Material
+from ..material import Material, check_constant_range
+from ..shading import _Arguments, check_arguments
 from .interface import INPUT_NAMES, INPUTS, VISIBILITY, Port, check_inputs, dtype_name
 
 __all__ = ["inputs", "save_inputs", "load_inputs"]
@@ -108,8 +111,9 @@ def inputs(
         :func:`~torchphong.onnx.run` and :class:`~torchphong.onnx.ShadingGraph`.
 
     Raises:
-        TypeError: a missing argument, or one of the wrong kind.
-        ValueError: shapes the graph cannot take.
+        TypeError, ValueError: what :func:`torchphong.shade` refuses, checked by the same code with the same
+            messages (a missing argument or one of the wrong kind, shapes, dtypes, devices, Python numbers); a
+            material constant beyond the range of ``dtype``; shapes the graph cannot take.
 
     Example:
         >>> import torch
@@ -132,14 +136,13 @@ def inputs(
         material = material if material is not None else normal.material
         mask = mask if mask is not None else normal.mask
         normal, position = normal.normal, normal.position
-    for name, value, kind in (("normal", normal, Tensor), ("position", position, Tensor),
-                              ("camera_position", camera_position, Tensor), ("lights", lights, Lights),
-                              ("material", material, Material)):
-        if not isinstance(value, kind):
-            raise TypeError(f"{name}: expected a {kind.__name__}, got {type(value).__name__}")
-    if normal.dim() != 4 or position.dim() != 4:
-        raise ValueError(f"normal, position: expected (B, 3, H, W), got {tuple(normal.shape)} and "
-                         f"{tuple(position.shape)}")
+    if not isinstance(camera_position, Tensor):
+        # tp.shade would take view_direction instead; the graph has no such input.
+        raise TypeError(f"camera_position: expected a torch.Tensor, got {type(camera_position).__name__}")
+    # tp.shade's own checks, so that what it refuses is refused here with the same message.
+    check_arguments(_Arguments(normal, position, camera_position, lights, material, None, ambient_light, mask,
+                               None, "phong", 3, "dot", False, visibility))
+    check_constant_range(material, dtype)
     full = lights.resolved()
     batch = max(normal.shape[0], position.shape[0], full.batch_size,
                 camera_position.shape[0] if camera_position.dim() == 2 else 1,
@@ -210,14 +213,38 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
 def load_inputs(path: str | os.PathLike) -> dict[str, Tensor]:
     """Read a file written by :func:`save_inputs` as tensors in :data:`~torchphong.onnx.INPUT_NAMES` order.
 
-    ``light_visibility`` follows when the file has it.
+    ``light_visibility`` follows when the file has it. Arrays are read without pickle.
 
     Raises:
-        ValueError: the file lacks one of the inputs.
+        FileNotFoundError, IsADirectoryError, PermissionError: the path cannot be opened.
+        ValueError: the file is not a graph-input ``.npz`` (not a zip archive, a member that is not a readable
+            ``.npy``, pickled object arrays, non-numeric arrays, or one of the inputs missing); the message
+            names the file and the reason.
     """
-    with np.load(os.fspath(path), allow_pickle=False) as data:
+    path = os.fspath(path)
+    where = f"{path}: not a graph-input .npz"
+    with open(path, "rb") as f:  # a missing file or a folder raises as it is
+        # Checked first: numpy takes any other file for a pickle and suggests loading it with pickle.
+        if not zipfile.is_zipfile(f):
+            raise ValueError(f"{where}: not a zip archive (np.savez writes one)")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy's reasons for an unreadable archive vary: zip, format and EOF errors
+        raise ValueError(f"{where}: {first_line(exc, 200)}") from None
+    with data:
         missing = [n for n in INPUT_NAMES if n not in data.files]
         if missing:
-            raise ValueError(f"{os.fspath(path)}: not a graph input file: missing {', '.join(missing)}")
+            raise ValueError(f"{where}: missing {', '.join(missing)}")
         names = [*INPUT_NAMES, *([VISIBILITY.name] if VISIBILITY.name in data.files else [])]
-        return {n: torch.from_numpy(data[n].copy()) for n in names}
+        out = {}
+        for name in names:
+            try:
+                array = data[name]
+            except Exception as exc:
+                raise ValueError(f"{where}: {name}: {first_line(exc, 200)}") from None
+            if not isinstance(array, np.ndarray):  # numpy returns a member without the .npy header as bytes
+                raise ValueError(f"{where}: {name}: not a .npy array")
+            if array.dtype.kind not in "biuf":
+                raise ValueError(f"{where}: {name}: expected a numeric array, got dtype {array.dtype}")
+            out[name] = torch.from_numpy(array.copy())
+        return out
