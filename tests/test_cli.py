@@ -28,7 +28,7 @@ class TestDemo:
         image = np.asarray(Image.open(out))
         assert image.shape == (24, 40, 3)
         assert image.std() > 10  # a picture, not a blank
-        assert "wrote" in capsys.readouterr().out
+        assert f"wrote {out}: 24 x 40 (H x W), phong" in capsys.readouterr().out  # in the order of --size
 
     @pytest.mark.parametrize("model", ["phong", "blinn-phong", "phong-fast"])
     def test_each_model_writes_an_image(self, tmp_path, model):
@@ -75,3 +75,66 @@ def test_demo_out_is_checked_first(tmp_path, monkeypatch, capsys, out, message):
     err = capsys.readouterr().err
     assert err.startswith(f"torchphong demo: error: {message}") and err.count("\n") == 1
     assert not (tmp_path / "missing").exists()
+
+
+def one_error_line(capsys, command: str) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"torchphong {command}: error: ") and "Traceback" not in err
+    return err.strip()
+
+
+@pytest.mark.parametrize("command,work", [("demo", "demo_inputs"), ("fit", "_load_scene")])
+def test_size_beyond_memory_is_refused_before_any_work(tmp_path, monkeypatch, capsys, command, work):
+    # 10^10 pixels: terabytes, refused in one line from the estimate (it used to allocate and die with a traceback).
+    import importlib
+
+    module = importlib.import_module(f"torchphong.cli.{command}")
+    monkeypatch.setattr(module, work, lambda *a, **k: pytest.fail("work done before the memory was estimated"))
+    out = tmp_path / ("x.png" if command == "demo" else "o")
+    assert main([command, "--size", "100000", "100000", "--out", str(out)]) == 2
+    line = one_error_line(capsys, command)
+    assert line.startswith(f"torchphong {command}: error: --size: 100000 x 100000 (H x W) pixels, 1 ")
+    assert "GiB of memory" in line and "available" in line and not out.exists()
+
+
+def test_fit_views_beyond_memory_blame_views(tmp_path, monkeypatch, capsys):
+    import torchphong.cli._output as output
+    import torchphong.cli.fit as fit
+
+    monkeypatch.setattr(output, "available_memory", lambda: 2 ** 30)
+    monkeypatch.setattr(output, "cast_bytes_per_pixel", lambda backend: 0)
+    monkeypatch.setattr(fit, "_load_scene", lambda *a, **k: pytest.fail("work done before the memory was estimated"))
+    # One 256 x 256 view fits in 1 GiB by the estimate, 100 do not: the count is at fault.
+    assert main(["fit", "--size", "256", "256", "--views", "100", "--out", str(tmp_path / "o")]) == 2
+    assert one_error_line(capsys, "fit").startswith("torchphong fit: error: --views: 256 x 256 (H x W) pixels, "
+                                                   "100 views needs about")
+
+
+@pytest.mark.parametrize("noise", ["nan", "inf", "-1"])
+def test_fit_noise_in_the_options_words(tmp_path, monkeypatch, capsys, noise):
+    import torchphong.cli.fit as fit
+
+    monkeypatch.setattr(fit, "_load_scene", lambda *a, **k: pytest.fail("work done before --noise was checked"))
+    assert main(["fit", "--noise", noise, "--out", str(tmp_path / "o")]) == 2
+    assert one_error_line(capsys, "fit") == f"torchphong fit: error: --noise: expected a finite sigma >= 0, " \
+                                            f"got {float(noise)}"
+
+
+@pytest.mark.parametrize("command,default", [("render", "256 384"), ("demo", "256 384"), ("fit", "128 128")])
+def test_help_shows_the_default_size_as_it_is_typed(command, default, capsys):
+    from torchphong.cli import build_parser
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"--size H W image height and width in pixels (default: {default})" in text
+    assert "(256, 384)" not in text and "(128, 128)" not in text
+
+
+def test_argparse_errors_are_one_line(capsys):
+    # argparse prints its whole usage before the error; the command line keeps to one line.
+    with pytest.raises(SystemExit) as exc:
+        main(["render", "--views", "many"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err == ("torchphong render: error: argument --views: invalid int value: 'many' "
+                                       "(see torchphong render --help)\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -69,9 +70,9 @@ class TestExportCommand:
         _needs_onnx()
         assert main(["export", str(tmp_path / "x.onnx"), "--opset", "12"]) == 2
         err = capsys.readouterr().err
-        assert err == "torchphong export: error: opset: expected an ONNX opset in 17..20, got 12\n"
+        assert err == "torchphong export: error: --opset: expected an ONNX opset in 17..20, got 12\n"
         assert main(["export", str(tmp_path / "x.onnx"), "--model", "phong-fast", "--squarings", "40"]) == 2
-        assert "squarings" in capsys.readouterr().err
+        assert capsys.readouterr().err == "torchphong export: error: --squarings: expected n in 0..16, got 40\n"
         with pytest.raises(SystemExit) as exc:
             main(["export", str(tmp_path / "x.onnx"), "--model", "gouraud"])
         assert exc.value.code == 2
@@ -92,6 +93,31 @@ class TestExportCommand:
         err = capsys.readouterr().err
         assert err.startswith(f"torchphong export: error: {message}") and err.count("\n") == 1
         assert not (tmp_path / "missing").exists()
+
+
+    def test_write_failure_names_the_path_given(self, tmp_path, monkeypatch, capsys):
+        # The export writes a temporary file beside the target and renames it; a refusal the checks before the
+        # work cannot see names the file the user gave, not the temporary one.
+        _needs_onnx()
+        import torchphong.onnx.exporter as exporter
+
+        def refuse(path):
+            raise FileNotFoundError(2, "No such file or directory", str(path.parent / ".x.onnx.1234.tmp.onnx"))
+
+        monkeypatch.setattr(exporter, "_new_temporary_file", refuse)
+        target = tmp_path / "x.onnx"
+        assert main(["export", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert err == f"torchphong export: error: out: cannot write {str(target)!r}: No such file or directory\n"
+
+    @pytest.mark.skipif(not (Path("/proc").is_dir() and os.access("/proc", os.W_OK)),
+                        reason="the refusal comes from the kernel when /proc looks writable (root on Linux)")
+    def test_proc(self, capsys):
+        _needs_onnx()
+        assert main(["export", "/proc/x.onnx"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("torchphong export: error: out: cannot write '/proc/x.onnx': ") and ".tmp" not in err
+        assert err.count("\n") == 1
 
 
 class TestCheckCommand:
@@ -135,11 +161,29 @@ class TestCheckCommand:
         assert err.count("\n") == 1 and err.startswith(f"torchphong check: error: {path}: ")
         assert "Traceback" not in err
 
-    def test_bad_shapes_argument(self, fast_file, capsys):
+    @pytest.mark.parametrize("shape", ["1,2,3", "-1,2,3,4", "1,0,3,4", "1,2,3,-1"])
+    def test_bad_shapes_argument(self, fast_file, capsys, shape):
+        # "-1,2,3,4" is a value of --shapes, not an unknown option; argparse's refusal is one line, naming it.
         with pytest.raises(SystemExit) as exc:
-            main(["check", str(fast_file), "--shapes", "1,2,3"])
+            main(["check", str(fast_file), "--shapes", shape])
         assert exc.value.code == 2
-        assert "expected B,H,W,M" in capsys.readouterr().err
+        assert capsys.readouterr().err == (f"torchphong check: error: argument --shapes: expected B,H,W,M (ints, B, H, "
+                                           f"W >= 1, M >= 0), got {shape!r} (see torchphong check --help)\n")
+
+    @pytest.mark.parametrize("argv,message", [
+        (["--threads", "0"], "--threads: expected a thread count >= 1, got 0"),
+        (["--threads", "-2"], "--threads: expected a thread count >= 1, got -2"),
+        (["--rtol", "-1"], "--rtol: expected a finite tolerance >= 0, got -1.0"),
+        (["--atol", "nan"], "--atol: expected a finite tolerance >= 0, got nan"),
+        (["--rtol", "inf"], "--rtol: expected a finite tolerance >= 0, got inf"),
+        (["--squarings", "17"], "--squarings: expected n in 0..16, got 17"),
+    ])
+    def test_options_in_their_own_words(self, fast_file, monkeypatch, capsys, argv, message):
+        import torchphong.cli.check as check
+
+        monkeypatch.setattr(check, "onnx_tools", lambda: pytest.fail("checked before the options were"))
+        assert main(["check", str(fast_file), *argv]) == 2
+        assert capsys.readouterr().err == f"torchphong check: error: {message}\n"
 
     def test_subprocess_one_line(self, tmp_path):
         # The installed entry point: one line on stderr, exit 2, no traceback.
@@ -178,3 +222,31 @@ def test_without_the_onnx_extra(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.startswith("torchphong check: error: torchphong.onnx needs onnx and onnxruntime")
     assert proc.stderr.count("\n") == 1
+
+
+def test_serve_web_refuses_a_graph_that_is_not_torchphongs(tmp_path, monkeypatch, capsys):
+    """A valid ONNX file without the shading interface: one line and exit 2, as ``check`` says it, before any
+    server starts (the server is stubbed, so a regression fails here instead of serving forever)."""
+    _needs_onnx()
+    import onnx
+    from onnx import TensorProto, helper
+
+    import torchphong.onnx.js_runtime as js_runtime
+
+    def no_server(*args, **kwargs):
+        raise AssertionError("serve-web started a server for a graph the page cannot run")
+
+    monkeypatch.setattr("torchphong.onnx.web_server.serve", no_server)
+    monkeypatch.setattr(js_runtime, "node_modules", lambda kind, folder=None: tmp_path)  # no install needed
+    x = helper.make_tensor_value_info("X", TensorProto.FLOAT, [1, 3])
+    y = helper.make_tensor_value_info("Y", TensorProto.FLOAT, [1, 3])
+    graph = helper.make_graph([helper.make_node("Relu", ["X"], ["Y"])], "relu", [x], [y])
+    relu = tmp_path / "relu.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(relu))
+    assert main(["check", str(relu)]) == 2
+    refused = capsys.readouterr().err
+    assert refused.startswith(f"torchphong check: error: {relu}: graph inputs are not the torchphong shading "
+                              "interface: missing normal")
+    assert main(["serve-web", "--port", "0", "--model", str(relu)]) == 2
+    err = capsys.readouterr().err
+    assert err == refused.replace("torchphong check: error: ", "torchphong serve-web: error: --model: ")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -207,6 +208,14 @@ class TestRenderBadInput:
         assert match in one_error_line(capsys)
         assert not (tmp_path / "x.png").exists()
 
+    @pytest.mark.skipif(torch.backends.mps.is_available(), reason="this machine renders on mps")
+    def test_mps_where_there_is_none(self, tmp_path, capsys):
+        # torch's own message is several sentences and a list of dispatch keys: one short line instead.
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--device", "mps"]) == 2
+        line = one_error_line(capsys)
+        assert line.startswith("torchphong render: error: --device: device 'mps' is not available here (")
+        assert "aten::" not in line and "backends:" not in line and len(line) < 200
+
     @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA build with a GPU renders on cuda")
     def test_cuda_on_a_cpu_build(self, tmp_path, capsys):
         assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--device", "cuda"]) == 2
@@ -240,19 +249,30 @@ class TestRenderBadInput:
         line = one_error_line(capsys)
         assert "--out: cannot write" in line and "No space left on device" in line
 
-    @pytest.mark.parametrize("size,views", [((30000, 30000), 1), ((3000, 3000), 1000), ((10 ** 6, 10 ** 6), 1)])
-    def test_size_beyond_memory(self, tmp_path, capsys, size, views):
+    @pytest.mark.parametrize("size,views,option", [
+        ((30000, 30000), 1, "--size"),
+        ((3000, 3000), 1000, "--views"),  # one view fits (3.6 GB): the count is at fault
+        ((30000, 30000), 4, "--size"),  # one view alone does not fit
+        ((256, 384), 100000, "--views"),
+        ((10 ** 6, 10 ** 6), 1, "--size"),
+    ])
+    def test_size_beyond_memory(self, tmp_path, capsys, monkeypatch, size, views, option):
+        import torchphong.cli._output as output
+
+        monkeypatch.setattr(output, "available_memory", lambda: 16 * 2 ** 30)
+        monkeypatch.setattr(output, "cast_bytes_per_pixel", lambda backend: 0)  # Embree or not: the same blame
         argv = ["render", "--out", str(tmp_path / "x.png"), "--size", *map(str, size), "--views", str(views)]
         assert main(argv) == 2  # refused from the estimate: nothing the size of the picture is allocated
         line = one_error_line(capsys)
-        assert line.startswith("torchphong render: error: --size: ") and "GiB of memory" in line and "available" in line
+        assert line.startswith(f"torchphong render: error: {option}: ") and "GiB of memory" in line
+        assert "16.0 GiB is available" in line and f"{views} view" in line
 
     def test_memory_estimate_against_what_is_available(self, tmp_path, capsys, monkeypatch):
         import torchphong.cli._output as output
 
         monkeypatch.setattr(output, "available_memory", lambda: 1000)
         assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE]) == 2
-        assert "24 x 32 pixels, 1 view needs about" in one_error_line(capsys)
+        assert "--size: 24 x 32 (H x W) pixels, 1 view needs about" in one_error_line(capsys)
         monkeypatch.setattr(output, "available_memory", lambda: None)  # unknown: no refusal
         assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--quiet"]) == 0
 
@@ -331,3 +351,119 @@ def test_default_meshes_without_the_mesh_extra(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", block)
     with pytest.raises(ImportError, match=r"pip install 'torchphong\[mesh\]'"):
         default_meshes()
+
+
+def test_size_is_printed_in_the_order_of_the_option(tmp_path, capsys):
+    out = tmp_path / "x.png"
+    assert main(["render", "--out", str(out), "--size", "12", "20"]) == 0
+    text = capsys.readouterr().out
+    assert "12 x 20 (H x W)" in text and "20x12" not in text
+    assert png(out).shape == (12, 20, 3)  # --size is H W
+
+
+class TestProgress:
+    """Every stage runs under a progress bar that covers all of it, and the time printed is the bar's."""
+
+    @pytest.mark.parametrize("argv,stages", [
+        ([], {"load meshes": "1/1", "G-buffer": "1/1", "shading": "1/1", "write PNG": "1/1"}),
+        (["--views", "2", "--shadows", "--save-gbuffer", "g.npz", "--light", "point:2,3,4"],
+         {"G-buffer": "2/2", "shadows": "1/1", "shading": "2/2", "G-buffer npz": "1/1", "write PNG": "1/1"}),
+    ])
+    def test_every_stage_shows_progress(self, tmp_path, capsys, monkeypatch, argv, stages):
+        import torchphong.cli._output as output
+
+        monkeypatch.setattr(output, "PROGRESS_DELAY", 0.0)  # every bar at once, as a stage over a second shows it
+        argv = [str(tmp_path / a) if a.endswith(".npz") else a for a in argv]
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, *argv]) == 0
+        err = capsys.readouterr().err
+        for name, count in stages.items():
+            assert f"{name}: 100%" in err and f"| {count} [" in err.split(f"{name}: 100%", 1)[1][:40], name
+
+    def test_quiet_and_short_stages_draw_nothing(self, tmp_path, capsys, monkeypatch):
+        import torchphong.cli._output as output
+
+        monkeypatch.setattr(output, "PROGRESS_DELAY", 0.0)
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--quiet"]) == 0
+        assert capsys.readouterr().err == ""
+        monkeypatch.setattr(output, "PROGRESS_DELAY", 3600.0)  # no stage runs this long
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE]) == 0
+        assert capsys.readouterr().err == ""
+
+    def test_claimed_time_is_the_bars_span(self, tmp_path, capsys, monkeypatch):
+        """On a stubbed clock, where only the ray casting takes time: the G-buffer line claims exactly the time
+        its bar shows, and every view's ray casting lies inside that bar."""
+        import tqdm.std
+
+        import torchphong.cli._output as output
+        import torchphong.cli.render as render
+
+        now = [1000.0]
+        monkeypatch.setattr(tqdm.std, "time", lambda: now[0])  # the clock every bar reads
+        monkeypatch.setattr(output, "PROGRESS_DELAY", 0.0)
+        cast = render.from_mesh
+
+        def slow_cast(*args, **kwargs):
+            now[0] += 2.5  # each call takes 2.5 s on the bars' clock
+            return cast(*args, **kwargs)
+
+        monkeypatch.setattr(render, "from_mesh", slow_cast)
+        assert main(["render", "--out", str(tmp_path / "x.png"), *SIZE, "--views", "3"]) == 0
+        out, err = capsys.readouterr()
+        times = dict(re.findall(r"^  (\S.*?)\s+(\d+\.\d) ms ", out, re.M))
+        assert times == {"load meshes": "0.0", "G-buffer": "7500.0", "shading": "0.0", "write PNG": "0.0"}
+        assert "G-buffer: 100%" in err and "| 3/3 [00:07<00:00" in err
+
+
+class TestShadows:
+    """``--shadows``: a square card floating above a ground quad, lit by one point light off to the side. Where the
+    segment from a ground point to the light crosses the card (closed form), the pixel keeps only its ambient
+    term; everywhere else the picture is the one without shadows, pixel for pixel."""
+
+    CARD_Z, CARD_HALF, LIGHT = 0.5, 0.5, (1.5, 0.0, 2.0)
+    K_A, I_A, K_D = 0.2, 0.1, 0.6
+
+    def _render(self, tmp_path, shadows: bool) -> np.ndarray:
+        ground = tmp_path / "ground.ply"
+        card = tmp_path / "card.ply"
+        quad = [[0, 1, 2], [0, 2, 3]]
+        trimesh.Trimesh([[-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0]], quad, process=False).export(ground)
+        c, z = self.CARD_HALF, self.CARD_Z
+        trimesh.Trimesh([[-c, -c, z], [c, -c, z], [c, c, z], [-c, c, z]], quad, process=False).export(card)
+        out = tmp_path / f"shadows-{shadows}.png"
+        argv = ["render", str(ground), str(card), "--out", str(out), "--size", "48", "64", "--quiet", "--flat",
+                "--eye", "0", "0", "4", "--target", "0", "0", "0", "--fov", "50",
+                "--light", "point:" + ",".join(map(str, self.LIGHT)), "--ambient-light", str(self.I_A),
+                "--ambient", str(self.K_A), "--diffuse", str(self.K_D), "--specular", "0"]
+        assert main(argv + (["--shadows"] if shadows else [])) == 0
+        return png(out).astype(int)
+
+    def test_shadowed_pixels(self, tmp_path):
+        lit, shadowed = self._render(tmp_path, False), self._render(tmp_path, True)
+        # Where each pixel's ray meets the ground z = 0 (camera at (0, 0, 4) looking down, kornia's pixel centres).
+        cam = look_at(torch.tensor([[0.0, 0.0, 4.0]], dtype=torch.float64), height=48, width=64, fov_degrees=50,
+                      dtype=torch.float64)
+        g = from_mesh([trimesh.creation.box((6.0, 6.0, 1e-3)).apply_translation((0, 0, -5e-4))], cam,
+                      dtype=torch.float64)
+        p = g.position[0].permute(1, 2, 0).numpy()  # (H, W, 3) on the ground (the box's top face)
+        assert g.mask.all()
+        # The card hides the ground where the camera's ray crosses it (z = 0.5, seen from z = 4).
+        seen = np.abs(p[..., :2] * (4 - self.CARD_Z) / 4).max(-1)
+        # The segment to the light crosses the card's plane at q = p + (L - p) z / L_z.
+        light = np.array(self.LIGHT)
+        q = p[..., :2] + (light[:2] - p[..., :2]) * self.CARD_Z / light[2]
+        inside = np.abs(q).max(-1)
+        margin = 0.1  # keep a pixel and a half away from every edge
+        must_shadow = (inside < self.CARD_HALF - margin) & (seen > self.CARD_HALF + margin)
+        must_light = (inside > self.CARD_HALF + margin) & (seen > self.CARD_HALF + margin)
+        assert must_shadow.sum() >= 40 and must_light.sum() >= 1000
+        # In shadow: the ambient term alone, k_a i_a; lit by the light it is far brighter.
+        ambient = srgb8(np.array(self.K_A * self.I_A))
+        assert np.abs(shadowed[must_shadow] - ambient).max() <= 1
+        n_dot_l = (light[2] - 0) / np.linalg.norm(light - p[must_shadow], axis=-1)
+        expected_lit = srgb8(self.K_A * self.I_A + self.K_D * n_dot_l)
+        assert np.abs(lit[must_shadow] - expected_lit[:, None]).max() <= 1
+        assert (lit[must_shadow] - shadowed[must_shadow]).min() >= 100
+        # Nothing else changes.
+        assert np.array_equal(shadowed[must_light], lit[must_light])
+        assert np.array_equal(shadowed[~must_shadow & (seen < self.CARD_HALF - margin)],
+                              lit[~must_shadow & (seen < self.CARD_HALF - margin)])  # the card itself

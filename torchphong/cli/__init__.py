@@ -1,10 +1,10 @@
 """The ``torchphong`` command line: one sub-command per module in this package.
 
-Every sub-command module defines ``register(subparsers)``, which adds its parser and sets ``run`` as the
-function to call with the parsed arguments. Bad input (``ValueError``, ``TypeError``, ``OSError``) prints one
-line and exits with status 2, without a traceback; so does running out of memory (the commands that allocate
-much estimate it first and refuse in one line: this is the fallback). Every command checks the files it will
-write before any work, and none creates folders.
+Every sub-command module defines ``register(subparsers)``, which adds its parser and sets ``run`` as the function
+to call with the parsed arguments. Bad input (``ValueError``, ``TypeError``, ``OSError``, and what argparse itself
+refuses) prints one line and exits with status 2, without a traceback; so does running out of memory (the commands
+that allocate much estimate it first and refuse in one line: this is the fallback). Every command checks the files
+it will write before any work, and none creates folders.
 """
 
 from __future__ import annotations
@@ -23,8 +23,16 @@ __all__ = ["main", "build_parser"]
 _COMMANDS = ("render", "fit", "export", "check", "demo", "serve_web")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors in one line like every other error of the command line (argparse prints the
+    whole usage first, which buries the line that says what is wrong)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchphong", description="Differentiable Phong shading for PyTorch.")
+    parser = _Parser(prog="torchphong", description="Differentiable Phong shading for PyTorch.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in _COMMANDS:

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 
-from ..shading import LAMBDA_FORMS, MODELS
+from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
 from ._output import check_output_file
 
 
@@ -21,15 +23,18 @@ def _shape(text: str) -> tuple[int, int, int, int]:
     try:
         values = tuple(int(p) for p in parts)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, M may be 0), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, B, H, W >= 1, M >= 0), got {text!r}") from None
     if len(values) != 4 or min(values[:3]) < 1 or values[3] < 0:
-        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, M may be 0), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected B,H,W,M (ints, B, H, W >= 1, M >= 0), got {text!r}")
     return values  # type: ignore[return-value]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("check", help="check an exported ONNX file against torchphong in onnxruntime",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    # argparse reads a word that starts with '-' as an option unless it is a plain number: a B,H,W,M with a
+    # negative entry is a value of --shapes, to be refused by _shape with the option's name.
+    p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-\d[\d,x-]*$")
     p.add_argument("file", help="the .onnx file")
     p.add_argument("--shapes", type=_shape, nargs="+", metavar="B,H,W,M",
                    help="random scenes to run instead of the default cases")
@@ -63,7 +68,20 @@ def onnx_tools():
     return tponnx
 
 
+def check_options(args: argparse.Namespace) -> None:
+    """Refuse the options tp.onnx.validate would refuse, in the options' own words (it names its arguments)."""
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads: expected a thread count >= 1, got {args.threads}")
+    for name in ("rtol", "atol"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name}: expected a finite tolerance >= 0, got {value}")
+    if args.squarings is not None and not 0 <= args.squarings <= MAX_SQUARINGS:
+        raise ValueError(f"--squarings: expected n in 0..{MAX_SQUARINGS}, got {args.squarings}")
+
+
 def run(args: argparse.Namespace) -> int:
+    check_options(args)
     report_path = check_output_file(args.json, "--json") if args.json else None
     tponnx = onnx_tools()
     runtime = None

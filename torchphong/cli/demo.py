@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
@@ -12,14 +11,21 @@ from ..lights import Lights
 from ..material import Material
 from ..shading import MODELS, shade
 from ..synthetic import sphere_gbuffer
-from ._output import check_output_file
+from ._output import check_image_memory, check_output_file, size_text, stage
+
+# The image size when --size is not given, (H, W).
+DEFAULT_SIZE = (256, 384)
+# Measured peak memory: about 280 bytes per pixel (the analytic G-buffer, per-pixel materials, shading and PNG),
+# rounded up: the estimate is there to refuse impossible sizes in one line, before allocating.
+_BYTES_PER_PIXEL = 400
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="shade a built-in synthetic G-buffer and write a PNG",
                        description=__doc__)
     p.add_argument("--out", default="torchphong-demo.png", help="PNG file to write (default: %(default)s)")
-    p.add_argument("--size", type=int, nargs=2, default=(256, 384), metavar=("H", "W"), help="image size")
+    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
+                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
     p.add_argument("--model", choices=MODELS, default="phong", help="reflection model (default: %(default)s)")
     p.add_argument("--exposure", type=float, default=1.0,
                    help="multiplies the linear image before sRGB encoding (default: %(default)s)")
@@ -53,13 +59,15 @@ def run(args: argparse.Namespace) -> int:
     if h <= 0 or w <= 0:
         raise ValueError(f"--size: expected positive H W, got {h} {w}")
     out = check_output_file(args.out, "--out")
-    t0 = time.perf_counter()
-    g, lights, material = demo_inputs(h, w)
-    t1 = time.perf_counter()
-    image = shade(g.normal, g.position, torch.zeros(3), lights, material, mask=g.mask, model=args.model,
-                  ambient_light=torch.tensor([0.1, 0.1, 0.12]), background=torch.tensor([0.02, 0.02, 0.03]))
-    t2 = time.perf_counter()
+    check_image_memory(h, w, 1, _BYTES_PER_PIXEL, what="image")
+    with stage("G-buffer") as gbuffer:
+        g, lights, material = demo_inputs(h, w)
+        gbuffer.step()
+    with stage("shading") as shading:
+        image = shade(g.normal, g.position, torch.zeros(3), lights, material, mask=g.mask, model=args.model,
+                      ambient_light=torch.tensor([0.1, 0.1, 0.12]), background=torch.tensor([0.02, 0.02, 0.03]))
+        shading.step()
     path = save_png(image, out, exposure=args.exposure)
-    print(f"wrote {path} ({w}x{h}, {args.model}): G-buffer {1e3 * (t1 - t0):.1f} ms, "
-          f"shading {1e3 * (t2 - t1):.1f} ms")
+    print(f"wrote {path}: {size_text(h, w)}, {args.model}, G-buffer {1e3 * gbuffer.seconds:.1f} ms, "
+          f"shading {1e3 * shading.seconds:.1f} ms")
     return 0

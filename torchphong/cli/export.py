@@ -35,9 +35,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # Checked first, as every command does: a missing folder is refused, not created (tp.onnx.export would).
     out = check_output_file(args.out, "out")
+    from ..onnx import OPSETS
+
+    if args.opset not in OPSETS:
+        raise ValueError(f"--opset: expected an ONNX opset in {OPSETS[0]}..{OPSETS[-1]}, got {args.opset}")
+    if not 0 <= args.squarings <= MAX_SQUARINGS:
+        raise ValueError(f"--squarings: expected n in 0..{MAX_SQUARINGS}, got {args.squarings}")
     tponnx = onnx_tools()
-    path = tponnx.export(out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
-                         opset=args.opset, dtype=_DTYPES[args.dtype], visibility=args.visibility)
+    try:
+        path = tponnx.export(out, args.model, args.squarings, args.lambda_form, two_sided=args.two_sided,
+                             opset=args.opset, dtype=_DTYPES[args.dtype], visibility=args.visibility)
+    except OSError as exc:
+        # The export writes a temporary file beside the target and renames it: name the file the user gave,
+        # not the temporary one. The checks above cannot see every refusal (a /proc folder, a full disk).
+        raise OSError(f"out: cannot write {str(out)!r}: {exc.strerror or exc}") from None
     extra = f", squarings={args.squarings}, lambda_form={args.lambda_form}" if args.model == "phong-fast" else ""
     extra += ", with light_visibility" if args.visibility else ""
     print(f"wrote {path} ({args.model}{extra}, opset {args.opset}, {args.dtype}, "

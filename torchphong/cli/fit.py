@@ -19,12 +19,26 @@ import torch
 
 from ..color import to_srgb
 from ..shading import MODELS, shade
-from ._output import check_output_file, require_fit_extra, require_mesh_extra
+from ._output import (
+    cast_bytes_per_pixel,
+    check_image_memory,
+    check_output_file,
+    require_fit_extra,
+    require_mesh_extra,
+    size_text,
+)
+
+# The image size when --size is not given, (H, W).
+DEFAULT_SIZE = (128, 128)
+# Measured peak memory of a fit of the default scene: about 2.4 KB per pixel and view at 256 x 256 and 512 x 512
+# (the render, the fit's residuals and Jacobian, the pictures), rounded up; the scene's ray casting comes on top.
+_BYTES_PER_PIXEL = 4000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit", help="fit the default scene's materials back from its render", description=__doc__)
-    p.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"), help="image size")
+    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
+                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma added to the render (linear)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise")
     p.add_argument("--model", choices=MODELS, default="phong")
@@ -258,8 +272,8 @@ def run(args: argparse.Namespace) -> int:
     h, w = args.size
     if h <= 0 or w <= 0:
         raise ValueError(f"--size: expected positive H W, got {h} {w}")
-    if args.noise < 0:
-        raise ValueError(f"--noise: expected a sigma >= 0, got {args.noise}")
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise ValueError(f"--noise: expected a finite sigma >= 0, got {args.noise}")
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps: expected >= 0, got {args.steps}")
     if args.views < 1:
@@ -267,6 +281,8 @@ def run(args: argparse.Namespace) -> int:
     # Before any work: the folder and files it writes, and matplotlib for the loss plot.
     out = _check_out_folder(args.out)
     require_fit_extra("fit")
+    require_mesh_extra("fit")
+    check_image_memory(h, w, args.views, _BYTES_PER_PIXEL, shared_per_pixel=cast_bytes_per_pixel("auto"))
     scene = _load_scene(h, w)
     gbuffers, eyes = _views(scene, h, w, args.views)
     normal = torch.cat([g.normal for g in gbuffers])
@@ -296,8 +312,8 @@ def run(args: argparse.Namespace) -> int:
         list(scene.materials)[:1] if len(scene.materials) == 1 else [None])
     views = f", {args.views} views" if args.views > 1 else ""
     views += {None: "", "fit": ", shadows", "ignore": ", shadows ignored"}[args.shadows]
-    print(f"fit {w}x{h}{views}, {args.model}, noise {args.noise:g}, groups {args.groups}: start {result.init}, "
-          f"{result.optimizer} {result.iterations} iterations, {result.seconds:.2f} s, final loss "
+    print(f"fit {size_text(h, w)}{views}, {args.model}, noise {args.noise:g}, groups {args.groups}: "
+          f"start {result.init}, {result.optimizer} {result.iterations} iterations, {result.seconds:.2f} s, final loss "
           f"{result.final_loss:.3e} ({result.status})")
     for line in _table(truth, result.materials, ids, result.uncertainty, result.determined):
         print(line)

@@ -1,10 +1,10 @@
 """``torchphong render``: ray cast meshes (or the built-in default scene) into a G-buffer, shade it, write a PNG.
 
 With no MESH it renders the default scene: a sphere, a torus and a box on a ground plane under three coloured
-lights. Each stage's time is printed; ``--views N`` renders an orbit of N cameras as one batch (with a progress
-bar) and ``--compare`` shows Phong, Blinn-Phong and the fast approximation side by side with a difference image
-(labelled columns, a colour-mapped difference and a colour bar with its scale; ``--plain`` for the bare
-panels). Shading shows a progress bar too when there is more than one image to shade. ``--save-gbuffer
+lights. Each stage's time is printed, and a stage that runs over a second shows a progress bar over all of it
+(the time printed is the bar's). ``--views N`` renders an orbit of N cameras as one batch and ``--compare``
+shows Phong, Blinn-Phong and the fast approximation side by side with a difference image (labelled columns, a
+colour-mapped difference and a colour bar with its scale; ``--plain`` for the bare panels). ``--save-gbuffer
 FILE.npz`` writes the scene as the ONNX graph's inputs for ``export/run_numpy.py``; with ``--shadows`` also the
 visibility, as ``light_visibility``, the input of a graph exported with ``--visibility``.
 """
@@ -12,9 +12,9 @@ visibility, as ``light_visibility``, the input of a graph exported with ``--visi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
-import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,7 +30,18 @@ from ..material import Material
 from ..onnx.feed import inputs, save_inputs
 from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET, default_lights, default_materials, default_meshes
 from ..shading import MODELS
-from ._output import check_device, check_memory, check_output_file, require_mesh_extra
+from ._output import (
+    cast_bytes_per_pixel,
+    check_device,
+    check_image_memory,
+    check_output_file,
+    require_mesh_extra,
+    size_text,
+    stage,
+)
+
+# The image size when --size is not given, (H, W).
+DEFAULT_SIZE = (256, 384)
 
 _EPILOG = """\
 light SPEC is KIND:X,Y,Z[:R,G,B]: a point or spot light at X,Y,Z (a spot aims at the camera target) or a
@@ -50,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("meshes", nargs="*", metavar="MESH", help="mesh files trimesh reads (OBJ, PLY, GLB, STL, ...); "
                    "none: the default scene")
     p.add_argument("--out", default="torchphong-render.png", help="PNG file to write (default: %(default)s)")
-    p.add_argument("--size", type=int, nargs=2, default=(256, 384), metavar=("H", "W"),
-                   help="image size in pixels (default: %(default)s)")
+    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
+                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
     cam = p.add_argument_group("camera (default: framing the meshes from the front, slightly above)")
     cam.add_argument("--eye", type=float, nargs=3, metavar=("X", "Y", "Z"), help="camera centre, world frame")
     cam.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="point looked at")
@@ -215,17 +226,73 @@ def _check_view(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> None:
 
 
 # Measured peak memory of a render of the default scene: about 360 bytes per pixel and view with Embree (the
-# G-buffer, shading and PNG); trimesh's numpy intersector needs about 7.5 KB per pixel more while it casts one
-# view. The estimate is rounded up: it is there to refuse impossible sizes in one line, before allocating.
+# G-buffer, shading and PNG), rounded up: the estimate is there to refuse impossible sizes in one line, before
+# allocating. The ray caster's working memory (cast_bytes_per_pixel) comes on top, once.
 _BYTES_PER_PIXEL = 400
-_NUMPY_CAST_BYTES_PER_PIXEL = 8000
+_COMPARE_BYTES_PER_PIXEL = 3 * 4 * 4  # --compare: three more images and a grid
 
 
-def _estimate_bytes(height: int, width: int, views: int, backend: str, compare: bool) -> int:
-    pixels = height * width
-    per_view = _BYTES_PER_PIXEL + (3 * 4 * 4 if compare else 0)  # --compare: three more images and a grid
-    numpy_cast = backend == "numpy" or (backend == "auto" and not _has_embree())
-    return pixels * views * per_view + (pixels * _NUMPY_CAST_BYTES_PER_PIXEL if numpy_cast else 0)
+def _scene(args: argparse.Namespace, h: int, w: int, overrides: dict):
+    """The meshes to render, how to name them, their materials, the bounding sphere (centre, radius) and the
+    default camera (eye, target): the mesh files given, framed from the front, or the default scene."""
+    if not args.meshes:
+        materials = [Material(**{**{f: getattr(m, f) for f in ("ambient", "diffuse", "specular", "shininess")},
+                                 **overrides}) for m in default_materials()]
+        return (default_meshes(), "the default scene", materials, np.array(DEFAULT_TARGET), 1.6,
+                np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET))
+    meshes = _quietly(load_meshes, args.meshes)
+    base = DEFAULT_MATERIAL
+    materials = Material(**{**{f: getattr(base, f) for f in ("ambient", "diffuse", "specular", "shininess")},
+                            **overrides})
+    # Framed by the faces from_mesh keeps: a dropped NaN or huge vertex must not move the camera.
+    lo, hi = _usable_bounds(meshes)
+    center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2) or 1.0
+    # Frame the bounding sphere: at this distance it just fits the narrower field of view.
+    focal = args.focal or 0.5 * h / math.tan(math.radians(args.fov) / 2)
+    half_fov = math.atan(0.5 * min(h, w) / focal)
+    direction = np.array([0.0, 0.35, 1.0]) / np.linalg.norm([0.0, 0.35, 1.0])
+    return (meshes, ", ".join(args.meshes), materials, center, radius,
+            center + direction * radius / math.tan(half_fov), center)
+
+
+def _gbuffer(meshes: list, camera, done, **kwargs) -> list[GBuffer]:
+    """:func:`~torchphong.gbuffer.from_mesh` one camera at a time (rays never interact: the same G-buffers as one
+    batched call), with ``done.step()`` after each view; one single-view G-buffer per camera."""
+    from kornia.geometry.camera import PinholeCamera
+
+    parts = []
+    for i in range(camera.batch_size):
+        one = PinholeCamera(camera.intrinsics[i:i + 1], camera.extrinsics[i:i + 1], camera.height[i:i + 1],
+                            camera.width[i:i + 1])
+        parts.append(from_mesh(meshes, one, **kwargs))
+        done.step()
+    return parts
+
+
+def _cat_gbuffers(parts: list[GBuffer]) -> GBuffer:
+    """One batched :class:`GBuffer` from single-view ones (their material maps too; constants stay as they are)."""
+    if len(parts) == 1:
+        return parts[0]
+    def cat(values: list):
+        first = values[0]
+        if isinstance(first, torch.Tensor):
+            return torch.cat(values)
+        if isinstance(first, Material):
+            return Material(**{f.name: cat([getattr(v, f.name) for v in values]) for f in dataclasses.fields(first)})
+        return first  # None, or a constant that every view shares
+    return GBuffer(**{f.name: cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(GBuffer)})
+
+
+def _shadows(g: GBuffer, lights: Lights, meshes: list, done, backend: str) -> torch.Tensor:
+    """:func:`~torchphong.gbuffer.visibility` one light at a time (its default bias depends on the G-buffer and
+    meshes only: the same visibility as one call), with ``done.step()`` after each light."""
+    parts = []
+    for m in range(lights.num_lights):
+        parts.append(visibility(g, lights.apply(lambda t, m=m: t[:, m:m + 1]), meshes, backend=backend))
+        done.step()
+    if not parts:
+        return visibility(g, lights, meshes, backend=backend)
+    return torch.cat(parts, dim=1)
 
 
 # ---------------------------------------------------------------------------------------------------- command
@@ -245,9 +312,8 @@ def run(args: argparse.Namespace) -> int:
     up = _point(args.up, "--up")
     if float(np.linalg.norm(up)) == 0:
         raise ValueError("--up: expected a non-zero direction, got 0 0 0")
-    views = f"{args.views} view{'s' if args.views > 1 else ''}"
-    check_memory(_estimate_bytes(h, w, args.views, args.backend, args.compare), f"{h} x {w} pixels, {views}",
-                 "--size")
+    check_image_memory(h, w, args.views, _BYTES_PER_PIXEL + (_COMPARE_BYTES_PER_PIXEL if args.compare else 0),
+                       shared_per_pixel=cast_bytes_per_pixel(args.backend))
     if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
         raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
     if args.focal is None and not 0 < args.fov < 180:
@@ -260,87 +326,70 @@ def run(args: argparse.Namespace) -> int:
     ambient_light = _colour(args.ambient_light, "--ambient-light")
     overrides = _material_overrides(args)
     timings: list[tuple[str, float, str]] = []
+    show = not args.quiet
 
-    # Stage 1: the meshes and their materials.
-    t0 = time.perf_counter()
-    if args.meshes:
-        meshes = _quietly(load_meshes, args.meshes)
-        what = ", ".join(args.meshes)
-        base = DEFAULT_MATERIAL
-        materials = Material(**{**{f: getattr(base, f) for f in ("ambient", "diffuse", "specular", "shininess")},
-                                **overrides})
-        normals = args.normals
-        # Framed by the faces from_mesh keeps: a dropped NaN or huge vertex must not move the camera.
-        lo, hi = _usable_bounds(meshes)
-        center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2) or 1.0
-        # Frame the bounding sphere: at this distance it just fits the narrower field of view.
-        focal = args.focal or 0.5 * h / math.tan(math.radians(args.fov) / 2)
-        half_fov = math.atan(0.5 * min(h, w) / focal)
-        direction = np.array([0.0, 0.35, 1.0]) / np.linalg.norm([0.0, 0.35, 1.0])
-        default_eye = center + direction * radius / math.tan(half_fov)
-        default_target = center
-    else:
-        meshes = default_meshes()
-        what = "the default scene"
-        materials = [Material(**{**{f: getattr(m, f) for f in ("ambient", "diffuse", "specular", "shininess")},
-                                 **overrides}) for m in default_materials()]
-        normals = args.normals
-        center, radius = np.array(DEFAULT_TARGET), 1.6
-        default_eye, default_target = np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET)
-    eye = eye_arg if eye_arg is not None else default_eye
-    target = target_arg if target_arg is not None else default_target
-    _check_view(eye, target, up)
-    camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
-                     torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
-                     dtype=torch.float64)
-    lights = _lights(args, torch.tensor(center, dtype=torch.float32), radius, torch.tensor(target,
-                                                                                          dtype=torch.float32))
+    # Stage 1: the meshes, their materials, the cameras and the lights.
+    with stage("load meshes", show=show) as done:
+        meshes, what, materials, center, radius, default_eye, default_target = _scene(args, h, w, overrides)
+        eye = eye_arg if eye_arg is not None else default_eye
+        target = target_arg if target_arg is not None else default_target
+        _check_view(eye, target, up)
+        camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
+                         torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
+                         dtype=torch.float64)
+        lights = _lights(args, torch.tensor(center, dtype=torch.float32), radius,
+                         torch.tensor(target, dtype=torch.float32))
+        done.step()
     faces = sum(len(m.faces) for m in meshes)
-    timings.append(("load meshes", time.perf_counter() - t0, f"{len(meshes)} meshes, {faces} faces"))
+    timings.append(("load meshes", done.seconds, f"{len(meshes)} meshes, {faces} faces"))
 
-    # Stage 2: the G-buffer.
-    t0 = time.perf_counter()
-    g = _quietly(from_mesh, meshes, camera, materials=materials, normals=normals, backend=args.backend,
-                 progress=not args.quiet and args.views > 1, device=device)
-    coverage = float(g.mask.float().mean())
+    # Stage 2: the G-buffer, one view at a time, so that its bar counts views over all of the work (a batched
+    # from_mesh's own bar covers only its casting loop, not the rays' set-up nor the maps' assembly).
+    with stage("G-buffer", args.views, "view", show=show) as done:
+        views = _quietly(_gbuffer, meshes, camera, done, materials=materials, normals=args.normals,
+                         backend=args.backend, device=device)
+        # The batch as one G-buffer only where it is needed whole (a copy of every map): shading goes by view.
+        g = _cat_gbuffers(views) if args.shadows or save_gbuffer is not None else None
+    coverage = float(sum(int(v.mask.sum()) for v in views) / (args.views * h * w))
     backend = args.backend if args.backend != "auto" else ("embree" if _has_embree() else "numpy")
-    timings.append(("G-buffer", time.perf_counter() - t0, f"{backend}, {100 * coverage:.0f}% of pixels hit"))
+    timings.append(("G-buffer", done.seconds, f"{backend}, {100 * coverage:.0f}% of pixels hit"))
     vis = None
     if args.shadows:
-        t0 = time.perf_counter()
-        vis = _quietly(visibility, g, lights, meshes, backend=args.backend,
-                       progress=not args.quiet and args.views * lights.num_lights > 1)
+        with stage("shadows", lights.num_lights, "light", show=show) as done:
+            vis = _quietly(_shadows, g, lights, meshes, done, backend=args.backend)
         shadowed = float((vis == 0).float().mean()) if vis.numel() else 0.0
-        timings.append(("shadows", time.perf_counter() - t0, f"{100 * shadowed:.0f}% of pixel-lights shadowed"))
+        timings.append(("shadows", done.seconds, f"{100 * shadowed:.0f}% of pixel-lights shadowed"))
 
     # Stage 3: shading.
-    t0 = time.perf_counter()
-    eye_t = camera_position(camera).to(device=device, dtype=torch.float32)
-    lights = lights.to(device=device)
-    # Two-sided: meshes from the wild have open surfaces and flipped windings; the side the camera sees is lit.
-    kw = {"ambient_light": ambient_light.to(device), "background": background.to(device), "two_sided": True}
     models = MODELS if args.compare else (args.model,)
-    with torch.no_grad():
-        images = _shade_all(g, eye_t, lights, models, kw, progress=not args.quiet and len(models) * args.views > 1,
-                            visibility=vis)
-    timings.append(("shading", time.perf_counter() - t0, ", ".join(models)))
+    with stage("shading", len(models) * args.views, "image", show=show) as done:
+        eye_t = camera_position(camera).to(device=device, dtype=torch.float32)
+        lights = lights.to(device=device)
+        # Two-sided: meshes from the wild have open surfaces and flipped windings; the side the camera sees is lit.
+        kw = {"ambient_light": ambient_light.to(device), "background": background.to(device), "two_sided": True}
+        with torch.no_grad():
+            images = _shade_all(views, eye_t, lights, models, kw, done, visibility=vis)
+    timings.append(("shading", done.seconds, ", ".join(models)))
     if save_gbuffer is not None:
-        t0 = time.perf_counter()
-        # With --shadows the visibility the picture was shaded with, under the graph's input name.
-        graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device),
-                              visibility=vis)
-        timings.append(("G-buffer npz", time.perf_counter() - t0, str(save_inputs(save_gbuffer, graph_inputs))))
+        with stage("G-buffer npz", show=show) as done:
+            # With --shadows the visibility the picture was shaded with, under the graph's input name.
+            graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device),
+                                  visibility=vis)
+            written = save_inputs(save_gbuffer, graph_inputs)
+            done.step()
+        timings.append(("G-buffer npz", done.seconds, str(written)))
 
     # Stage 4: encoding and writing.
-    t0 = time.perf_counter()
-    try:
-        path, note = _write(args, images, models, out)
-    except OSError as exc:  # checked before the work, but a disk can fill or a path be refused late
-        raise OSError(f"--out: cannot write {str(out)!r}: {exc.strerror or exc}") from None
-    timings.append(("write PNG", time.perf_counter() - t0, str(path)))
+    with stage("write PNG", show=show) as done:
+        try:
+            path, note = _write(args, images, models, out)
+        except OSError as exc:  # checked before the work, but a disk can fill or a path be refused late
+            raise OSError(f"--out: cannot write {str(out)!r}: {exc.strerror or exc}") from None
+        done.step()
+    timings.append(("write PNG", done.seconds, str(path)))
 
-    if not args.quiet:
-        print(f"torchphong render: {what}, {w}x{h}, {args.views} view{'s' if args.views > 1 else ''}")
+    if show:
+        print(f"torchphong render: {what}, {size_text(h, w)}, {args.views} view{'s' if args.views > 1 else ''}")
         for name, seconds, detail in timings:
             print(f"  {name:<12} {1e3 * seconds:9.1f} ms   {detail}")
         if note:
@@ -365,28 +414,23 @@ def _gain(text: str) -> float | str:
     return gain
 
 
-def _shade_all(g: GBuffer, eye: torch.Tensor, lights: Lights, models: Sequence[str], kw: dict,
-               progress: bool, visibility: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """Every model's image, one view at a time under a progress bar (shading is per pixel: the same values as
-    one batched call), since shading an orbit in three models is the longest stage."""
-    batch = g.shape[0]
-    if batch <= 1:
-        views = [(g, eye, lights, visibility)]
-    else:
-        def part(i: int):
-            return lambda t: t[i:i + 1] if t.dim() > 0 and t.shape[0] == batch else t
-        views = [(g.apply(part(i)), part(i)(eye), lights.apply(part(i)),
-                  None if visibility is None else part(i)(visibility)) for i in range(batch)]
-    from tqdm.auto import tqdm
+def _shade_all(views: list[GBuffer], eye: torch.Tensor, lights: Lights, models: Sequence[str], kw: dict, done,
+               visibility: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Every model's image of the batch, one view at a time with ``done.step()`` after each (shading is per
+    pixel: the same values as one batched call), since shading an orbit in three models is the longest stage."""
+    batch = len(views)
 
+    def part(i: int):
+        return lambda t: t[i:i + 1] if t.dim() > 0 and t.shape[0] == batch else t
+    jobs = [(gi, part(i)(eye), lights.apply(part(i)), None if visibility is None else part(i)(visibility))
+            for i, gi in enumerate(views)]
     images = {}
-    with tqdm(total=len(models) * len(views), desc="shading", unit="image", disable=not progress) as bar:
-        for m in models:
-            parts = []
-            for gi, ei, li, vi in views:
-                parts.append(gi.shade(ei, li, model=m, visibility=vi, **kw))
-                bar.update()
-            images[m] = torch.cat(parts) if len(parts) > 1 else parts[0]
+    for m in models:
+        parts = []
+        for gi, ei, li, vi in jobs:
+            parts.append(gi.shade(ei, li, model=m, visibility=vi, **kw))
+            done.step()
+        images[m] = torch.cat(parts) if len(parts) > 1 else parts[0]
     return images
 
 
@@ -433,14 +477,16 @@ _PACKAGE = str(Path(__file__).resolve().parents[1])
 
 
 def _quietly(fn, *args, **kwargs):
-    """``fn(*args, **kwargs)`` with torchphong's warnings as one stderr line each and third-party ones (trimesh and
-    numpy on NaN or huge vertices, repeated by the clear torchphong warning or error) dropped."""
+    """``fn(*args, **kwargs)`` with torchphong's warnings as one stderr line each (once, though a stage run view by
+    view warns for each) and third-party ones (trimesh and numpy on NaN or huge vertices, repeated by the clear
+    torchphong warning or error) dropped."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             return fn(*args, **kwargs)
         finally:
+            said = set()
             for w in caught:
-                if str(Path(w.filename).resolve()).startswith(_PACKAGE):
+                if str(Path(w.filename).resolve()).startswith(_PACKAGE) and str(w.message) not in said:
+                    said.add(str(w.message))
                     print(f"torchphong render: warning: {w.message}", file=sys.stderr)
-

@@ -144,8 +144,9 @@ def _check_gbuffer(path: Path) -> bool:
 
 
 def _check_models(paths: list[Path], has_visibility: bool) -> None:
-    """Raise ``ValueError`` unless every path is a readable shading graph the G-buffer can feed (with onnx
-    installed; without it the browser is the first to read them)."""
+    """Raise ``ValueError`` unless every path is a shading graph the G-buffer can feed, by the checks ``torchphong
+    check`` runs first (a readable ONNX model with the shading interface); with onnx installed; without it the
+    browser is the first to read them."""
     try:
         from .check import onnx_tools
 
@@ -153,9 +154,13 @@ def _check_models(paths: list[Path], has_visibility: bool) -> None:
     except OSError:
         return
     for path in paths:
-        proto = tponnx.load(path)  # ValueError naming the file when it is not a readable ONNX model
-        wants = {i.name for i in proto.graph.input}
-        if "light_visibility" in wants and not has_visibility:
+        try:
+            # ValueError naming the file: not a readable ONNX model, or not the shading interface (another graph
+            # would load in the page and fail there with the runtime's error about its inputs).
+            info = tponnx.check_interface(tponnx.load(path), str(path))
+        except ValueError as exc:
+            raise ValueError(f"--model: {exc}") from None
+        if info.visibility and not has_visibility:
             raise ValueError(f"--model: {path} takes light_visibility: give a --gbuffer written with it "
                              "(torchphong render --shadows --save-gbuffer)")
 
