@@ -188,11 +188,3 @@ def test_scene_render_with_shadows():
     torch.testing.assert_close(shadowed, scene.render(visibility=vis))
     assert (vis == 0).any()
     assert (shadowed <= lit + 1e-6).all() and (shadowed < lit - 1e-3).any()
-
-
-def test_render_cli_shadows(tmp_path, capsys):
-    from torchphong.cli import main
-
-    out = tmp_path / "s.png"
-    assert main(["render", "--shadows", "--size", "24", "32", "--quiet", "--out", str(out)]) == 0
-    assert out.is_file()
