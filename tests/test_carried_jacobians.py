@@ -248,6 +248,43 @@ class TestDegenerate:
                     assert torch.isfinite(c).all()
                     torch.testing.assert_close(c, a, rtol=1e-11, atol=0.0)
 
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+    def test_short_and_sub_epsilon_normals(self, dtype, monkeypatch):
+        # Normals from 1e-3 long down to 1e-10 (float64) or 1e-6 (float32), and at or below eps, where a normal
+        # counts as zero: both backwards agree pixel by pixel (their gradients grow as 1 / length), and are exactly
+        # 0 below eps. A normal map scaled by 1e-17 in float64 is the case where the carried backward's
+        # normalisation, without its gate, passed g / eps (1.26e15) instead.
+        _small_tiles(monkeypatch, tile=4, chunk=2)
+        eps = torch.finfo(dtype).eps
+        short = [1e-3, 1e-5, 1e-7, 1e-10] if dtype == torch.float64 else [1e-3, 1e-4, 1e-5, 1e-6]
+        lengths = torch.tensor(short + [0.9 * eps, 0.4 * eps, 1e-17 if dtype == torch.float64 else 1e-9, 1.0],
+                               dtype=torch.float64).view(1, 1, 1, 8)
+        normal, position, camera, lights, material = _scene(13, dtype, b=2, h=2, w=8, m=3)
+        unit = normal.double() / normal.double().norm(dim=1, keepdim=True)
+        scene = ((unit * lengths).to(dtype), position, camera, lights, material)
+        zero = (lengths <= eps).expand(2, 3, 2, 8)
+        for two_sided in (False, True):
+            options = dict(two_sided=two_sided, model="phong", mask=None)
+            _, grads_r = _gradients(scene, ("normal", "shininess"), recompute=True, **options)
+            _, grads_c = _gradients(scene, ("normal", "shininess"), recompute=False, **options)
+            assert all(torch.isfinite(g).all() for g in (*grads_r, *grads_c))
+            g_r, g_c = grads_r[0], grads_c[0]
+            assert torch.equal(g_r[zero], torch.zeros_like(g_r[zero]))
+            assert torch.equal(g_c[zero], torch.zeros_like(g_c[zero]))
+            # Pixel by pixel, relative to the pixel's largest component.
+            size = g_r.abs().amax(1, keepdim=True)
+            lit = size > 0
+            assert lit[:, :, :, :4].all()
+            rel = ((g_c - g_r).abs() / size.clamp_min(1e-300))[lit.expand_as(g_r)].max()
+            assert rel <= (1e-11 if dtype == torch.float64 else 2e-4), rel
+            torch.testing.assert_close(grads_c[1], grads_r[1], rtol=1e-11 if dtype == torch.float64 else 2e-4,
+                                       atol=0.0)
+        # The whole map scaled by 1e-17 (float64) or 5e-8 (float32): no gradient at all, by either backward.
+        tiny = ((unit * (1e-17 if dtype == torch.float64 else 5e-8)).to(dtype), position, camera, lights, material)
+        for recompute in (True, False):
+            g = _gradients(tiny, ("normal",), recompute=recompute)[1][0]
+            assert torch.equal(g, torch.zeros_like(g)), recompute
+
     def test_empty_image_and_no_lights(self):
         normal, position, camera, lights, material = _scene(9, b=1, h=2, w=3, m=1)
         n = normal.clone().requires_grad_()

@@ -177,7 +177,7 @@ def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor, opts: Sha
     is_point = lights.position[..., 3:] != 0
     falloff = None
     if opts.attenuated:
-        falloff = attenuation(lights.attenuation, geometry.distance, is_point)
+        falloff = attenuation(lights.attenuation, geometry, is_point)
     if opts.spots:
         spot = spot_factor(geometry, lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent,
                            is_point)

@@ -17,8 +17,8 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["floor_at", "zero_below", "positive_step", "length_floor", "log_floor", "overflow_scale", "safe_normalize",
-           "normalize_floored", "safe_normalize_vjp", "safe_pow", "safe_pow_parts", "base_floor"]
+__all__ = ["floor_at", "ceil_at", "zero_below", "positive_step", "length_floor", "log_floor", "overflow_scale",
+           "safe_normalize", "normalize_floored", "safe_normalize_vjp", "safe_pow", "safe_pow_parts", "base_floor"]
 
 
 def floor_at(x: Tensor, floor: float) -> Tensor:
@@ -29,6 +29,16 @@ def floor_at(x: Tensor, floor: float) -> Tensor:
     itself, and the earlier ``floor + relu(x - floor)`` took three passes.
     """
     return torch.nn.functional.hardtanh(x, floor, math.inf)
+
+
+def ceil_at(x: Tensor, ceiling: float) -> Tensor:
+    """``min(x, ceiling)`` exactly, with zero gradient at and above ``ceiling`` (``+inf`` included); NaN stays NaN.
+
+    :func:`floor_at`'s mirror image, also one ``hardtanh`` (ONNX ``Clip``). Held at the largest finite float, a
+    product that overflowed becomes finite again, so that the zero gradient a later op sends back through it
+    meets a finite factor (``0 * inf`` would be NaN).
+    """
+    return torch.nn.functional.hardtanh(x, -math.inf, ceiling)
 
 
 def positive_step(x: Tensor) -> Tensor:
@@ -46,10 +56,13 @@ def zero_below(x: Tensor, floor: float) -> Tensor:
 
 
 def length_floor(dtype: torch.dtype) -> float:
-    """Smallest vector length treated as non-zero: machine epsilon of ``dtype``.
+    """The length at and below which a vector counts as zero: machine epsilon of ``dtype``.
 
-    Below it a vector counts as zero-length; its normalised form is then (numerically) zero and its
-    gradients stay bounded by ``1 / eps``.
+    :func:`safe_normalize` and :func:`normalize_floored` map a vector whose squared length is at most
+    ``eps**2`` to exactly zero, with zero gradient, and every longer one to a unit vector: there is no range
+    in which a vector is normalised to something shorter than 1. (``2.2e-16`` in float64, ``1.2e-7`` in
+    float32; of the vector as given, or after the overflow scale of :func:`safe_normalize` for vectors longer
+    than ``2^32``.)
     """
     return float(torch.finfo(dtype).eps)
 
@@ -73,7 +86,8 @@ def overflow_scale(largest: Tensor, scale_from: float = _SCALE_FROM) -> Tensor:
 
 
 def safe_normalize(v: Tensor, dim: int) -> Tensor:
-    """``v / |v|`` along ``dim``; a zero vector maps to a zero vector (finite value and gradient).
+    """``v / |v|`` along ``dim``; a vector of length at most eps (:func:`length_floor`) maps to a zero vector
+    with zero gradient, every other finite vector to a unit vector (finite value and gradient).
 
     Vectors whose largest component exceeds ``2^32`` are first divided by it over ``2^32``
     (:func:`overflow_scale`), so that every finite vector up to the float range normalises to a unit vector:
@@ -91,32 +105,37 @@ def safe_normalize_vjp(v: Tensor, grad: Tensor, dim: int) -> Tensor:
     """The gradient of :func:`safe_normalize` ``(v, dim)`` with respect to ``v``, given ``grad`` for its result.
 
     What autograd forms from the same arithmetic, without its graph: ``(g - u (u . g)) / |v|`` for the unit
-    vector ``u``, with the radial part dropped where the length is at its floor (``g / eps`` there, bounded);
-    the overflow scale is a constant. ``grad`` may have a larger batch than ``v`` (it broadcasts; sum the result
-    to ``v``'s shape).
+    vector ``u``, and 0 where the vector counts as zero (length at most eps: there ``u`` is 0, which drops the
+    radial part, and the gate drops the rest); the overflow scale is a constant. ``grad`` may have a larger
+    batch than ``v`` (it broadcasts; sum the result to ``v``'s shape).
     """
     scale = _normalize_scale(v, dim)
-    unit, sq, length = _normalize_parts(v / scale, dim)
-    eps = length_floor(v.dtype)
-    along = (unit * grad).sum(dim, keepdim=True) * positive_step(sq - eps * eps)
-    return (grad - unit * along) / (length * scale)
+    unit, kept, length = _normalize_parts(v / scale, dim)
+    along = (unit * grad).sum(dim, keepdim=True)
+    return (grad - unit * along) / (length * scale) * kept
 
 
 def normalize_floored(v: Tensor, dim: int) -> Tensor:
     """``v / |v|`` along ``dim`` for vectors whose squared length is finite (see :func:`safe_normalize`).
 
-    ``sqrt`` has an infinite derivative at 0; flooring its argument at ``eps**2`` makes the derivative finite,
-    and the floor itself passes zero gradient below it: a zero vector maps to a zero vector.
+    A vector whose squared length is at most ``eps**2`` (:func:`length_floor`) maps to exactly zero: the
+    quotient is multiplied by a 0/1 gate (a constant). Flooring the length at eps keeps the quotient and
+    ``sqrt``'s derivative finite where the gate is 0 (``sqrt`` has an infinite derivative at 0); the floor
+    passes zero gradient at and below it, so the gate and the floor agree on which vectors are zero.
+    Without the gate, a vector of length ``l < eps`` would become one of length ``l / eps`` and be partly lit.
     """
     return _normalize_parts(v, dim)[0]
 
 
 def _normalize_parts(v: Tensor, dim: int) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`normalize_floored` with what its derivative needs: ``(unit, squared length, floored length)``."""
-    eps = length_floor(v.dtype)
+    """:func:`normalize_floored` with what its derivative needs: ``(unit, gate, floored length)``; the gate is 1
+    where the vector counts as non-zero, else 0."""
+    floor = length_floor(v.dtype) ** 2
     sq = v.square().sum(dim, keepdim=True)
-    length = torch.sqrt(floor_at(sq, eps * eps))
-    return v / length, sq, length
+    length = torch.sqrt(floor_at(sq, floor))
+    kept = positive_step(sq - floor)
+    # Multiplied after the quotient, so that kept vectors get the bits of the plain v / |v|.
+    return v / length * kept, kept, length
 
 
 def log_floor(dtype: torch.dtype) -> float:

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ._safe_math import (
+    ceil_at,
     floor_at,
     length_floor,
     log_floor,
@@ -55,7 +56,8 @@ __all__ = [
 class Surface(NamedTuple):
     """What the model needs of each pixel: unit normal and view vectors, and the point itself.
 
-    ``normal`` and ``view`` are ``(B, 3, P)`` unit vectors (zero where the input was zero-length);
+    ``normal`` and ``view`` are ``(B, 3, P)`` unit vectors (zero where the input's length is at most eps, see
+    :func:`~torchphong._safe_math.length_floor`);
     ``n_dot_v`` is ``(B, 1, P)``; ``view_sq`` ``(B, 1, P)`` is :math:`|\\hat V|^2`, 1 or 0. ``position`` is the
     points divided by ``scale`` ``(B, 1, 1)`` (detached), as the camera and the lights: see
     :func:`coordinate_scale`. ``flip`` ``(B, 1, P)`` is the two-sided flip (1 or -1) that ``normal`` and ``n_dot_v``
@@ -117,14 +119,18 @@ def _dot3(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _largest_abs(t: Tensor, dims: tuple[int, ...]) -> Tensor:
-    """``max |t|`` over ``dims`` (detached), 0 for an empty ``t`` (no lights, an empty tile), where amax raises.
+    """``max |t|`` over the finite values of ``t`` along ``dims`` (detached), 0 where there are none; 0 for an
+    empty ``t`` (no lights, an empty tile), where amax raises.
 
-    The branch is on the size, not on values: a traced graph records the reduction, which ONNX defines as the
-    lowest float (harmless beside the other operand of the maximum) over an empty set.
+    NaN and Inf count as 0 (``nan_to_num``, one pass, exported as ``IsNaN``, ``IsInf`` and ``Where``): a
+    reduction would otherwise return them, each runtime in its own way (torch's ``amax`` propagates NaN,
+    onnxruntime's reductions need not). The branch is on the size, not on values: a traced graph records the reduction,
+    which ONNX defines as the lowest float (harmless beside the other operand of the maximum) over an empty set.
     """
     t = t.detach()
     if t.numel() == 0:
         return t.new_zeros([n for d, n in enumerate(t.shape) if d not in dims])
+    t = torch.nan_to_num(t, 0.0, 0.0, 0.0)
     return torch.maximum(t.amax(dims), -t.amin(dims))  # two reads, where abs() would also write a copy
 
 
@@ -132,11 +138,13 @@ def coordinate_scale(position: Tensor, camera: Tensor | None, light_position: Te
     """The number that every point, the camera and every light of a batch element are divided by before a
     difference of two of them is squared; ``(B, 1, 1)``, detached.
 
-    A squared length overflows float32 from 1.8e19 on. One scale per batch element, from its largest coordinate,
-    costs per-pixel work only, where a scale per light and pixel would cost a pass over ``(B, M, 3, P)``. It is
-    1 (the same bits as without it) up to coordinates of ``2^60``; above, a difference divided by it is at most
-    ``2^61`` and squares finitely, and a light or the camera counts as on the point only when it is closer than
-    about ``1e-25`` times the largest coordinate (README, "Numerics and memory").
+    A squared length overflows float32 from 1.8e19 on. One scale per batch element, from its largest finite
+    coordinate, costs per-pixel work only, where a scale per light and pixel would cost a pass over
+    ``(B, M, 3, P)``. It is 1 (the same bits as without it) up to coordinates of ``2^60``; above, a difference
+    divided by it is at most ``2^61`` and squares finitely, and a light or the camera counts as on the point
+    only when it is closer than about ``1e-25`` times the largest coordinate (README, "Numerics and memory").
+    NaN and Inf coordinates are left out: they make the pixels they reach NaN, and the others keep the scale
+    of the finite coordinates.
 
     Args:
         position: ``(B, 3, P)`` the surface points.
@@ -146,8 +154,6 @@ def coordinate_scale(position: Tensor, camera: Tensor | None, light_position: Te
     largest = torch.maximum(_largest_abs(position, (1, 2)), _largest_abs(light_position[..., :3], (1, 2)))
     if camera is not None:
         largest = torch.maximum(largest, _largest_abs(camera, (1, 2)))
-    # A NaN or Inf coordinate is left to make its own pixels NaN: it must not set the scale of the others.
-    largest = torch.where(torch.isfinite(largest), largest, torch.zeros_like(largest))
     return overflow_scale(largest, 2.0 ** 60)[:, None, None]
 
 
@@ -156,7 +162,8 @@ def surface(normal: Tensor, position: Tensor, view: Tensor, *, view_is_direction
     """Unit normal and view vectors of each pixel.
 
     Args:
-        normal: ``(B, 3, P)`` any length; zero-length normals stay zero (the pixel gets no direct light).
+        normal: ``(B, 3, P)`` any length; normals of length at most eps (machine epsilon of the dtype) count
+            as zero (the pixel gets no direct light), as do view vectors that short.
         position: ``(B, 3, P)`` the surface points.
         view: ``(B, 3, 1)`` the camera position, or with ``view_is_direction`` ``(B, 3, 1 or P)`` the
             direction toward the viewer.
@@ -219,27 +226,35 @@ def light_geometry(light_position: Tensor, surf: Surface) -> LightGeometry:
     )
 
 
-def attenuation(coefficients: Tensor, distance: Tensor, is_point: Tensor) -> Tensor:
+def attenuation(coefficients: Tensor, geometry: LightGeometry, is_point: Tensor) -> Tensor:
     """:math:`1 / (c + l d + q d^2)` for point lights, 1 for directional ones.
 
     Args:
         coefficients: ``(B, M, 3)`` ``(c, l, q)``.
-        distance: ``(B, M, P)``.
+        geometry: the lights seen from the pixels; :math:`d` is :attr:`LightGeometry.distance`.
         is_point: ``(B, M, 1)`` bool, ``w != 0``.
 
     Returns:
         ``(B, M, P)``. Directional lights get neutral coefficients per light (not per pixel), so the same
-        formula gives exactly 1 for them. The denominator is floored at eps.
+        formula gives exactly 1 for them. Finite for every finite input: the denominator is floored at eps,
+        and where it exceeds the float range the attenuation is 0 (its true value is then below ``1 / max``)
+        and passes zero gradient. Gradients are finite wherever their true value is in the float range.
     """
-    point = is_point.to(distance.dtype)
+    point = is_point.to(geometry.length.dtype)
+    big = torch.finfo(point.dtype).max
     c = point * coefficients[..., 0:1] + (1.0 - point)
-    lin = point * coefficients[..., 1:2]
-    quad = point * coefficients[..., 2:3]
-    # Horner's form, c + (l + q d) d: q d^2 overflows float32 from d = 1.8e19 on even where q d^2 itself is
-    # small (q = 1e-38), and it saves a square.
+    # In the units of the coordinate scale s, d = s |L / s|: c + (l s + q s s |L / s|) |L / s|, with l s and
+    # q s s per light. Formed from d itself, the distance would overflow past the float range (a light at 3e38
+    # in float32), and 0 * inf would make the pixel NaN even for l = q = 0. (l s, then times s: a zero
+    # coefficient stays zero where s s would overflow.) For s = 1 these are the bits of c + (l + q d) d.
+    lin = ceil_at(point * coefficients[..., 1:2] * geometry.scale, big)
+    quad = ceil_at(point * coefficients[..., 2:3] * geometry.scale * geometry.scale, big)
+    # Horner's form, c + (l + q d) d: q d^2 would overflow even where it is small (q = 1e-38), and it saves a
+    # square. The inner factor is held finite (as are l s and q s s): where the denominator overflows, its
+    # gradient is 0, and 0 times an infinite factor would be NaN.
     # (addcmul for the outer step only: with two per-light operands it runs a slower broadcasting loop.)
-    denominator = torch.addcmul(c, lin + quad * distance, distance)
-    return floor_at(denominator, torch.finfo(distance.dtype).eps).reciprocal()
+    denominator = torch.addcmul(c, ceil_at(lin + quad * geometry.length, big), geometry.length)
+    return floor_at(denominator, torch.finfo(point.dtype).eps).reciprocal()
 
 
 def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, exponent: Tensor,
