@@ -30,7 +30,7 @@ import contextlib
 import os
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from typing import NamedTuple, TypeVar
 
 import torch
@@ -369,43 +369,51 @@ def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: 
 # that each take whole tiles only wait once, at the end of the call, and tiles are as large as before (each op
 # covers ~1e5 elements, so the GIL is rarely contended).
 _T = TypeVar("_T")
-_pool: ThreadPoolExecutor | None = None
-_pool_size = 0
+# One pool per thread count, so that threads at different counts share none and alternating counts rebuild
+# nothing; the least recently used is shut down beyond _MAX_POOLS. Work is submitted under the lock: a pool
+# is shut down only under it too, and a shut-down pool still runs what was queued before.
+_MAX_POOLS = 4
+_pools: dict[int, ThreadPoolExecutor] = {}
 _pool_lock = threading.Lock()
 _worker = threading.local()
 
 
 def _init_worker(ready: threading.Barrier) -> None:
+    # A thread takes its count from torch's process-wide default at its first parallel op, over a count set
+    # before it: read the count first, so that the 1 set next holds once the caller restores the default.
+    torch.get_num_threads()
     torch.set_num_threads(1)  # this thread's own count: the caller's thread keeps its own
     _worker.active = True
     ready.wait()
 
 
-def _tile_pool() -> tuple[ThreadPoolExecutor | None, int]:
-    """The shared worker pool, sized to the calling thread's intra-op thread count (``None`` for one thread)."""
-    global _pool, _pool_size
-    threads = torch.get_num_threads()
-    if threads <= 1 or getattr(_worker, "active", False):
-        return None, 1
-    with _pool_lock:
-        if _pool is None or _pool_size != threads:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
-            ready = threading.Barrier(threads + 1)
-            _pool, _pool_size = ThreadPoolExecutor(threads, "torchphong-tile", _init_worker, (ready,)), threads
-            for _ in range(threads):  # start every worker now: each runs its initializer and waits
-                _pool.submit(lambda: None)
-            ready.wait()
-            # torch.set_num_threads also records the count that threads started later inherit; the workers
-            # set it to 1, so set it back to the caller's count (the caller's own count is unchanged).
-            torch.set_num_threads(threads)
-        return _pool, threads
+def _pool_threads() -> int:
+    """The workers a call on this thread shares its tiles among (1: no pool, the tiles run in the caller)."""
+    return 1 if getattr(_worker, "active", False) else max(torch.get_num_threads(), 1)
+
+
+def _pool_for(threads: int) -> ThreadPoolExecutor:
+    """The pool of ``threads`` workers, started now if there is none; call with ``_pool_lock`` held."""
+    pool = _pools.pop(threads, None)
+    if pool is None:
+        ready = threading.Barrier(threads + 1)
+        pool = ThreadPoolExecutor(threads, "torchphong-tile", _init_worker, (ready,))
+        for _ in range(threads):  # start every worker now: each runs its initializer and waits
+            pool.submit(lambda: None)
+        ready.wait()
+        # torch.set_num_threads also records the count that threads started later inherit; the workers
+        # set it to 1, so set it back to the caller's count (the caller's own count is unchanged).
+        torch.set_num_threads(threads)
+        while len(_pools) >= _MAX_POOLS:
+            _pools.pop(next(iter(_pools))).shutdown(wait=False)
+    _pools[threads] = pool  # re-inserted last: the dict's order is the order of last use
+    return pool
 
 
 def _forget_pool() -> None:
-    # A forked child has the pool object but none of its threads: work submitted there would never run.
-    global _pool, _pool_size, _pool_lock
-    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+    # A forked child has the pool objects but none of their threads: work submitted there would never run.
+    global _pools, _pool_lock
+    _pools, _pool_lock = {}, threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
@@ -414,17 +422,25 @@ if hasattr(os, "register_at_fork"):
 
 def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], on_cpu: bool) -> list[_T]:
     """``[fn(start, stop) for each span]``, in order; on CPU on the worker pool when there are several tiles."""
-    pool, _ = _tile_pool() if on_cpu and len(spans) > 1 else (None, 1)
-    if pool is None:
+    threads = _pool_threads() if on_cpu and len(spans) > 1 else 1
+    if threads == 1:
         return [fn(start, stop) for start, stop in spans]
-    return list(pool.map(lambda span: fn(*span), spans))
+    with _pool_lock:
+        pool = _pool_for(threads)
+        futures = [pool.submit(fn, start, stop) for start, stop in spans]
+    try:
+        return [future.result() for future in futures]
+    finally:  # on an error, no tile is left running once the caller has it
+        for future in futures:
+            future.cancel()
+        wait(futures)
 
 
 def _balanced(tile: int | None, pixels: int, on_cpu: bool) -> int | None:
     """The tile size cut so that the tiles split evenly over the CPU workers (at most ``tile`` pixels each)."""
     if tile is None or not on_cpu:
         return tile
-    _, workers = _tile_pool()
+    workers = _pool_threads()
     count = -(-pixels // tile)
     count = -(-count // workers) * workers
     return -(-pixels // count)
