@@ -18,6 +18,7 @@ import os
 import pickle
 import time
 import warnings
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -247,7 +248,12 @@ def _checkpoint_bytes(job: Job, theta: dict[str, Tensor], optimizer: dict, outco
         **job.extra,
     }
     buffer = io.BytesIO()
-    torch.save(state, buffer)
+    crc = torch.serialization.get_crc32_options()
+    torch.serialization.set_crc32_options(True)  # load_checkpoint checks every record's CRC-32: write them
+    try:
+        torch.save(state, buffer)
+    finally:
+        torch.serialization.set_crc32_options(crc)
     return buffer.getvalue()
 
 
@@ -286,8 +292,9 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
 
     Raises:
         ValueError: one, naming the file and what is wrong: missing, empty, unreadable (corrupt or truncated),
-            not plain tensors, not a torchphong fit checkpoint, another kind of fit, other settings, another
-            problem, a missing or mistyped entry, tensors of other names or shapes, or non-finite values.
+            a record whose CRC-32 does not match (a damaged byte), not plain tensors, not a torchphong fit
+            checkpoint, another kind of fit, other settings, another problem, a missing or mistyped entry,
+            tensors of other names or shapes, or non-finite values.
     """
     path = Path(path)
     where = f"resume: {str(path)!r}"
@@ -295,8 +302,9 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
         raise ValueError(f"resume: checkpoint file {str(path)!r} does not exist")
     if path.stat().st_size == 0:
         raise ValueError(f"{where} is empty (0 bytes), not a torchphong fit checkpoint")
+    data = path.read_bytes()
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's weights-only unpickler refuses both objects (a GLOBAL it does not allow) and damaged data; its
         # own first line says neither, the "WeightsUnpickler error:" line says which.
@@ -309,6 +317,10 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
     except Exception as exc:  # torch reports a damaged file as EOFError, RuntimeError, IndexError, ...
         raise ValueError(f"{where} cannot be read: corrupt or truncated ({type(exc).__name__}: "
                          f"{first_line(exc)})") from exc
+    # torch.load does not check the records' CRC-32: a flipped bit inside a tensor loads as another value.
+    damaged = _failed_record(data)
+    if damaged is not None:
+        raise ValueError(f"{where} cannot be read: corrupt ({damaged})")
     if isinstance(state, dict) and state.get("format") == "torchphong.fit/1":
         raise ValueError(f"{where} was written by an older torchphong, without the fingerprint of its problem, "
                          "so it cannot be told to belong to this one; start the fit afresh")
@@ -344,6 +356,16 @@ def load_checkpoint(path: str | Path, kind: str, signature: dict, problem: str,
                          f"finite 'seconds' >= 0, got {state['best_loss']}, {state['best_iteration']}, "
                          f"{state['seconds']}")
     return state
+
+
+def _failed_record(data: bytes) -> str | None:
+    """What is wrong with the zip records of a ``torch.save`` file, or ``None`` when every CRC-32 matches."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"its zip records cannot be read: {first_line(exc)}"
+    return None if bad is None else f"record {bad!r} fails its CRC-32 check"
 
 
 def _check_tensors(value: dict, key: str, shapes: Mapping[str, tuple[int, ...]], where: str) -> None:
