@@ -66,7 +66,9 @@ class MaterialFit:
         final_loss: the loss of the returned parameters: the lowest finite loss evaluated (the last, unless a
             step made the loss worse or not finite; ``message`` then says so).
         iterations: refinement iterations run (in total, when resumed).
-        seconds: wall-clock seconds of the whole fit (closed-form start included).
+        seconds: wall-clock seconds of the whole call, from entry to return: checks, start, refinement,
+            checkpoints and uncertainty, with whatever torch does on first use inside them (imports, thread
+            pools); after ``resume``, plus the seconds the checkpoint recorded (the earlier calls' up to it).
         init: how the fit started: ``"least-squares"``, ``"constant"`` or ``"given"``.
         init_seconds: seconds spent on the start.
         init_material: the material the refinement started from (same layout as ``material``).
@@ -344,11 +346,11 @@ def fit_material(
     objective = _objective(scene, px, seen, request, params, start)
     job = Job("material", "fit_material", signature, {"init": start.name, "init_tables": start.tables},
               rounding_floor(px.target, px.weight, px.count, px.sync), px.rank, resume_state, params.material,
-              problem)
-    setup_seconds = time.perf_counter() - t_start
+              problem, t_start)
     outcome = run_optimizer(objective, run, job)
-    fit = _result(objective.values(), px, seen, params, start, outcome, (setup_seconds, init_seconds))
+    fit = _result(objective.values(), px, seen, params, start, outcome, init_seconds)
     _add_uncertainty(fit, scene, px, seen, params, objective.values(), request)
+    fit.seconds = time.perf_counter() - t_start + (0.0 if resume_state is None else float(resume_state["seconds"]))
     return fit
 
 
@@ -606,9 +608,8 @@ def _objective(scene: _Scene, px: _Pixels, seen: _Seen, request: _Request, param
 
 
 def _result(final: dict[str, Tensor], px: _Pixels, seen: _Seen, params: _Parameters, start: _Start,
-            outcome: Outcome, seconds: tuple[float, float]) -> MaterialFit:
-    """The refined parameters as a :class:`MaterialFit`; ``seconds``: (setup, start) before the refinement."""
-    setup_seconds, init_seconds = seconds
+            outcome: Outcome, init_seconds: float) -> MaterialFit:
+    """The refined parameters as a :class:`MaterialFit` (``seconds`` up to the refinement's end)."""
     with torch.no_grad():
         material = params.material(final).detach()
         fitted_lights = params.lights_of(final).detach() if "light_diffuse" in final else None
@@ -628,7 +629,7 @@ def _result(final: dict[str, Tensor], px: _Pixels, seen: _Seen, params: _Paramet
     return MaterialFit(
         material=material, materials=materials, tables=tables, lights=fitted_lights,
         loss_history=outcome.loss_history, final_loss=outcome.final_loss, iterations=outcome.iterations,
-        seconds=setup_seconds + outcome.seconds, init=start.name, init_seconds=init_seconds,
+        seconds=outcome.seconds, init=start.name, init_seconds=init_seconds,
         init_material=init_material, optimizer=outcome.optimizer, status=outcome.status, message=outcome.message,
         groups=px.kind, lit=seen.lit, notes=seen.notes, resumed_from=outcome.resumed_from, ids=px.main.labels)
 

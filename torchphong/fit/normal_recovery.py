@@ -236,11 +236,11 @@ def recover_normals(
         objective.solver = LevenbergMarquardtRefinement(views, obs, objective.theta, objective._loss_fn, run.tol,
                                                          floor, alpha_range)
     job = Job("normals", "recover_normals", signature, {}, floor, obs.rank, resume_state,
-              lambda th: _unit_normals(th["normal"], obs.pixels), problem)
-    setup_seconds = time.perf_counter() - t_start
+              lambda th: _unit_normals(th["normal"], obs.pixels), problem, t_start)
     outcome = run_optimizer(objective, run, job)
-    return _result(objective.values(), views, obs, lamb, outcome, notes, (setup_seconds, init_seconds),
-                   start_normal)
+    fit = _result(objective.values(), views, obs, lamb, outcome, notes, init_seconds, start_normal)
+    fit.seconds = time.perf_counter() - t_start + (0.0 if resume_state is None else float(resume_state["seconds"]))
+    return fit
 
 
 # The phases of recover_normals, in order, and the small structures they hand on.
@@ -587,9 +587,8 @@ def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
 
 
 def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _Lambertian, outcome: Outcome,
-            notes: list[str], seconds: tuple[float, float], start_normal: Tensor) -> NormalFit:
-    """The refined parameters as a :class:`NormalFit`; ``seconds``: (setup, start) before the refinement."""
-    setup_seconds, init_seconds = seconds
+            notes: list[str], init_seconds: float, start_normal: Tensor) -> NormalFit:
+    """The refined parameters as a :class:`NormalFit` (``seconds`` up to the refinement's end)."""
     with torch.no_grad():
         normal = _unit_normals(final["normal"], obs.pixels)
         material = views.material(final)
@@ -599,7 +598,7 @@ def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _
         normal=normal, material=material, lambertian_normal=torch.where(obs.pixels, lamb.plain_normal, 0.0),
         lambertian_diffuse=torch.where(obs.pixels, lamb.plain_diffuse, 0.0), solved=obs.pixels,
         start_normal=start_normal, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
-        iterations=outcome.iterations, seconds=setup_seconds + outcome.seconds, init_seconds=init_seconds,
+        iterations=outcome.iterations, seconds=outcome.seconds, init_seconds=init_seconds,
         optimizer=outcome.optimizer, status=outcome.status, message=outcome.message, notes=notes,
         resumed_from=outcome.resumed_from)
 

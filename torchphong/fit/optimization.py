@@ -404,6 +404,9 @@ class Job(NamedTuple):
     """Parameters -> what the user's callback receives as its third argument."""
     fingerprint: str = ""
     """The :func:`fingerprint` of the problem, saved with every checkpoint (empty when none is written)."""
+    started: float | None = None
+    """``time.perf_counter()`` when the fit was called: ``Outcome.seconds`` and the checkpoints' seconds count
+    from it (``None``: from the start of :func:`run_optimizer`)."""
 
 
 def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcome:
@@ -442,7 +445,9 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
     pending: bytes | None = None  # a checkpoint whose parameters the next evaluation will tell finite or not
     nan_loss: float | None = None
     quiet = 0
-    start = time.perf_counter() - outcome.seconds
+    # Counted from the fit's entry: the optimiser's construction above can take seconds (its first use
+    # imports torch._dynamo). A resumed fit adds on the seconds its checkpoint recorded.
+    start = (time.perf_counter() if job.started is None else job.started) - outcome.seconds
     steps = options.steps
     bar = tqdm(total=steps, initial=min(outcome.iterations, steps), desc=job.desc,
                disable=not options.progress or job.rank != 0, leave=False, dynamic_ncols=True)
