@@ -120,7 +120,11 @@ def gauss_newton_uncertainty(
     local = [j for j, (q, _) in enumerate(slots) if grouping[q] is main]
     shared = [j for j, (q, _) in enumerate(slots) if grouping[q] is not main]
     m, s, g = len(local), len(shared), main.size
-    params = g * m + s
+    whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
+    # p counts the parameters the data reach (a column of J not all zero): a group without fitted pixels, such
+    # as the background of a per-pixel fit, absorbs no residual and takes no degree of freedom.
+    info = [sync(grp.reduce((deriv[:, cols] ** 2).sum(2))) for cols, grp in ((local, main), (shared, whole)) if cols]
+    params = sum(int((i > 0).sum()) for i in info)
     s2 = rss / (count - params) if count > params else math.inf
 
     def products(a: list[int], b: list[int], grp: Grouping) -> Tensor:
@@ -138,16 +142,14 @@ def gauss_newton_uncertainty(
         # taken conditional on the shared values: the exact coupling would be one matrix of every pixel.)
         var, flat = _invert(products(local, local, main))
     if s and (not m or main.kind == "pixel"):
-        whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
         v, f = _invert(products(shared, shared, whole))
         var_shared, flat_shared = v[0], f[0]
     if m and s and main.kind != "pixel":
         # Shared quantities couple the groups: one matrix over every row (G * m + s, small for material ids).
-        whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
         aa = products(local, local, main)  # (G, m, m)
         ab = products(local, shared, main)  # (G, m, s)
         bb = products(shared, shared, whole)[0]
-        h = torch.zeros(params, params, dtype=dtype, device=target.device)
+        h = torch.zeros(g * m + s, g * m + s, dtype=dtype, device=target.device)
         for row in range(g):
             sl = slice(row * m, (row + 1) * m)
             h[sl, sl] = aa[row]

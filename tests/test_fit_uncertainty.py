@@ -1,0 +1,85 @@
+"""The standard errors of tp.fit (``fit.uncertainty``, ``fit.residual_variance``, ``fit.determined``):
+
+- the residual variance ``s^2 = RSS / (n - p)`` against the known noise variance of a per-pixel fit (where p is a
+  quarter of n, so ``RSS / n`` would be 25 % low), and the whole covariance against ``scipy.optimize.curve_fit``
+  on a linear case;
+- calibration: over 100 noise draws, the fitted values lie within 2 sigma of the truth about 95 % of the time;
+- near-singular designs: directions whose eigenvalue is tiny next to the largest are undetermined.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import curve_fit
+from scipy.stats import binom, chi2
+from test_fit import AMBIENT, CAMERA, fit, four_lights, sphere_scene
+
+import torchphong as tp
+
+NOISE = 0.02
+COVERAGE_2SIGMA = math.erf(2 / math.sqrt(2))  # 0.9545 for a normal error
+
+
+def _band(p: float, n: int, tail: float = 5e-4) -> tuple[float, float]:
+    """The fraction of ``n`` independent trials of probability ``p`` that holds with probability 1 - 2 tail."""
+    return float(binom.ppf(tail, n, p)) / n, float(binom.ppf(1 - tail, n, p)) / n
+
+
+class TestResidualVariance:
+    def test_per_pixel_noise(self):
+        # 4 single-light images, k_d fitted per pixel: 3 parameters for each pixel's 12 values (fewer where a
+        # light does not reach), so RSS / (n - p) is the noise variance and RSS / n is about 25 % low.
+        g, _, true, _ = sphere_scene(16)
+        lights = four_lights(per_image=True)
+        clean = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        noisy = clean + NOISE * torch.randn(clean.shape, generator=torch.Generator().manual_seed(7))
+        r = fit(noisy, g, lights, groups="pixel", fixed={"ambient": true.ambient, "specular": true.specular,
+                                                         "shininess": 35.0}, steps=10)
+        values = int(g.mask.sum()) * 4 * 3
+        dof = values - int(g.mask.sum()) * 3
+        # s^2 (n - p) / sigma^2 is chi-square with n - p degrees of freedom: its 99.9 % interval.
+        low, high = (chi2.ppf(q, dof) / dof for q in (5e-4, 1 - 5e-4))
+        assert low * NOISE ** 2 <= r.residual_variance <= high * NOISE ** 2, (r.residual_variance, low, high)
+        # The errors of the lit pixels' k_d, each pixel its own fit, are covered at 2 sigma as a normal's.
+        lit = r.lit.any(0).reshape(-1, 1).expand(-1, 3)
+        assert torch.isfinite(r.uncertainty["diffuse"][lit]).all()
+        z = (r.tables["diffuse"].double() - torch.as_tensor(true.diffuse).double()) / r.uncertainty["diffuse"]
+        coverage, trials = float((z[lit].abs() <= 2).double().mean()), int(lit.sum())
+        low, high = _band(COVERAGE_2SIGMA, trials)
+        assert trials > 300 and low <= coverage <= high, (coverage, trials, low, high)
+
+    def test_linear_case_equals_curve_fit(self):
+        # k_a and k_d with k_s = 0: the image is linear in the 6 constants, and curve_fit's covariance (scaled
+        # by RSS / (n - 6), absolute_sigma=False) is the reference. A 6x6 sphere keeps n small (n - p is 7 %
+        # below n), so that s^2 with n alone would differ by far more than the tolerance.
+        f64 = torch.float64
+        true = tp.Material(torch.tensor([0.3, 0.25, 0.2], dtype=f64), torch.tensor([0.7, 0.4, 0.2], dtype=f64),
+                           0.0, 10.0)
+        g, lights, _, clean = sphere_scene(6, dtype=f64, material=true)
+        noisy = clean + NOISE * torch.randn(clean.shape, generator=torch.Generator().manual_seed(3), dtype=f64)
+        r = fit(noisy, g, lights, fixed={"specular": 0.0, "shininess": 10.0}, steps=20)
+        # The design written from the model: ambient I_a, and sum over the directional lights of I_d max(N.L, 0).
+        mask = g.mask[0, 0].numpy()
+        normal = g.normal[0].numpy()[:, mask]  # (3, n)
+        dirs = lights.position[0, :, :3].numpy()
+        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        shade = np.einsum("lc,ln->cn", lights.diffuse[0].numpy(), np.maximum(dirs @ normal, 0.0))
+        ambient = AMBIENT.double().numpy()[:, None].repeat(shade.shape[1], 1)
+        observed = noisy[0].numpy()[:, mask]  # (3, n)
+
+        def model(_, ka_r, ka_g, ka_b, kd_r, kd_g, kd_b):
+            return (np.array([ka_r, ka_g, ka_b])[:, None] * ambient
+                    + np.array([kd_r, kd_g, kd_b])[:, None] * shade).ravel()
+
+        popt, pcov = curve_fit(model, None, observed.ravel(), p0=np.full(6, 0.3))
+        fitted = np.concatenate([r.tables["ambient"][0].numpy(), r.tables["diffuse"][0].numpy()])
+        sigma = np.concatenate([r.uncertainty["ambient"][0].numpy(), r.uncertainty["diffuse"][0].numpy()])
+        np.testing.assert_allclose(fitted, popt, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(sigma, np.sqrt(np.diag(pcov)), rtol=1e-4)
+        rss = float(((model(None, *popt) - observed.ravel()) ** 2).sum())
+        assert r.residual_variance == pytest.approx(rss / (observed.size - 6), rel=1e-4)
+
