@@ -19,6 +19,7 @@ from scipy.stats import binom, chi2
 from test_fit import AMBIENT, CAMERA, fit, four_lights, sphere_scene
 
 import torchphong as tp
+from torchphong.fit.uncertainty import _invert
 
 NOISE = 0.02
 COVERAGE_2SIGMA = math.erf(2 / math.sqrt(2))  # 0.9545 for a normal error
@@ -83,3 +84,44 @@ class TestResidualVariance:
         rss = float(((model(None, *popt) - observed.ravel()) ** 2).sum())
         assert r.residual_variance == pytest.approx(rss / (observed.size - 6), rel=1e-4)
 
+
+
+class TestNearSingular:
+    def test_invert_nearly_collinear_pair(self):
+        # Eigenvalues 2 and 5e-13: the weak one is 2.5e-13 of the largest, below CONDITION_LIMIT, so both
+        # parameters (each half of that direction) are not determined; their variance would be 1e12.
+        h = torch.tensor([[[1.0, 1.0], [1.0, 1.0 + 1e-12]]], dtype=torch.float64)
+        var, flat = _invert(h)
+        assert flat.tolist() == [[True, True]]
+        assert torch.isfinite(var).all()
+        # A well-conditioned pair stays determined, with the inverse's diagonal as its variance.
+        var, flat = _invert(torch.tensor([[[2.0, 1.0], [1.0, 2.0]]], dtype=torch.float64))
+        assert flat.tolist() == [[False, False]]
+        torch.testing.assert_close(var, torch.tensor([[2 / 3, 2 / 3]], dtype=torch.float64))
+
+    def test_plane_under_a_distant_point_light(self):
+        # A plane lit at 45 degrees by a point light 3e4 away: N.L varies by 1e-4 over it, so k_d's column of J
+        # is nearly k_a's and the images cannot tell them apart: the scaled J^T J's weakest eigenvalue is 6e-11
+        # of its largest, positive (not rounded to 0 or below, as it is with the light straight above). Both
+        # must be reported undetermined (sigma inf), not with sigma from the inverse of that eigenvalue.
+        f64 = torch.float64
+        h = w = 8
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, dtype=f64), torch.linspace(-1, 1, w, dtype=f64),
+                                indexing="ij")
+        position = torch.stack([xs, ys, torch.full_like(xs, -3.0)])[None]
+        normal = torch.zeros_like(position)
+        normal[:, 2] = 1.0
+        mask = torch.ones(1, 1, h, w, dtype=torch.bool)
+        far = 3e4 / 2 ** 0.5
+        lights = tp.Lights.point(torch.tensor([[[far, 0.0, far]]], dtype=f64), torch.ones(1, 1, 3, dtype=f64),
+                                 torch.ones(1, 1, 3, dtype=f64))
+        true = tp.Material(torch.tensor([0.3, 0.25, 0.2], dtype=f64), torch.tensor([0.6, 0.5, 0.4], dtype=f64),
+                           0.0, 10.0)
+        camera, ambient = CAMERA.double(), AMBIENT.double()
+        clean = tp.shade(normal, position, camera, lights, true, ambient_light=ambient, mask=mask)
+        noisy = clean + 0.01 * torch.randn(clean.shape, generator=torch.Generator().manual_seed(5), dtype=f64)
+        r = tp.fit.fit_material(noisy, normal, position, camera, lights, ambient_light=ambient, mask=mask,
+                                fixed={"specular": 0.0, "shininess": 10.0}, progress=False, steps=10)
+        for q in ("ambient", "diffuse"):
+            assert not r.determined[q].any(), (q, r.uncertainty[q])
+            assert torch.isinf(r.uncertainty[q]).all(), (q, r.uncertainty[q])
