@@ -1041,15 +1041,6 @@ class TestUncertainty:
         # Lit pixels seen in 4 images pin k_d down; background pixels (no data) never count as determined.
         assert r.determined["diffuse"][lit].float().mean() > 0.9 and not r.determined["diffuse"][~lit].any()
 
-    def test_sigma_matches_the_scatter_over_seeds(self):
-        # The standard error of k_d of the global sphere fit is the spread of the fits over noise draws.
-        g, lights, true, clean = sphere_scene(16)
-        fits = [fit(clean + 0.02 * torch.randn(clean.shape, generator=torch.Generator().manual_seed(s)), g, lights,
-                    steps=20) for s in range(10)]
-        spread = torch.stack([f.tables["diffuse"][0] for f in fits]).std(0)
-        sigma = torch.stack([f.uncertainty["diffuse"][0] for f in fits]).mean(0)
-        assert ((spread / sigma - 1).abs() < 0.6).all(), (spread, sigma)  # 10 draws: the std is +-25% itself
-
     def test_calibration_noisy_default_scene(self):
         pytest.importorskip("trimesh")
         count = 0

@@ -86,6 +86,35 @@ class TestResidualVariance:
 
 
 
+class TestCalibration:
+    SEEDS = 100
+
+    def test_coverage_over_noise_draws(self):
+        # The global sphere fit under 100 noise draws: 100 copies of the sphere's G-buffer side by side in one
+        # image, each its own material id, are 100 independent fits in one call (blocks of their own; s^2
+        # pooled over them), and one image keeps the tiles large. A normal error lies within 2 sigma with
+        # probability 0.9545; the band below holds for 0.9545 with probability 0.999 (binomial): [0.91, 0.99]
+        # for the 300 k_a and k_d values, [0.87, 1] for the 100 alphas. A sigma 20 % low (coverage 0.89) or
+        # 35 % high (0.9955) leaves it. k_s is left out: its three channels share alpha's error, so they are
+        # not independent trials.
+        g, lights, true, _ = sphere_scene(12)
+        side, n, size = 10, self.SEEDS, g.normal.shape[-1]
+        normal, position, mask = (t.repeat(1, 1, side, side) for t in (g.normal, g.position, g.mask))
+        clean = tp.shade(normal, position, CAMERA, lights, true, ambient_light=AMBIENT, mask=mask)
+        observed = clean + NOISE * torch.randn(clean.shape, generator=torch.Generator().manual_seed(0))
+        copy = torch.arange(side).repeat_interleave(size)
+        ids = (copy[:, None] * side + copy[None, :])[None, None]
+        r = tp.fit.fit_material(observed, normal, position, CAMERA, lights, ambient_light=AMBIENT, mask=mask,
+                                groups=ids, progress=False, steps=20)
+        assert r.status == "converged" and r.tables["diffuse"].shape == (n, 3)
+        for q in ("ambient", "diffuse", "shininess"):
+            truth = torch.as_tensor(getattr(true, q)).double().flatten()
+            z = (r.tables[q].double() - truth) / r.uncertainty[q].double()
+            coverage = float((z.abs() <= 2).double().mean())
+            low, high = _band(COVERAGE_2SIGMA, z.numel())
+            assert low <= coverage <= high, (q, coverage, low, high)
+
+
 class TestNearSingular:
     def test_invert_nearly_collinear_pair(self):
         # Eigenvalues 2 and 5e-13: the weak one is 2.5e-13 of the largest, below CONDITION_LIMIT, so both
