@@ -100,7 +100,9 @@ class MaterialFit:
             noise of an 8-bit image, ``1 / 255 / sqrt(12)``, so that a weakly determined value is not reported
             determined because the residual happens to vanish. ``status`` says nothing about this; it is about
             the optimisation only.
-        residual_variance: ``s^2 = RSS / (n - p)`` of the linear (or sRGB, with ``srgb``) residuals.
+        residual_variance: ``s^2 = RSS / (n - p)`` of the linear (or sRGB, with ``srgb``) residuals: ``n`` the
+            fitted values (pixels x 3), ``p`` the fitted parameters that some fitted pixel depends on (a
+            per-pixel k_d of a background pixel is none).
     """
 
     material: Material

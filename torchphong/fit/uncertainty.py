@@ -3,7 +3,8 @@ r"""Standard errors and identifiability of a material fit, from the Gauss-Newton
 With residuals :math:`r` (fitted values minus observations, linear radiance or sRGB as fitted) and their Jacobian
 :math:`J` with respect to the fitted constants in their natural units (:math:`k` and :math:`\alpha` themselves, not
 the softplus / log parameters the optimiser moves), the covariance is :math:`s^2 (J^T J)^{-1}` with the residual
-variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it.
+variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it (:math:`p`: the
+parameters whose column of :math:`J` is not all zero; a group without fitted pixels takes no degree of freedom).
 
 :func:`torchphong.shade` is pixel-wise: a pixel's colour depends on the material of that pixel only. So the
 Jacobian is computed with autograd over per-pixel material maps (three backward passes, one per colour channel),
