@@ -3,7 +3,8 @@ r"""Standard errors and identifiability of a material fit, from the Gauss-Newton
 With residuals :math:`r` (fitted values minus observations, linear radiance or sRGB as fitted) and their Jacobian
 :math:`J` with respect to the fitted constants in their natural units (:math:`k` and :math:`\alpha` themselves, not
 the softplus / log parameters the optimiser moves), the covariance is :math:`s^2 (J^T J)^{-1}` with the residual
-variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it.
+variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it (:math:`p`: the
+parameters whose column of :math:`J` is not all zero; a group without fitted pixels takes no degree of freedom).
 
 :func:`torchphong.shade` is pixel-wise: a pixel's colour depends on the material of that pixel only. So the
 Jacobian is computed with autograd over per-pixel material maps (three backward passes, one per colour channel),
@@ -120,7 +121,11 @@ def gauss_newton_uncertainty(
     local = [j for j, (q, _) in enumerate(slots) if grouping[q] is main]
     shared = [j for j, (q, _) in enumerate(slots) if grouping[q] is not main]
     m, s, g = len(local), len(shared), main.size
-    params = g * m + s
+    whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
+    # p counts the parameters the data reach (a column of J not all zero): a group without fitted pixels, such
+    # as the background of a per-pixel fit, absorbs no residual and takes no degree of freedom.
+    info = [sync(grp.reduce((deriv[:, cols] ** 2).sum(2))) for cols, grp in ((local, main), (shared, whole)) if cols]
+    params = sum(int((i > 0).sum()) for i in info)
     s2 = rss / (count - params) if count > params else math.inf
 
     def products(a: list[int], b: list[int], grp: Grouping) -> Tensor:
@@ -138,16 +143,14 @@ def gauss_newton_uncertainty(
         # taken conditional on the shared values: the exact coupling would be one matrix of every pixel.)
         var, flat = _invert(products(local, local, main))
     if s and (not m or main.kind == "pixel"):
-        whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
         v, f = _invert(products(shared, shared, whole))
         var_shared, flat_shared = v[0], f[0]
     if m and s and main.kind != "pixel":
         # Shared quantities couple the groups: one matrix over every row (G * m + s, small for material ids).
-        whole = Grouping.make("global", main.bg, main.repeat, main.height, main.width)
         aa = products(local, local, main)  # (G, m, m)
         ab = products(local, shared, main)  # (G, m, s)
         bb = products(shared, shared, whole)[0]
-        h = torch.zeros(params, params, dtype=dtype, device=target.device)
+        h = torch.zeros(g * m + s, g * m + s, dtype=dtype, device=target.device)
         for row in range(g):
             sl = slice(row * m, (row + 1) * m)
             h[sl, sl] = aa[row]
