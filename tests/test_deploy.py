@@ -111,12 +111,15 @@ def test_shadowed_gbuffer_end_to_end(tmp_path):
     assert r.returncode != 0 and "light_visibility" in r.stderr
 
 
-def test_annotated_compare_and_auto_gain(tmp_path, capsys):
+def test_annotated_compare_and_auto_gain(tmp_path, capsys, monkeypatch):
+    from torchphong.cli import _output
+
+    monkeypatch.setattr(_output, "PROGRESS_DELAY", 0.0)  # bars show from the start, as for a stage over a second
     out = tmp_path / "compare.png"
     assert main(["render", "--size", "48", "64", "--compare", "--views", "2", "--diff-gain", "auto",
                  "--out", str(out)]) == 0
     captured = capsys.readouterr()
-    assert "shading" in captured.err  # the progress bar over the six images
+    assert "shading" in captured.err and "6/6" in captured.err  # the bar over the six images
     assert "|phong - phong-fast| x" in captured.out and "gain" in captured.out
     image = png(out)
     assert image.shape[0] > 2 * 48 + 2 and image.shape[1] == 4 * 64 + 3 * 2

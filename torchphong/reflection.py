@@ -276,7 +276,10 @@ def spot_factor(geometry: LightGeometry, direction: Tensor, cos_cutoff: Tensor, 
     # 1 for a point light with an axis, 0 for a directional light or a zero axis: one number per light, so that
     # "no spot" costs no per-pixel work. Without it a zero axis gives cos = 0, dark under any exponent or cutoff
     # above 0.
-    spot = is_point.to(geometry.length.dtype) * positive_step(s_hat.square().sum(-1, keepdim=True))
+    # The squared length from the three components (_dot3), not a sum over the last axis: with no lights, that
+    # axis reduction of an empty tensor keeps its input's shape in onnxruntime 1.31 (node and web).
+    axis_sq = _dot3(s_hat[..., None], s_hat[..., None])  # (B, M, 1)
+    spot = is_point.to(geometry.length.dtype) * positive_step(axis_sq)
     s_hat = s_hat * spot
     cos_angle = -_dot3(geometry.to_light, s_hat[..., None]) * geometry.inv_length
     e = torch.relu(exponent[..., None]) * spot
