@@ -57,7 +57,8 @@ class Lights:
         attenuation: ``(B, M, 3)`` coefficients ``(c, l, q)`` of :math:`f = 1 / (c + l d + q d^2)` with ``d``
             the distance to the light; default ``(1, 0, 0)``. Not applied to directional lights. Each ``>= 0``,
             not all zero for ``w = 1`` (the denominator must stay positive).
-        spot_direction: ``(B, M, 3)`` the axis a spot light shines along (any length); default: no spot.
+        spot_direction: ``(B, M, 3)`` the axis a spot light shines along (any length); default: no spot. A zero
+            axis (length at most eps) is no spot either, whatever the cutoff and exponent.
         spot_cos_cutoff: ``(B, M)`` cosine of the cone's half-angle, in ``[-1, 1]``; outside the cone the light
             contributes 0. Default -1 (a full sphere: no cone).
         spot_exponent: ``(B, M)`` inside the cone the light is scaled by :math:`\max(0, -\hat L \cdot \hat S)^e`;

@@ -1,0 +1,115 @@
+"""Side-by-side timing of ``tp.shade`` in two checkouts of torchphong: is a change a regression?
+
+    git worktree add /tmp/before <commit>
+    python benchmarks/compare_revisions.py /tmp/before            # this checkout against /tmp/before
+    python benchmarks/compare_revisions.py /tmp/before --threads 1 --rounds 9
+
+Each checkout runs in its own long-lived worker process (``PYTHONPATH`` set to the checkout), so both import
+their own package and keep their warm caches. The two workers are asked in turn, case after case and round after
+round, so every pair of timings is taken at the same moment on the same (shared, noisy) machine. Each figure is
+the median over the rounds after one warm-up round; the ratio is before / now (above 1: now is faster). Writes
+nothing; paste the table into ``benchmarks/results/`` with the machine and versions it prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+# (name, B, H, W, M, what requires grad): grad "" is a no_grad forward.
+CASES = [
+    ("forward", 4, 512, 512, 4, ""),
+    ("forward+backward, normals and k_d", 4, 512, 512, 4, "normal,diffuse"),
+    ("forward+backward, points (recomputing backward)", 4, 512, 512, 4, "position"),
+    ("forward, M=16", 2, 512, 512, 16, ""),
+]
+
+_WORKER = r"""
+import json, sys, time
+import torch
+torch.set_num_threads(int(sys.argv[1]))
+import torchphong as tp
+from torchphong.testing import random_gbuffer, random_lights, random_material
+
+def inputs(b, h, w, m, grad):
+    normal, position = random_gbuffer(b, h, w, dtype=torch.float32, seed=0)
+    lights = random_lights(b, m, kinds=("point", "directional"), dtype=torch.float32, seed=1)
+    material = random_material(b, h, w, dtype=torch.float32, seed=2)
+    leaves = []
+    for name, t in (("normal", normal), ("position", position), ("diffuse", material.diffuse)):
+        if name in grad.split(","):
+            t.requires_grad_()
+            leaves.append(t)
+    camera = torch.tensor([0.0, 0.0, 4.0]).expand(b, 3)
+    return (normal, position, camera, lights, material), leaves
+
+print(json.dumps({"torchphong": tp.__file__, "torch": torch.__version__}), flush=True)
+for line in sys.stdin:
+    b, h, w, m, grad = json.loads(line)
+    args, leaves = inputs(b, h, w, m, grad)
+    start = time.perf_counter()
+    if leaves:
+        tp.shade(*args).sum().backward()
+    else:
+        with torch.no_grad():
+            tp.shade(*args)
+    print(json.dumps(time.perf_counter() - start), flush=True)
+"""
+
+
+class Worker:
+    def __init__(self, checkout: Path, threads: int):
+        env = {**os.environ, "PYTHONPATH": str(checkout)}
+        self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(threads)], cwd=checkout, env=env,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.info = json.loads(self.proc.stdout.readline())
+
+    def time(self, case: tuple) -> float:
+        self.proc.stdin.write(json.dumps(list(case[1:])) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("before", type=Path, help="the other checkout (a git worktree of the commit before the change)")
+    p.add_argument("--now", type=Path, default=Path(__file__).resolve().parents[1], help="default: this checkout")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    p.add_argument("--rounds", type=int, default=7)
+    args = p.parse_args(argv)
+    import torch
+
+    threads = args.threads or torch.get_num_threads()
+    workers = {"before": Worker(args.before.resolve(), threads), "now": Worker(args.now.resolve(), threads)}
+    times: dict[tuple[str, str], list[float]] = {}
+    for r in range(args.rounds + 1):
+        for case in CASES:
+            for key, worker in (workers.items() if r % 2 else reversed(list(workers.items()))):
+                t = worker.time(case)
+                if r:  # round 0 warms up
+                    times.setdefault((case[0], key), []).append(t)
+    for w in workers.values():
+        w.close()
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"torch {workers['now'].info['torch']}, {threads} thread(s), medians of {args.rounds} rounds")
+    print(f"before: {workers['before'].info['torchphong']}\nnow:    {workers['now'].info['torchphong']}\n")
+    print("| case (float32) | before | now | before / now |\n| --- | ---: | ---: | ---: |")
+    for case in CASES:
+        b, n = (statistics.median(times[(case[0], k)]) for k in ("before", "now"))
+        print(f"| {case[0]}, B={case[1]} {case[2]}x{case[3]} M={case[4]} | {1e3 * b:.1f} ms | {1e3 * n:.1f} ms "
+              f"| {b / n:.2f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
