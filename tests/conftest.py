@@ -70,3 +70,41 @@ def parity_files(tmp_path_factory) -> dict[str, Path]:
 
     root = tmp_path_factory.mktemp("exports")
     return {name: Path(tponnx.export(root / f"{name}.onnx", **opts)) for name, opts in PARITY_EXPORTS.items()}
+
+
+@pytest.fixture
+def strategy():
+    """Change the execution limits for one test: ``strategy(tile_elements=1, light_chunk=2, ...)`` (the fields of
+    ``torchphong._execution.Limits``), through the module's documented hook; undone when the test ends."""
+    import contextlib
+
+    import torchphong._execution as execution
+
+    with contextlib.ExitStack() as stack:
+        yield lambda **limits: stack.enter_context(execution.overridden(**limits))
+
+
+@pytest.fixture
+def small_tiles(strategy):
+    """``small_tiles(tile, chunk)``: the eager path cuts ``tile`` pixels per tile and ``chunk`` lights per chunk."""
+    return lambda tile=8, chunk=2: strategy(light_chunk=chunk, min_tile_pixels=tile, tile_elements=1)
+
+
+@pytest.fixture
+def plans():
+    """The list of every ``torchphong._execution.Plan`` chosen during the test, in order."""
+    import torchphong._execution as execution
+
+    with execution.recorded_plans() as chosen:
+        yield chosen
+
+
+def model_cases() -> list[tuple[str, str, int]]:
+    """``(model, lambda_form, squarings)`` cases: every model of ``tp.MODELS`` with the default settings, then every
+    lambda form of ``tp.LAMBDA_FORMS`` at other squarings for the model that reads them, so that a model added to
+    the list is tested by default."""
+    import torchphong as tp
+
+    cases = [(model, "dot", 3) for model in tp.MODELS]
+    squarings = iter((0, 1, 2, 4, 5))
+    return cases + [("phong-fast", form, next(squarings)) for form in tp.LAMBDA_FORMS]

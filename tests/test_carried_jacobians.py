@@ -1,4 +1,4 @@
-"""The eager backward that carries per-pixel Jacobians from the forward pass (``_execution``, ``Plan.jacobians``).
+"""The eager backward that carries per-pixel derivatives from the forward pass (``Mode.TILES_CARRYING``).
 
 Where only per-pixel inputs that enter the light through N (normals, material maps, shininess, ambient light,
 background) require grad, forward carries the derivatives of the light sums and backward does no per-light
@@ -9,23 +9,19 @@ lambda form, through tiles and light chunks, and at the degenerate inputs.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 
 import pytest
 import torch
+from conftest import model_cases
 
 import torchphong as tp
 import torchphong._execution as execution
+from torchphong._execution import Mode
 from torchphong.testing import random_gbuffer, random_lights, random_material
 
-MODELS = [("phong", "dot", 3), ("blinn-phong", "dot", 3), ("phong-fast", "dot", 3), ("phong-fast", "difference", 1),
-          ("phong-fast", "cross", 2), ("phong-fast", "dot", 0)]
-
-
-def _small_tiles(monkeypatch, tile: int = 8, chunk: int = 2) -> None:
-    monkeypatch.setattr(execution, "_LIGHT_CHUNK", chunk)
-    monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", tile)
-    monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1)
+MODELS = model_cases()
 
 
 def _scene(seed, dtype=torch.float64, b=2, h=5, w=7, m=5, kinds=("point", "directional", "spot"), per_pixel=True):
@@ -47,10 +43,8 @@ def _gradients(scene, grad_names, *, recompute, terms=False, **options):
         leaves[name].requires_grad_()
     mat = tp.Material(leaves["ambient"], leaves["diffuse"], leaves["specular"], leaves["shininess"],
                       leaves["emission"])
-    saved = execution._carried_jacobians
-    if recompute:
-        execution._carried_jacobians = lambda *args: None
-    try:
+    # carry_bytes=-1: no carried plane fits, so every call with grads takes the recomputing backward.
+    with execution.overridden(carry_bytes=-1) if recompute else contextlib.nullcontext():
         if terms:
             options.pop("background", None)
             outs = tp.shade_terms(leaves["normal"], position, camera, lights, mat,
@@ -61,8 +55,6 @@ def _gradients(scene, grad_names, *, recompute, terms=False, **options):
         g = torch.Generator().manual_seed(7)
         loss = sum((o * torch.randn(o.shape, generator=g, dtype=o.dtype)).sum() for o in outs)
         grads = torch.autograd.grad(loss, [leaves[n] for n in grad_names])
-    finally:
-        execution._carried_jacobians = saved
     return [o.detach() for o in outs], grads
 
 
@@ -72,18 +64,12 @@ GRAD_SETS = [("normal",), ("shininess",), ("diffuse", "specular"), ("normal", "d
 
 class TestPlan:
     @pytest.mark.parametrize("names", GRAD_SETS)
-    def test_carried_for_per_pixel_inputs(self, names, monkeypatch):
-        calls = []
-        real = execution._carried_grads
-        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+    def test_carried_for_per_pixel_inputs(self, names, plans):
         _gradients(_scene(0), names, recompute=False)
-        assert calls
+        assert [p.mode for p in plans] == [Mode.TILES_CARRYING]
 
     @pytest.mark.parametrize("what", ["position", "camera", "light", "visibility"])
-    def test_recomputed_for_per_light_inputs(self, what, monkeypatch):
-        calls = []
-        real = execution._carried_grads
-        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+    def test_recomputed_for_per_light_inputs(self, what, plans):
         normal, position, camera, lights, material = _scene(1)
         normal = normal.clone().requires_grad_()
         vis = torch.rand(2, lights.num_lights, 5, 7, dtype=torch.float64)
@@ -98,21 +84,18 @@ class TestPlan:
         out = tp.shade(normal, position, camera, lights, material, visibility=vis)
         leaves = [t for t in (normal, position, camera, lights.diffuse, vis) if t.requires_grad]
         grads = torch.autograd.grad(out.sum(), leaves)
-        assert not calls
+        assert [p.mode for p in plans] == [Mode.TILES_RECOMPUTING]
         assert all(torch.isfinite(g).all() for g in grads)
 
-    def test_recomputed_above_the_memory_budget(self, monkeypatch):
-        calls = []
-        real = execution._carried_grads
-        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
+    def test_recomputed_above_the_memory_budget(self, strategy, plans):
         scene = _scene(3)
-        # 2 x 35 pixels x (18 + 3) float64 rows = 11760 bytes carried.
-        monkeypatch.setattr(execution, "_CARRY_BYTES", 11760)
+        # 2 x 35 pixels x (18 + 3) float64 planes = 11760 bytes carried.
+        strategy(carry_bytes=11760)
         carried = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
-        assert len(calls) == 1
-        monkeypatch.setattr(execution, "_CARRY_BYTES", 11759)
+        assert plans[-1].mode is Mode.TILES_CARRYING and plans[-1].carry.planes == 21
+        strategy(carry_bytes=11759)
         recomputed = _gradients(scene, ("normal", "diffuse"), recompute=False)[1]
-        assert len(calls) == 1
+        assert plans[-1].mode is Mode.TILES_RECOMPUTING
         for a, c in zip(recomputed, carried):
             torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-13)
 
@@ -129,8 +112,8 @@ class TestPlan:
 class TestEqualToRecomputed:
     @pytest.mark.parametrize("model,form,squarings", MODELS)
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
-    def test_random_scenes(self, model, form, squarings, dtype, monkeypatch):
-        _small_tiles(monkeypatch)  # 35 pixels in tiles of 8, 5 lights in chunks of 2
+    def test_random_scenes(self, model, form, squarings, dtype, small_tiles):
+        small_tiles()  # 35 pixels in tiles of 8, 5 lights in chunks of 2
         rtol = 1e-11 if dtype == torch.float64 else 2e-4
         for seed, (names, two_sided, masked, visible) in enumerate(
                 itertools.product(GRAD_SETS, [False, True], [False, True], [False, True])):
@@ -151,8 +134,8 @@ class TestEqualToRecomputed:
                 assert ((a - c).abs().max() / scale).item() <= rtol, (name, seed)
 
     @pytest.mark.parametrize("model,form,squarings", MODELS[:3])
-    def test_terms_batch_broadcast_and_constant_material(self, model, form, squarings, monkeypatch):
-        _small_tiles(monkeypatch, tile=4, chunk=3)
+    def test_terms_batch_broadcast_and_constant_material(self, model, form, squarings, small_tiles):
+        small_tiles(tile=4, chunk=3)
         # Normals of batch 1 under lights of batch 2, per-batch (not per-pixel) material constants.
         normal, position, camera, lights, material = _scene(3, b=2, per_pixel=False)
         scene = (normal[:1], position[:1], camera, lights, material)
@@ -166,8 +149,8 @@ class TestEqualToRecomputed:
                 assert a.shape == c.shape
                 torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-13)
 
-    def test_module_equals_function(self, monkeypatch):
-        _small_tiles(monkeypatch)
+    def test_module_equals_function(self, small_tiles):
+        small_tiles()
         normal, position, camera, lights, material = _scene(4)
         layer = tp.PhongShading(model="blinn-phong")
         grads = []
@@ -179,8 +162,8 @@ class TestEqualToRecomputed:
 
 class TestGradcheck:
     @pytest.mark.parametrize("model,form,squarings", MODELS)
-    def test_normals_materials_shininess(self, model, form, squarings, monkeypatch):
-        _small_tiles(monkeypatch, tile=3, chunk=2)
+    def test_normals_materials_shininess(self, model, form, squarings, small_tiles):
+        small_tiles(tile=3, chunk=2)
         normal, position, camera, lights, material = _scene(5, b=1, h=2, w=3, m=3)
         mask = torch.tensor([[[[True, False, True], [True, True, True]]]])
         vis = torch.rand(1, 3, 2, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
@@ -194,8 +177,8 @@ class TestGradcheck:
                                                        material.shininess, torch.full((3,), 0.1, dtype=torch.float64))]
         assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
 
-    def test_scalar_shininess(self, monkeypatch):
-        _small_tiles(monkeypatch, tile=2, chunk=1)
+    def test_scalar_shininess(self, small_tiles):
+        small_tiles(tile=2, chunk=1)
         normal, position, camera, lights, material = _scene(6, b=2, h=2, w=2, m=2, kinds=("point",))
 
         def fn(n, shininess):
@@ -229,8 +212,8 @@ class TestDegenerate:
                 assert torch.isfinite(c).all()
                 torch.testing.assert_close(c, a, rtol=1e-11, atol=1e-12)
 
-    def test_huge_normals_and_view_directions(self, monkeypatch):
-        _small_tiles(monkeypatch, tile=4, chunk=2)
+    def test_huge_normals_and_view_directions(self, small_tiles):
+        small_tiles(tile=4, chunk=2)
         normal, position, camera, lights, material = _scene(11, b=2, h=2, w=4, m=3)
         normal = normal.clone()
         normal[0, :, 0, 0] *= 1e30  # divided by the overflow scale before its squared length
@@ -249,12 +232,12 @@ class TestDegenerate:
                     torch.testing.assert_close(c, a, rtol=1e-11, atol=0.0)
 
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
-    def test_short_and_sub_epsilon_normals(self, dtype, monkeypatch):
+    def test_short_and_sub_epsilon_normals(self, dtype, small_tiles):
         # Normals from 1e-3 long down to 1e-10 (float64) or 1e-6 (float32), and at or below eps, where a normal
         # counts as zero: both backwards agree pixel by pixel (their gradients grow as 1 / length), and are exactly
         # 0 below eps. A normal map scaled by 1e-17 in float64 is the case where the carried backward's
         # normalisation, without its gate, passed g / eps (1.26e15) instead.
-        _small_tiles(monkeypatch, tile=4, chunk=2)
+        small_tiles(tile=4, chunk=2)
         eps = torch.finfo(dtype).eps
         short = [1e-3, 1e-5, 1e-7, 1e-10] if dtype == torch.float64 else [1e-3, 1e-4, 1e-5, 1e-6]
         lengths = torch.tensor(short + [0.9 * eps, 0.4 * eps, 1e-17 if dtype == torch.float64 else 1e-9, 1.0],
@@ -301,11 +284,11 @@ class TestDegenerate:
 
 class TestWorkers:
     @pytest.mark.parametrize("grad_names", [("normal", "diffuse"), ("normal", "shininess", "specular")])
-    def test_pool_gradients_plain_and_equal_to_one_thread(self, grad_names, monkeypatch):
+    def test_pool_gradients_plain_and_equal_to_one_thread(self, grad_names, strategy):
         # Tiles run on the worker pool when torch has 2 threads; a worker's grad mode is on by default, so its
         # backward arithmetic must not build graphs (gradients would carry one, and filling the shared
         # gradient buffers from two workers raced).
-        monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1 << 13)  # 12 tiles of 1024 pixels, 2 lights each
+        strategy(tile_elements=1 << 13)  # 12 tiles of 1024 pixels, 2 lights each
         threads = torch.get_num_threads()
         normal, position, camera, lights, material = _scene(12, dtype=torch.float32, b=4, h=96, w=128, m=2)
         results = {}

@@ -16,7 +16,7 @@ from conftest import grad_tol, tol
 from reference import reference_shade
 
 import torchphong as tp
-import torchphong._execution as execution
+from torchphong._execution import Mode
 from torchphong._safe_math import safe_normalize, safe_normalize_vjp
 from torchphong.reflection import coordinate_scale
 from torchphong.testing import random_gbuffer, random_lights, random_material
@@ -36,11 +36,6 @@ def _unit(t: torch.Tensor, dim: int = 1) -> torch.Tensor:
 def _directional(dtype, b=1):
     direction = torch.tensor([[[0.3, -0.4, 1.0, 0.0], [-0.6, 0.2, 0.7, 0.0]]], dtype=dtype).expand(b, 2, 4)
     return tp.Lights(direction, torch.ones(b, 2, 3, dtype=dtype), torch.ones(b, 2, 3, dtype=dtype))
-
-
-def _recomputing(monkeypatch):
-    """Select the recomputing backward for every call (as test_carried_jacobians does)."""
-    monkeypatch.setattr(execution, "_carried_jacobians", lambda *args: None)
 
 
 class TestShortNormals:
@@ -92,7 +87,7 @@ class TestShortNormals:
                                    **tol(dtype))
         assert out[0, 0, 0, -2] > 0.5
 
-    def test_gradcheck_both_backwards(self, monkeypatch):
+    def test_gradcheck_both_backwards(self, plans):
         # float64 gradcheck at normals of length 1e-8 and 1e-12 (and one below eps, whose gradient is 0): the
         # normal is a unit map times the length, so that gradcheck's perturbation is relative to it.
         dtype = torch.float64
@@ -107,18 +102,16 @@ class TestShortNormals:
             return tp.shade(n * lengths, p, camera, lights, material, two_sided=True)
 
         shininess = torch.tensor(5.0, dtype=dtype)
-        calls = []
-        real = execution._carried_grads
-        monkeypatch.setattr(execution, "_carried_grads", lambda *a: calls.append(1) or real(*a))
         # Normals and shininess only: the carried backward.
         carried = [unit.clone().requires_grad_(), position, shininess.clone().requires_grad_()]
         assert torch.autograd.gradcheck(fn, carried, eps=1e-6, atol=1e-6, rtol=1e-5)
-        assert calls
+        assert Mode.TILES_CARRYING in {p.mode for p in plans}
         # With the points too: the recomputing backward.
-        calls.clear()
+        plans.clear()
         recomputed = [unit.clone().requires_grad_(), position.clone().requires_grad_(), shininess]
         assert torch.autograd.gradcheck(fn, recomputed, eps=1e-6, atol=1e-6, rtol=1e-5)
-        assert not calls
+        assert Mode.TILES_RECOMPUTING in {p.mode for p in plans}
+        assert Mode.TILES_CARRYING not in {p.mode for p in plans}
         n = unit.clone().requires_grad_()
         (g,) = torch.autograd.grad(fn(n, position, shininess).sum(), n)
         assert torch.equal(g[..., 2], torch.zeros_like(g[..., 2])) and (g[..., [0, 1, 3]].abs().sum(1) > 0).all()

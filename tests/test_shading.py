@@ -12,7 +12,8 @@ from reference import reference_shade
 import torchphong as tp
 
 FAST_FORMS = [("phong-fast", f, n) for f in tp.LAMBDA_FORMS for n in (0, 3, 5)]
-MODEL_CASES = [("phong", "dot", 3), ("blinn-phong", "dot", 3), *FAST_FORMS]
+# Every model of tp.MODELS, with every lambda form and several squarings for the fast approximation.
+MODEL_CASES = [case for m in tp.MODELS for case in (FAST_FORMS if m == "phong-fast" else [(m, "dot", 3)])]
 MODEL_IDS = [f"{m}-{f}-{n}" for m, f, n in MODEL_CASES]
 
 
@@ -59,15 +60,6 @@ def _shade_args(v, lights):
 
 def _shade_kwargs(v):
     return {k: v[k] for k in ("ambient_light", "background") if k in v}
-
-
-def _small_tiles(monkeypatch, tile, chunk):
-    """Make the eager path cut ``tile`` pixels per tile and ``chunk`` lights per chunk."""
-    import torchphong._execution as execution
-
-    monkeypatch.setattr(execution, "_LIGHT_CHUNK", chunk)
-    monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", tile)
-    monkeypatch.setattr(execution, "_TILE_ELEMENTS", 1)
 
 
 class TestShade:
@@ -393,7 +385,7 @@ class TestShade:
                                    bg[:, None, None].expand(2, 3, 4, 3)[~mask[:, 0].cpu()].to(device), rtol=0, atol=0)
 
     @pytest.mark.parametrize("split", [False, True], ids=["image", "terms"])
-    def test_tiles_and_light_chunks_equal_one_pass(self, device, monkeypatch, split):
+    def test_tiles_and_light_chunks_equal_one_pass(self, device, small_tiles, split):
         # Every differentiable input is a leaf: per-pixel ones (whose gradients tiles write slice by slice), a
         # batch-1 position, pixel-constant materials, the camera and every light field (summed over tiles).
         n, p = random_gbuffer(2, 8, 9, device=device)
@@ -421,7 +413,7 @@ class TestShade:
 
         whole = run()
         # 7 lights in chunks of 2 over tiles of 5 pixels: every boundary is crossed.
-        _small_tiles(monkeypatch, tile=5, chunk=2)
+        small_tiles(tile=5, chunk=2)
         import torchphong._execution as execution
 
         assert execution._tiling(2, 72, 7) == (5, 2)
@@ -438,10 +430,10 @@ class TestShade:
     @pytest.mark.parametrize("model,form", [("phong", "dot"), ("blinn-phong", "dot"), ("phong-fast", "cross"),
                                             ("phong-fast", "difference")])
     @pytest.mark.parametrize("split", [False, True], ids=["image", "terms"])
-    def test_gradcheck_every_input_through_tiles(self, model, form, split, monkeypatch):
+    def test_gradcheck_every_input_through_tiles(self, model, form, split, small_tiles):
         # The eager backward recomputes tile by tile and light chunk by chunk: gradcheck it with every
         # differentiable input as a leaf, over 4 pixel tiles and 3 light chunks (fast mode keeps it cheap).
-        _small_tiles(monkeypatch, tile=4, chunk=2)
+        small_tiles(tile=4, chunk=2)
         n, p = random_gbuffer(2, 3, 5, seed=40)
         lights = random_lights(2, 5, seed=41)
         mat = random_material(2, 3, 5, seed=42, max_shininess=8.0)
@@ -463,10 +455,10 @@ class TestShade:
         inputs = [values[k].clone().requires_grad_() for k in names]
         assert torch.autograd.gradcheck(run, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
-    def test_gradient_penalty_with_one_input_requiring_grad(self, monkeypatch):
+    def test_gradient_penalty_with_one_input_requiring_grad(self, small_tiles):
         # create_graph=True with only the normals requiring grad: the gradient must itself carry a graph, and its
         # own derivative must match finite differences of the first derivative.
-        _small_tiles(monkeypatch, tile=3, chunk=1)
+        small_tiles(tile=3, chunk=1)
         n, p = random_gbuffer(1, 2, 3, seed=60)
         lights, mat = random_lights(1, 2, seed=61), random_material(1, 2, 3, seed=62, max_shininess=8.0)
         cam = torch.tensor([0.1, 0.0, 4.0], dtype=torch.float64)
@@ -537,13 +529,9 @@ class TestEmpty:
                 assert tp.shade(normal, position, cam, lights, mat, model=model).shape == (b, 3, h, w)
             normal.grad = kd.grad = None
 
-    def test_empty_batch_with_tiles(self, monkeypatch):
+    def test_empty_batch_with_tiles(self, strategy):
         # Tiles and light chunks smaller than the call: the plan must not divide by the empty batch.
-        import torchphong._execution as execution
-
-        monkeypatch.setattr(execution, "_TILE_ELEMENTS", 64)
-        monkeypatch.setattr(execution, "_MIN_TILE_PIXELS", 4)
-        monkeypatch.setattr(execution, "_LIGHT_CHUNK", 2)
+        strategy(tile_elements=64, min_tile_pixels=4, light_chunk=2)
         for b in (0, 2):
             normal, position = random_gbuffer(b, 8, 9) if b else (torch.zeros(0, 3, 8, 9, dtype=torch.float64),) * 2
             normal = normal.clone().requires_grad_()
@@ -613,10 +601,10 @@ class TestGradients:
     @pytest.mark.parametrize("model,form", [("phong", "dot"), ("blinn-phong", "dot"), ("phong-fast", "dot"),
                                             ("phong-fast", "difference"), ("phong-fast", "cross")])
     @pytest.mark.parametrize("kinds", [("point",), ("directional",), ("spot",)])
-    def test_gradgradcheck(self, model, form, kinds, monkeypatch):
+    def test_gradgradcheck(self, model, form, kinds, small_tiles):
         # Second derivatives w.r.t. normals, materials, shininess, light intensities and the camera, through the
         # eager path with tiles and light chunks (its recomputing backward must be differentiable itself).
-        _small_tiles(monkeypatch, tile=2, chunk=1)
+        small_tiles(tile=2, chunk=1)
         n, p = random_gbuffer(1, 2, 2, seed=64)
         lights = random_lights(1, 2, kinds=kinds, seed=65)
         mat = random_material(1, 2, 2, seed=66, max_shininess=8.0)
@@ -1089,7 +1077,7 @@ class TestException:
         import torchphong.shading as shading
 
         called = []
-        monkeypatch.setattr(shading, "_render", lambda *a, **k: called.append(1))
+        monkeypatch.setattr(shading, "render_call", lambda *a, **k: called.append(1))
         n, p, cam, lights, mat = self._args()
         with pytest.raises(ValueError):
             tp.shade(n, p, cam, lights, mat, mask=torch.ones(1, 1, 9, 9))
@@ -1227,9 +1215,9 @@ def _visibility(b, m, h, w, seed, zeros=0.3):
 class TestVisibility:
     @pytest.mark.parametrize("model", tp.MODELS)
     @pytest.mark.parametrize("tiled", [False, True], ids=["one-pass", "tiles"])
-    def test_reference(self, model, tiled, monkeypatch):
+    def test_reference(self, model, tiled, small_tiles):
         if tiled:
-            _small_tiles(monkeypatch, tile=5, chunk=2)  # 12 pixels in 3 tiles, 5 lights in 3 chunks
+            small_tiles(tile=5, chunk=2)  # 12 pixels in 3 tiles, 5 lights in 3 chunks
         n, p = random_gbuffer(2, 3, 4, seed=70)
         lights = random_lights(2, 5, seed=71)
         mat = random_material(2, 3, 4, seed=72)
@@ -1251,9 +1239,9 @@ class TestVisibility:
                            plain)
 
     @pytest.mark.parametrize("tiled", [False, True], ids=["one-pass", "tiles"])
-    def test_shadowed_from_every_light_is_ambient_plus_emission(self, tiled, monkeypatch):
+    def test_shadowed_from_every_light_is_ambient_plus_emission(self, tiled, small_tiles):
         if tiled:
-            _small_tiles(monkeypatch, tile=3, chunk=2)
+            small_tiles(tile=3, chunk=2)
         n, p = random_gbuffer(2, 3, 4, seed=78)
         lights = random_lights(2, 5, seed=79)  # with ambient intensities and attenuation: those stay unshadowed
         mat = random_material(2, 3, 4, seed=80)
@@ -1272,9 +1260,9 @@ class TestVisibility:
         assert torch.equal(shadowed.specular[:, :, 1], torch.zeros_like(shadowed.specular[:, :, 1]))
 
     @pytest.mark.parametrize("model", tp.MODELS)
-    def test_gradcheck_through_tiles_and_chunks(self, model, monkeypatch):
+    def test_gradcheck_through_tiles_and_chunks(self, model, small_tiles):
         # Visibility is cut by pixel tiles on its last axis and by light chunks on axis 1: 4 tiles, 3 chunks.
-        _small_tiles(monkeypatch, tile=4, chunk=2)
+        small_tiles(tile=4, chunk=2)
         n, p = random_gbuffer(2, 3, 5, seed=82)
         lights = random_lights(2, 5, seed=83)
         mat = random_material(2, 3, 5, seed=84, max_shininess=8.0)
@@ -1296,17 +1284,18 @@ class TestVisibility:
 
         assert torch.autograd.gradcheck(terms, (vis,), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
-    def test_batch_of_one_gradient_sums_over_batch(self, monkeypatch):
-        _small_tiles(monkeypatch, tile=4, chunk=2)
+    def test_batch_of_one_gradient_sums_over_batch(self):
+        import torchphong._execution as execution
+
         n, p = random_gbuffer(3, 3, 5, seed=86)
         lights, mat = random_lights(1, 3, seed=87), random_material(1, 3, 5, seed=88)
         cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
         vis = _visibility(1, 3, 3, 5, seed=89).requires_grad_()
-        out = tp.shade(n, p, cam, lights, mat, visibility=vis)
-        assert out.shape == (3, 3, 3, 5)
-        weight = torch.rand(out.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-        (g,) = torch.autograd.grad((out * weight).sum(), vis)
-        monkeypatch.undo()
+        with execution.overridden(light_chunk=2, min_tile_pixels=4, tile_elements=1):
+            out = tp.shade(n, p, cam, lights, mat, visibility=vis)
+            assert out.shape == (3, 3, 3, 5)
+            weight = torch.rand(out.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+            (g,) = torch.autograd.grad((out * weight).sum(), vis)
         vis2 = vis.detach().clone().requires_grad_()
         (g2,) = torch.autograd.grad((tp.shade(n, p, cam, lights, mat, visibility=vis2) * weight).sum(), vis2)
         torch.testing.assert_close(g, g2, **grad_tol(torch.float64))

@@ -43,22 +43,23 @@ class TestThreadPool:
             for count in (2, 3):
                 torch.set_num_threads(count)
                 spans = [(i, i + 1) for i in range(2 * count)]
-                counts = execution._map_tiles(lambda start, stop: torch.get_num_threads(), spans, True)
+                counts = execution._map_tiles(lambda start, stop: torch.get_num_threads(), spans,
+                                              execution._pool_threads())
                 assert counts == [1] * len(spans)
                 assert torch.get_num_threads() == count
         finally:
             torch.set_num_threads(threads)
 
-    def test_pools_kept_per_count(self, monkeypatch):
-        # Alternating counts reuse their pools; past _MAX_POOLS the least recently used is shut down.
-        monkeypatch.setattr(execution, "_MAX_POOLS", 2)
+    def test_pools_kept_per_count(self, strategy):
+        # Alternating counts reuse their pools; past Limits.max_pools the least recently used is shut down.
+        strategy(max_pools=2)
         threads = torch.get_num_threads()
         spans = [(i, i + 1) for i in range(6)]
         seen = {}
         try:
             for count in (2, 3, 2, 3, 4):
                 torch.set_num_threads(count)
-                assert execution._map_tiles(lambda start, stop: start, spans, True) == list(range(6))
+                assert execution._map_tiles(lambda start, stop: start, spans, count) == list(range(6))
                 assert seen.setdefault(count, execution._pools[count]) is execution._pools[count]
         finally:
             torch.set_num_threads(threads)
@@ -70,7 +71,7 @@ class TestThreadPool:
         try:
             torch.set_num_threads(2)
             spans = [(i, i + 1) for i in range(7)]
-            assert execution._map_tiles(lambda start, stop: start, spans, True) == list(range(7))
+            assert execution._map_tiles(lambda start, stop: start, spans, execution._pool_threads()) == list(range(7))
 
             def fail(start: int, stop: int) -> int:
                 if start == 3:
@@ -78,8 +79,8 @@ class TestThreadPool:
                 return start
 
             with pytest.raises(ValueError, match="tile 3"):
-                execution._map_tiles(fail, spans, True)
-            assert execution._map_tiles(lambda start, stop: start, spans, True) == list(range(7))  # still usable
+                execution._map_tiles(fail, spans, execution._pool_threads())
+            assert execution._map_tiles(lambda start, stop: start, spans, 2) == list(range(7))  # still usable
         finally:
             torch.set_num_threads(threads)
 

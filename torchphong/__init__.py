@@ -14,7 +14,7 @@ from .compiled import shade_compiled
 from .gbuffer import GBuffer
 from .lights import Lights
 from .material import Material
-from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingTerms, shade, shade_terms
+from .shading import LAMBDA_FORMS, MODELS, PhongShading, ShadingOptions, ShadingTerms, shade, shade_terms
 
 __version__ = "0.1.0"
 
@@ -27,6 +27,7 @@ __all__ = [
     "shade",
     "shade_terms",
     "shade_compiled",
+    "ShadingOptions",
     "ShadingTerms",
     "PhongShading",
     "MODELS",

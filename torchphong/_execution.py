@@ -1,35 +1,40 @@
-"""How a shading call is executed: the per-tile kernel and the strategies that run it.
+"""How a shading call runs: the plan, the tiling, the CPU tile workers and the autograd Functions.
 
-The maths is in :mod:`torchphong.reflection`; this module only decides how pixels and lights are cut into
-pieces and how gradients are formed. :func:`choose_plan` is the one place that decides, from the entry
-point's explicit request (``compiled``) and from whether the call is being traced (compiled by
-``torch.compile``, exported to ONNX, traced by ``torch.jit``):
+:func:`choose_plan` is the one function that decides. It reads the entry point's request (``compiled``),
+whether the call is traced (compiled by ``torch.compile``, exported to ONNX, traced by ``torch.jit``) or runs
+under a ``torch.func`` transform, which inputs require grad, the device and the sizes, and returns a
+:class:`Plan` whose :class:`Mode` says everything that follows; :func:`execute` dispatches once on it:
 
-- **one pass**: every pixel and every light at once under plain autograd. Traced and exported graphs get it,
-  so that they keep ``B``, ``H``, ``W`` and ``M`` dynamic with nothing unrolled, and so do calls under
-  ``torch.func`` transforms; it is also what the recomputing backward differentiates when a second derivative
-  is asked for.
-- **tiles**: pixel tiles and light chunks small enough that every per-light intermediate stays in cache
-  (``_TILE_ELEMENTS``), so that memory does not grow with ``B * H * W * M``. Without autograd the tiles are
-  written into a preallocated output.
-- **tiles with a recomputing backward** (:class:`_TiledShading`): under autograd, forward keeps no graph;
-  backward recomputes one tile at a time and writes its gradients into full-size buffers, so memory stays
-  flat in ``M``. With ``create_graph=True`` it differentiates one pass instead, so second derivatives are
-  exact.
-- **tiles carrying Jacobians** (``Plan.jacobians``, the same :class:`_TiledShading`): when everything that
-  requires grad is per pixel and reaches the light through N only (normals, materials, shininess), forward
-  also sums over lights the derivatives of the light with respect to N, N.V and alpha
-  (:mod:`torchphong.reflection_partials`), per pixel, so flat in ``M``; backward is then per-pixel arithmetic.
-- **compiled**: the kernel compiled by inductor in its fused form (``Plan.fused``): all lights of a large
-  tile at once, each output channel one sum over lights with the material constants folded in.
+- ``ONE_PASS``: every pixel and every light at once under plain autograd (:func:`~torchphong.kernel.shade_tile`).
+  ONNX export and ``torch.jit`` tracing get it, so that the graph keeps ``B``, ``H``, ``W`` and ``M`` dynamic
+  with nothing unrolled, and so do calls under ``torch.func`` transforms (whose state is per thread and which
+  need no custom ``autograd.Function``) and empty calls.
+- ``TILES``: no input requires grad. Pixel tiles and light chunks small enough that every per-light
+  intermediate stays in cache (``Limits.tile_elements``), written into a preallocated output, on the CPU workers.
+- ``TILES_RECOMPUTING`` (:class:`_RecomputingShading`): forward as ``TILES``, keeping no graph; backward
+  recomputes one tile at a time and writes its gradients into full-size buffers, so memory stays flat in ``M``.
+- ``TILES_CARRYING`` (:class:`_CarryingShading`): everything that requires grad is per pixel and reaches the
+  light through N only (normals, materials, shininess, ambient light, background), and the carried planes fit
+  ``Limits.carry_bytes``. Forward also sums over lights the derivatives of the light with respect to the unit
+  normal and alpha (:func:`~torchphong.kernel.shade_tile_carrying`); backward is per-pixel arithmetic.
+- ``FUSED``: :func:`~torchphong.kernel.fused_tile` under plain autograd (AOTAutograd differentiates it),
+  tiles in series: compiled by inductor here for ``shade_compiled``, or as it is inside the user's own
+  ``torch.compile`` around ``tp.shade``.
+
+Both tiled Functions differentiate one pass with a graph when a second derivative is asked for
+(``create_graph=True``), so that their gradients are themselves differentiable.
+
+:func:`overridden` and :func:`recorded_plans` are the private hooks through which the tests and benchmarks
+change the limits and see the plans taken.
 """
 
 from __future__ import annotations
 
 import contextlib
+import enum
 import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
 from typing import NamedTuple, TypeVar
 
@@ -37,328 +42,98 @@ import torch
 from torch import Tensor
 from torch.utils import _pytree as pytree
 
-from ._safe_math import safe_normalize_vjp
-from .reflection import Surface, attenuation, diffuse_factor, light_geometry, specular_factor, spot_factor, surface
-from .reflection_partials import diffuse_slope, specular_partials
+from .kernel import (
+    Carried,
+    Carry,
+    KernelOptions,
+    LightSums,
+    PixelInputs,
+    SceneInputs,
+    TileSpec,
+    carried_normal_grad,
+    carried_shininess_grad,
+    combine,
+    fused_tile,
+    shade_tile,
+    shade_tile_carrying,
+)
 
-# Work is split into pixel tiles and light chunks so that each per-light intermediate holds at most this many
-# elements (512 KiB in float32). Small intermediates stay in cache and are recycled by the allocator, where
-# image-sized ones cost a fresh page-faulting allocation per op; memory then no longer grows with B*H*W*M.
-_TILE_ELEMENTS = 1 << 17
-# On a GPU the cost is kernel launches, not cache misses: tiles there only bound memory (64 MiB per plane).
-_TILE_ELEMENTS_GPU = 1 << 24
-# The compiled path fuses all per-light work into one loop over pixels: tiles there only bound memory.
-_TILE_ELEMENTS_COMPILED = 1 << 24
-_LIGHT_CHUNK = 8
-# The most memory the forward pass may fill with carried Jacobians and light sums (30 rows per pixel at most;
-# normals and one material map at B=4, 512x512, float32: 21 rows, 84 MiB); above it, backward recomputes the
-# tiles instead.
-_CARRY_BYTES = 1 << 28
-_MIN_TILE_PIXELS = 512
+__all__ = ["Mode", "Plan", "Limits", "choose_plan", "execute", "overridden", "recorded_plans"]
 
 
-class ShadingOptions(NamedTuple):
-    """Everything static about a call: the model, and which optional inputs were given.
+class Limits(NamedTuple):
+    """The sizes that the plan cuts a call by.
 
-    ``attenuated``, ``spots`` and ``light_ambient`` say whether the lights have those fields; when they do
-    not, the fields hold their neutral defaults and their arithmetic is skipped.
+    ``tile_elements``: the most elements of one per-light intermediate on CPU (512 KiB in float32): small
+    intermediates stay in cache and are recycled by the allocator, where image-sized ones cost a fresh
+    page-faulting allocation per op. ``tile_elements_gpu``: the same on a GPU, where the cost is kernel
+    launches, not cache misses, so tiles only bound memory. ``tile_elements_compiled``: the same for the fused
+    kernel, which keeps every per-light value in registers. ``light_chunk``: lights per chunk in the eager
+    kernel. ``min_tile_pixels``: the smallest tile. ``carry_bytes``: the most memory the forward pass may fill
+    with carried derivatives (above it, backward recomputes the tiles; -1: never carry). ``max_pools``: CPU
+    worker pools kept, one per thread count.
     """
 
-    model: str
-    squarings: int
-    lambda_form: str
-    two_sided: bool
-    view_is_direction: bool
-    attenuated: bool
-    spots: bool
-    light_ambient: bool
+    tile_elements: int = 1 << 17
+    tile_elements_gpu: int = 1 << 24
+    tile_elements_compiled: int = 1 << 24
+    light_chunk: int = 8
+    min_tile_pixels: int = 512
+    carry_bytes: int = 1 << 28
+    max_pools: int = 4
 
 
-class LightSet(NamedTuple):
-    """The lights with every default resolved: ``(b, M, 4)``, ``(b, M, 3)`` or ``(b, M)`` tensors."""
-
-    position: Tensor
-    diffuse: Tensor
-    specular: Tensor
-    ambient: Tensor
-    attenuation: Tensor
-    spot_direction: Tensor
-    spot_cos_cutoff: Tensor
-    spot_exponent: Tensor
+_limits = Limits()
+_recorders: list[list[Plan]] = []
 
 
-class PixelInputs(NamedTuple):
-    """Per-pixel inputs in the flat layout ``(b, C, P)``, or ``(b, C, 1)`` when constant over pixels.
-
-    Tiles cut every field along its last axis (unless it is 1). ``view`` is the camera position
-    ``(b, 3, 1)`` or the direction toward the viewer; ``mask`` is bool or ``None`` (every pixel shaded).
-    ``visibility`` ``(b, M, P)`` or ``None`` (every light visible) is per pixel *and* per light: tiles cut its
-    last axis like the other fields, and :func:`_light_sums` cuts its axis 1 with the light chunks.
-    """
-
-    normal: Tensor
-    position: Tensor
-    view: Tensor
-    ambient: Tensor
-    diffuse: Tensor
-    specular: Tensor
-    emission: Tensor
-    shininess: Tensor
-    mask: Tensor | None
-    visibility: Tensor | None = None
+@contextlib.contextmanager
+def overridden(**changes: int) -> Iterator[Limits]:
+    """Run the enclosed calls with some :class:`Limits` changed (a private hook for tests and benchmarks)."""
+    global _limits
+    saved = _limits
+    _limits = saved._replace(**changes)
+    try:
+        yield _limits
+    finally:
+        _limits = saved
 
 
-class SceneInputs(NamedTuple):
-    """Inputs shared by every pixel: the lights, ``ambient_light`` and ``background`` ``(b, 3, 1)``.
-
-    ``scale`` ``(b, 1, 1)`` (detached) is :func:`~torchphong.reflection.coordinate_scale` of the whole call, so
-    that every tile divides its points by the same number.
-    """
-
-    lights: LightSet
-    ambient_light: Tensor
-    background: Tensor
-    scale: Tensor
+@contextlib.contextmanager
+def recorded_plans() -> Iterator[list[Plan]]:
+    """A list that every :class:`Plan` chosen while the block runs is appended to (a private hook for tests)."""
+    plans: list[Plan] = []
+    _recorders.append(plans)
+    try:
+        yield plans
+    finally:
+        _recorders.remove(plans)
 
 
-class Jacobians(NamedTuple):
-    r"""Which per-pixel derivatives a forward pass carries for its backward (:func:`choose_plan` decides).
+class Mode(enum.Enum):
+    """How a call runs (see the module docstring)."""
 
-    The carried rows, each ``(B, 3, P)`` over colour channels: with ``normal``, the diffuse and the specular
-    light with respect to each component of the unit normal before the two-sided flip, through
-    :math:`\hat L\cdot\hat N` and (specular) :math:`\hat N\cdot\hat V` (``3 x 3`` rows each); with
-    ``shininess``, the specular light with respect to :math:`\alpha` (3 rows). ``sums`` says which light sums
-    (ambient, diffuse, specular) are carried: those whose material requires grad.
-    """
+    ONE_PASS = "one pass"
+    TILES = "tiles"
+    TILES_RECOMPUTING = "tiles, recomputing backward"
+    TILES_CARRYING = "tiles carrying derivatives"
+    FUSED = "fused"
 
-    normal: bool
-    shininess: bool
-    sums: tuple[bool, bool, bool]
 
-    @property
-    def rows(self) -> int:
-        return 18 * self.normal + 3 * self.shininess
+Kernel = Callable[[PixelInputs, SceneInputs, KernelOptions, TileSpec], tuple[Tensor, ...]]
 
 
 class Plan(NamedTuple):
-    """How to cut one call: pixels per tile and lights per chunk (``None``: all at once), the kernel form, and
-    the derivatives the forward pass carries (``None``: backward recomputes the tiles)."""
+    """One call's plan: its :class:`Mode`, pixels per tile (``None``: one tile), how the kernel forms a tile,
+    the CPU workers the tiles are shared among (1: the calling thread), what ``TILES_CARRYING`` carries, and the
+    kernel that ``ONE_PASS`` and ``FUSED`` run."""
 
+    mode: Mode
     tile: int | None
-    light_chunk: int | None
-    fused: bool
-    split_terms: bool
-    batch: int
-    jacobians: Jacobians | None = None
-
-
-# ---------------------------------------------------------------------------------------------- the kernel
-def _mix(intensity: Tensor, factor: Tensor) -> Tensor:
-    """Channel mixing over lights: ``(b, M, 3)`` intensities and ``(B, M, P)`` factors to ``(B, 3, P)``."""
-    intensity = intensity.transpose(1, 2)
-    if intensity.shape[0] != factor.shape[0]:
-        # bmm does not broadcast and matmul's broadcasting is far slower: expand the batch of 1 (a view). The
-        # other batch size is the result's, also when it is 0 (an empty batch), which max() would miss.
-        batch = factor.shape[0] if intensity.shape[0] == 1 else intensity.shape[0]
-        intensity, factor = intensity.expand(batch, -1, -1), factor.expand(batch, -1, -1)
-    return torch.bmm(intensity, factor)
-
-
-def _light_factors(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
-                   jacobians: Jacobians | None = None) -> tuple[Tensor | None, Tensor, Tensor, list[Tensor]]:
-    """``(falloff, diffuse, specular, slopes)`` per light and pixel, ``(B, M, P)``; diffuse and specular include
-    the falloff.
-
-    ``falloff`` (attenuation times spot factor) is ``None`` when the lights have neither, i.e. it is 1.
-    ``slopes`` are the derivatives that ``jacobians`` asks for, without the falloff, as
-    :func:`_jacobian_rows` takes them (empty without ``jacobians``).
-    """
-    geometry = light_geometry(lights.position, surf)
-    is_point = lights.position[..., 3:] != 0
-    falloff = None
-    if opts.attenuated:
-        falloff = attenuation(lights.attenuation, geometry, is_point)
-    if opts.spots:
-        spot = spot_factor(geometry, lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent,
-                           is_point)
-        falloff = spot if falloff is None else falloff * spot
-    diffuse = diffuse_factor(geometry.n_dot_l)
-    slopes: list[Tensor] = []
-    if jacobians is None:
-        specular = specular_factor(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess)
-    else:
-        parts = specular_partials(opts.model, opts.squarings, opts.lambda_form, geometry, surf, shininess,
-                                  normal=jacobians.normal, alpha=jacobians.shininess)
-        specular = parts.value
-        if jacobians.normal:
-            # d(L.N)/dN = L / |L|: the scalar slopes are scaled by 1/|L| here, L itself is mixed in later.
-            slopes += [diffuse_slope(geometry.n_dot_l) * geometry.inv_length, parts.d_n_dot_l * geometry.inv_length,
-                       parts.d_n_dot_v, geometry.to_light]
-        if jacobians.shininess:
-            slopes.append(parts.d_shininess)
-    if falloff is not None:
-        diffuse, specular = falloff * diffuse, falloff * specular
-    return falloff, diffuse, specular, slopes
-
-
-def _mix_vectors(intensity: Tensor, factor: Tensor, vector: Tensor) -> Tensor:
-    """``sum_m intensity[m, c] factor[m] vector[m, j]``: ``(b, M, 3)``, ``(B, M, P)``, ``(B, M, 3, P)`` to
-    ``(B, 9, P)``, row ``3 j + c`` (component-major, so that each component's rows line up with a ``(B, 3, P)``
-    colour gradient); one batched product with a block matrix, as :func:`_mix` does for scalars."""
-    b, m = intensity.shape[:2]
-    eye = torch.eye(3, dtype=intensity.dtype, device=intensity.device)
-    blocks = (intensity[:, :, None, None, :] * eye[None, None, :, :, None]).reshape(b, 3 * m, 9)
-    planes = factor[:, :, None] * vector
-    return _mix(blocks, planes.reshape(planes.shape[0], 3 * m, planes.shape[-1]))
-
-
-def _jacobian_rows(lights: LightSet, slopes: list[Tensor], weight: Tensor | None,
-                   jacobians: Jacobians) -> list[Tensor]:
-    """One light chunk's rows of :class:`Jacobians`, ``(B, 9 or 3, P)`` each; ``weight`` ``(B, M, P)`` is the
-    falloff times the visibility (``None``: 1), the factor that the slopes of :func:`_light_factors` leave out."""
-    if weight is not None:
-        slopes = [s if s.dim() == 4 else s * weight for s in slopes]
-    rows = []
-    if jacobians.normal:
-        diffuse, specular, n_dot_v, to_light = slopes[:4]
-        rows += [_mix_vectors(lights.diffuse, diffuse, to_light), _mix_vectors(lights.specular, specular, to_light),
-                 _mix(lights.specular, n_dot_v)]
-    if jacobians.shininess:
-        rows.append(_mix(lights.specular, slopes[-1]))
-    return rows
-
-
-def _light_sums(lights: LightSet, surf: Surface, shininess: Tensor, opts: ShadingOptions,
-                light_chunk: int | None, visibility: Tensor | None = None,
-                jacobians: Jacobians | None = None) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
-    """Ambient, diffuse and specular light summed over lights, each ``(B, 3, P)``, chunk by chunk, and the
-    rows of ``jacobians`` summed the same way (a list of ``(B, 9 or 3, P)``; empty when there are none).
-
-    ``visibility`` ``(b, M, P)`` scales each light's diffuse and specular factors (not its ambient, which is
-    unshadowed as in OpenGL); it is sliced with the chunk, so that only a chunk's planes are ever formed.
-    """
-    num = lights.position.shape[1]
-    starts = [0] if light_chunk is None else list(range(0, num, light_chunk))
-    size = num if light_chunk is None else light_chunk
-    ambient = diffuse = specular = surf.normal.new_zeros(1, 3, 1)
-    rows: list[Tensor] = []
-    for start in starts:
-        chunk = lights if light_chunk is None else LightSet(*(t[:, start:start + size] for t in lights))
-        falloff, dif, spec, slopes = _light_factors(chunk, surf, shininess, opts, jacobians)
-        vis = None
-        if visibility is not None:
-            vis = visibility if light_chunk is None else visibility[:, start:start + size]
-            dif, spec = dif * vis, spec * vis
-        diffuse = diffuse + _mix(chunk.diffuse, dif)
-        specular = specular + _mix(chunk.specular, spec)
-        if opts.light_ambient:
-            # The lights' ambient intensities, attenuated as their direct light is.
-            ambient = ambient + (chunk.ambient.sum(1)[..., None] if falloff is None else _mix(chunk.ambient, falloff))
-        if slopes:
-            weight = falloff if vis is None else (vis if falloff is None else falloff * vis)
-            part = _jacobian_rows(chunk, slopes, weight, jacobians)
-            rows = part if not rows else [r + q for r, q in zip(rows, part)]
-    return ambient, diffuse, specular, rows
-
-
-def _masked(t: Tensor, mask: Tensor | None, fill: Tensor | float) -> Tensor:
-    return t if mask is None else torch.where(mask, t, fill)
-
-
-def shade_tile(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan) -> tuple[Tensor, ...]:
-    """Shade one tile, flat ``(b, C, P_tile)`` inputs to ``(B, 3, P_tile)`` outputs.
-
-    Returns the image with the mask applied (one tensor), or with ``plan.split_terms`` the four masked terms.
-    """
-    surf = _surface(pixels, scene, opts)
-    if plan.fused:
-        return _fused_output(pixels, scene, surf, opts, plan)
-    ambient, diffuse, specular, rows = _light_sums(scene.lights, surf, pixels.shininess, opts, plan.light_chunk,
-                                                   pixels.visibility, plan.jacobians)
-    outs = _combine(pixels, scene, plan, ambient, diffuse, specular)
-    if plan.jacobians is None:
-        return outs
-    # Carried for the backward (see _TiledShading): the light sums the material gradients need, then the
-    # Jacobian rows.
-    shape = (plan.batch, 3, surf.normal.shape[2])
-    sums = [t.expand(shape) for t, kept in zip((ambient, diffuse, specular), plan.jacobians.sums) if kept]
-    if plan.jacobians.normal:
-        rows = [*_unit_normal_rows(rows[:3], surf), *rows[3:]]
-    return (*outs, *sums, *rows)
-
-
-def _unit_normal_rows(rows: list[Tensor], surf: Surface) -> list[Tensor]:
-    """The diffuse and specular rows with respect to the unit normal before the flip, from those with respect
-    to the flipped unit normal N and to N.V: ``N.V`` is ``N . V``, so its rows join the specular ones along V,
-    and the flip (a constant) multiplies both. Backward then needs neither V nor the flip."""
-    by_diffuse, by_specular, by_n_dot_v = rows
-    batch, _, width = by_diffuse.shape
-    by_diffuse, by_specular = by_diffuse.view(batch, 3, 3, width), by_specular.view(batch, 3, 3, width)
-    by_specular.addcmul_(surf.view[:, :, None], by_n_dot_v[:, None])  # (component, channel)
-    if surf.flip is not None:
-        flip = surf.flip[:, None]
-        by_diffuse.mul_(flip)
-        by_specular.mul_(flip)
-    return [by_diffuse.view(batch, 9, width), by_specular.view(batch, 9, width)]
-
-
-def _surface(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions) -> Surface:
-    return surface(pixels.normal, pixels.position, pixels.view, view_is_direction=opts.view_is_direction,
-                   two_sided=opts.two_sided, scale=scene.scale)
-
-
-def _combine(pixels: PixelInputs, scene: SceneInputs, plan: Plan, ambient: Tensor, diffuse: Tensor,
-             specular: Tensor) -> tuple[Tensor, ...]:
-    """The material times the light sums ``(B, 3, P)``, masked: the image, or with ``plan.split_terms`` the
-    four terms."""
-    shape = (plan.batch, 3, pixels.normal.shape[2])
-    terms = (pixels.ambient * (scene.ambient_light + ambient), pixels.diffuse * diffuse,
-             pixels.specular * specular, pixels.emission)
-    if plan.split_terms:
-        return tuple(_masked(t.expand(shape), pixels.mask, 0.0) for t in terms)
-    image = (terms[3] + terms[0] + terms[1] + terms[2]).expand(shape)
-    return (_masked(image, pixels.mask, scene.background),)
-
-
-def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: ShadingOptions,
-                  plan: Plan) -> tuple[Tensor, ...]:
-    """The compiled form of the light sums and the material: all lights at once, one channel at a time.
-
-    Each output channel is one sum over lights of ``kd_c i_d f_d + ks_c i_s f_s (+ ka_c i_a f)``: the compiler
-    then emits one loop over pixels that computes each per-light factor once, keeps it in registers for the
-    three channel sums and writes the output, where a ``(B, 3, M) @ (B, M, P)`` mix would make it store the
-    factors or compute them once per channel.
-    """
-    lights = scene.lights
-    falloff, dif_f, spec_f, _ = _light_factors(lights, surf, pixels.shininess, opts)
-    if pixels.visibility is not None:
-        # Direct light only: ``falloff`` (the lights' ambient) stays unshadowed.
-        dif_f, spec_f = dif_f * pixels.visibility, spec_f * pixels.visibility
-    shape = (plan.batch, 1, surf.normal.shape[2])
-
-    def channel(t: Tensor, c: int) -> Tensor:
-        return t if t.shape[1] == 1 else t[:, c:c + 1]  # grey constants are (b, 1, 1)
-
-    def light_sum(intensity: Tensor, c: int, factor: Tensor | None) -> Tensor:
-        i = intensity[:, :, c, None]  # (b, M, 1)
-        return (i if factor is None else i * factor).sum(1, keepdim=True)
-
-    parts = []
-    for c in range(3):
-        ka, kd, ks, ke = (channel(t, c) for t in (pixels.ambient, pixels.diffuse, pixels.specular, pixels.emission))
-        ambient = channel(scene.ambient_light, c)
-        if opts.light_ambient:
-            ambient = ambient + light_sum(lights.ambient, c, falloff)
-        if plan.split_terms:
-            terms = (ka * ambient, kd * light_sum(lights.diffuse, c, dif_f), ks * light_sum(lights.specular, c, spec_f),
-                     ke)
-            parts.append(tuple(_masked(t.expand(shape), pixels.mask, 0.0) for t in terms))
-            continue
-        total = (kd * (lights.diffuse[:, :, c, None] * dif_f) + ks * (lights.specular[:, :, c, None] * spec_f)).sum(
-            1, keepdim=True)
-        image = (ke + ka * ambient + total).expand(shape)
-        parts.append((_masked(image, pixels.mask, channel(scene.background, c)),))
-    return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(len(parts[0])))
+    spec: TileSpec
+    threads: int = 1
+    carry: Carry | None = None
+    kernel: Kernel = shade_tile
 
 
 # ---------------------------------------------------------------------------------------------- tile workers
@@ -370,9 +145,8 @@ def _fused_output(pixels: PixelInputs, scene: SceneInputs, surf: Surface, opts: 
 # covers ~1e5 elements, so the GIL is rarely contended).
 _T = TypeVar("_T")
 # One pool per thread count, so that threads at different counts share none and alternating counts rebuild
-# nothing; the least recently used is shut down beyond _MAX_POOLS. Work is submitted under the lock: a pool
-# is shut down only under it too, and a shut-down pool still runs what was queued before.
-_MAX_POOLS = 4
+# nothing; the least recently used is shut down beyond ``Limits.max_pools``. Work is submitted under the lock: a
+# pool is shut down only under it too, and a shut-down pool still runs what was queued before.
 _pools: dict[int, ThreadPoolExecutor] = {}
 _pool_lock = threading.Lock()
 _worker = threading.local()
@@ -404,7 +178,7 @@ def _pool_for(threads: int) -> ThreadPoolExecutor:
         # torch.set_num_threads also records the count that threads started later inherit; the workers
         # set it to 1, so set it back to the caller's count (the caller's own count is unchanged).
         torch.set_num_threads(threads)
-        while len(_pools) >= _MAX_POOLS:
+        while len(_pools) >= _limits.max_pools:
             _pools.pop(next(iter(_pools))).shutdown(wait=False)
     _pools[threads] = pool  # re-inserted last: the dict's order is the order of last use
     return pool
@@ -420,10 +194,10 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pool)
 
 
-def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], on_cpu: bool) -> list[_T]:
-    """``[fn(start, stop) for each span]``, in order; on CPU on the worker pool when there are several tiles."""
-    threads = _pool_threads() if on_cpu and len(spans) > 1 else 1
-    if threads == 1:
+def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], threads: int) -> list[_T]:
+    """``[fn(start, stop) for each span]``, in order; on the pool of ``threads`` workers when that is over 1 and
+    there are several spans (the pool is started at its first use, never while planning)."""
+    if threads <= 1 or len(spans) <= 1:
         return [fn(start, stop) for start, stop in spans]
     with _pool_lock:
         pool = _pool_for(threads)
@@ -436,109 +210,135 @@ def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], o
         wait(futures)
 
 
-def _balanced(tile: int | None, pixels: int, on_cpu: bool) -> int | None:
-    """The tile size cut so that the tiles split evenly over the CPU workers (at most ``tile`` pixels each)."""
-    if tile is None or not on_cpu:
-        return tile
-    workers = _pool_threads()
-    count = -(-pixels // tile)
-    count = -(-count // workers) * workers
-    return -(-pixels // count)
-
-
-# ---------------------------------------------------------------------------------------------- strategies
-def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False,
-            compiled: bool = False) -> tuple[int | None, int | None]:
-    """``(pixels per tile, lights per chunk)``; ``None`` for all of them in one go.
-
-    ``compiled``: tiles for the compiled kernel, which takes all lights of a larger tile at once.
-    """
-    if compiled:
-        tile = _TILE_ELEMENTS_COMPILED // max(batch * num_lights, 1)
-        return (None if tile >= pixels else tile), None
-    chunk = max(1, min(num_lights, _LIGHT_CHUNK))
-    tile = max(_MIN_TILE_PIXELS, (_TILE_ELEMENTS_GPU if on_gpu else _TILE_ELEMENTS) // max(batch * chunk, 1))
-    return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
-
-
+# ---------------------------------------------------------------------------------------------- the plan
 def _traced() -> bool:
     return torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
 
 
 def _transformed(leaves: list[Tensor | None]) -> bool:
-    """Whether the call runs under a ``torch.func`` transform (``grad``, ``vmap``, ``jvp``, ``jacrev``...).
-
-    Its tensors are then functorch wrappers: the transform's state is per thread (the tile workers would not
-    see it), and a ``torch.autograd.Function`` needs rules that transforms can use. Such calls run as one pass of
-    plain torch ops on the calling thread, which every transform differentiates and batches as it is.
-    ``leaves``: ``pytree.tree_leaves((pixels, scene))``.
-    """
+    """Whether the call runs under a ``torch.func`` transform (``grad``, ``vmap``, ``jvp``, ``jacrev``...): its
+    tensors are then functorch wrappers. ``leaves``: ``pytree.tree_leaves((pixels, scene))``."""
     wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
     return wrapped is not None and any(t is not None and wrapped(t) for t in leaves)
 
 
+def _requires_grad(t: Tensor | None) -> bool:
+    return t is not None and t.requires_grad
+
+
 def choose_plan(pixels: PixelInputs, scene: SceneInputs, batch: int, split_terms: bool, compiled: bool) -> Plan:
-    """The one place that decides how a call runs (see the module docstring)."""
+    """The one place that decides how a call runs (see the module docstring); starts no threads."""
+    plan = _choose(pixels, scene, TileSpec(None, split_terms, batch), compiled)
+    for plans in _recorders:
+        plans.append(plan)
+    return plan
+
+
+def _choose(pixels: PixelInputs, scene: SceneInputs, spec: TileSpec, compiled: bool) -> Plan:
     if _traced():
         # One tile and one chunk: the traced graph keeps B, H, W and M dynamic, with no loop unrolled into it.
         # Under torch.compile (the user's own, around tp.shade) the fused form lets inductor fuse the lights.
-        return Plan(None, None, torch.compiler.is_compiling(), split_terms, batch)
+        if torch.compiler.is_compiling():
+            return Plan(Mode.FUSED, None, spec, kernel=fused_tile)
+        return Plan(Mode.ONE_PASS, None, spec)
     leaves = pytree.tree_leaves((pixels, scene))
     if _transformed(leaves):
-        return Plan(None, None, False, split_terms, batch)
-    num_pixels, num_lights = pixels.normal.shape[2], scene.lights.position.shape[1]
+        return Plan(Mode.ONE_PASS, None, spec)
+    batch, num_pixels, num_lights = spec.batch, pixels.normal.shape[2], scene.lights.position.shape[1]
+    if compiled:
+        tile = _limits.tile_elements_compiled // max(batch * num_lights, 1)
+        return Plan(Mode.FUSED, None if tile >= num_pixels else tile, spec, kernel=_compiled_fused_tile)
     if batch * num_pixels == 0:
         # An empty batch or image: one empty tile (the tile arithmetic below would divide by zero counts).
-        return Plan(None, None, compiled, split_terms, batch)
+        return Plan(Mode.ONE_PASS, None, spec)
     on_cpu = pixels.normal.device.type == "cpu"
-    tile, chunk = _tiling(batch, num_pixels, num_lights, not on_cpu, compiled=compiled)
-    if compiled:
-        return Plan(tile, chunk, compiled, split_terms, batch)
-    return Plan(_balanced(tile, num_pixels, on_cpu), chunk, compiled, split_terms, batch,
-                _carried_jacobians(pixels, scene, batch, leaves))
+    tile, chunk = _tiling(batch, num_pixels, num_lights, on_gpu=not on_cpu)
+    threads = _pool_threads() if on_cpu and tile is not None else 1
+    tiled = Plan(Mode.TILES, _balanced(tile, num_pixels, threads), spec._replace(light_chunk=chunk), threads)
+    if not torch.is_grad_enabled() or not any(_requires_grad(t) for t in leaves):
+        return tiled
+    carry = _carry(pixels, scene, batch)
+    if carry is None:
+        return tiled._replace(mode=Mode.TILES_RECOMPUTING)
+    return tiled._replace(mode=Mode.TILES_CARRYING, carry=carry)
 
 
-def _carried_jacobians(pixels: PixelInputs, scene: SceneInputs, batch: int,
-                       leaves: list[Tensor | None]) -> Jacobians | None:
-    """The derivatives the eager forward carries under autograd, or ``None`` for the recomputing backward.
+def _tiling(batch: int, pixels: int, num_lights: int, on_gpu: bool = False) -> tuple[int | None, int | None]:
+    """``(pixels per tile, lights per chunk)`` of the eager kernel; ``None`` for all of them in one go."""
+    chunk = max(1, min(num_lights, _limits.light_chunk))
+    elements = _limits.tile_elements_gpu if on_gpu else _limits.tile_elements
+    tile = max(_limits.min_tile_pixels, elements // max(batch * chunk, 1))
+    return (None if tile >= pixels else tile), (None if chunk >= num_lights else chunk)
 
-    Carrying them is possible when everything that requires grad is per pixel and enters the light sums only
+
+def _balanced(tile: int | None, pixels: int, threads: int) -> int | None:
+    """The tile size cut so that the tiles split evenly over ``threads`` workers (at most ``tile`` pixels each)."""
+    if tile is None or threads <= 1:
+        return tile
+    count = -(-pixels // tile)
+    count = -(-count // threads) * threads
+    return -(-pixels // count)
+
+
+def _carry(pixels: PixelInputs, scene: SceneInputs, batch: int) -> Carry | None:
+    """What the forward carries under autograd, or ``None`` for the recomputing backward.
+
+    Carrying is possible when everything that requires grad is per pixel and enters the light sums only
     through N, or not at all: the normals, the material maps and shininess, the ambient light and the background.
-    Then backward is per-pixel arithmetic only. Points, the camera, the lights and visibility enter each light's
-    geometry: their gradients recompute the tiles. So do calls whose carried rows would exceed ``_CARRY_BYTES``.
+    Points, the camera, the lights and visibility enter each light's geometry: their gradients recompute the
+    tiles. So do calls whose carried planes would exceed ``Limits.carry_bytes``.
     """
-    def grad(t: Tensor | None) -> bool:
-        return t is not None and t.requires_grad
-
-    if not torch.is_grad_enabled() or not any(grad(t) for t in leaves):
-        return None
     per_light = (pixels.position, pixels.view, pixels.visibility, scene.scale, *scene.lights)
-    if any(grad(t) for t in per_light):
+    if any(_requires_grad(t) for t in per_light):
         return None
-    jacobians = Jacobians(normal=grad(pixels.normal), shininess=grad(pixels.shininess),
-                          sums=(grad(pixels.ambient), grad(pixels.diffuse), grad(pixels.specular)))
-    rows = jacobians.rows + 3 * sum(jacobians.sums)
-    if rows * batch * pixels.normal.shape[2] * pixels.normal.element_size() > _CARRY_BYTES:
+    carry = Carry(normal=_requires_grad(pixels.normal), shininess=_requires_grad(pixels.shininess),
+                  sums=(_requires_grad(pixels.ambient), _requires_grad(pixels.diffuse),
+                        _requires_grad(pixels.specular)))
+    if carry.planes * batch * pixels.normal.shape[2] * pixels.normal.element_size() > _limits.carry_bytes:
         return None
-    return jacobians
+    return carry
 
 
-Kernel = Callable[[PixelInputs, SceneInputs, ShadingOptions, Plan], tuple[Tensor, ...]]
+# ---------------------------------------------------------------------------------------------- the compiled kernel
+# Inductor copies a pointwise value into its own buffer when several consumers read it and it costs more than
+# about 30 ops: the per-light factors would then make a round trip through memory for each channel's sum.
+# Raised, every per-light value stays in registers within the one loop over pixels that writes the output
+# (the kernel writes squares as square(): with everything inlined, x * x would evaluate x twice, 2^n times
+# after n squarings, and compilation would take minutes).
+_INDUCTOR_OPTIONS = {"realize_opcount_threshold": 10_000, "realize_reads_threshold": 100,
+                     "realize_acc_reads_threshold": 100}
+# Each combination of model options, of optional inputs given or not, of grad mode and of sizes 1 (which
+# torch specialises) is a graph of its own: far more than dynamo's default limit of 8 per function.
+_RECOMPILE_LIMIT = 256
+_compiled = None
 
 
-def execute(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan,
-            kernel: Kernel = shade_tile) -> tuple[Tensor, ...]:
-    """Run ``kernel`` as ``plan`` says; returns flat ``(B, 3, P)`` outputs (one image, or four terms).
+def _compile_config():
+    return torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT,
+                                      accumulated_recompile_limit=4 * _RECOMPILE_LIMIT)
 
-    The eager kernel under autograd goes through :class:`_TiledShading` (carried or recomputing backward, as
-    ``plan.jacobians`` says); a compiled kernel's graph is differentiated by AOTAutograd, whose partitioner
-    already recomputes the cheap per-light values, and traced or transformed calls by plain autograd.
-    """
-    leaves = pytree.tree_leaves((pixels, scene))  # tensors, and None for an absent mask
-    grads = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in leaves)
-    if grads and kernel is shade_tile and not _traced() and not _transformed(leaves):
-        return _TiledShading.apply((pixels, scene), opts, plan, *leaves)
-    return _run_tiles(pixels, scene, opts, plan, kernel)
+
+def _compiled_fused_tile(*args) -> tuple[Tensor, ...]:
+    """:func:`~torchphong.kernel.fused_tile` compiled by inductor (once per process, with dynamic shapes)."""
+    global _compiled
+    # Patched at creation and around each call (the limits are read when a call compiles).
+    with _compile_config():
+        if _compiled is None:
+            _compiled = torch.compile(fused_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
+        return _compiled(*args)
+
+
+# ---------------------------------------------------------------------------------------------- running a plan
+def execute(pixels: PixelInputs, scene: SceneInputs, opts: KernelOptions, plan: Plan) -> tuple[Tensor, ...]:
+    """Run ``plan``; returns flat ``(B, 3, P)`` outputs (one image, or four terms)."""
+    if plan.mode is Mode.TILES_CARRYING:
+        return _CarryingShading.apply((pixels, scene), opts, plan, *pytree.tree_leaves((pixels, scene)))
+    if plan.mode is Mode.TILES_RECOMPUTING:
+        return _RecomputingShading.apply((pixels, scene), opts, plan, *pytree.tree_leaves((pixels, scene)))
+    if plan.mode is Mode.TILES:
+        return _run_tiles(pixels, scene, opts, plan, shade_tile, graph=False)[0]
+    # ONE_PASS and FUSED: the kernel under the caller's autograd, tiles (if any) in series.
+    return _run_tiles(pixels, scene, opts, plan, plan.kernel, graph=True)[0]
 
 
 def _pixel_slice(pixels: PixelInputs, start: int, stop: int) -> PixelInputs:
@@ -549,81 +349,142 @@ def _spans(pixels: int, tile: int | None) -> list[tuple[int, int]]:
     return [(s, min(s + tile, pixels)) for s in range(0, pixels, tile)] if tile else [(0, pixels)]
 
 
-def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan,
-               kernel: Kernel) -> tuple[Tensor, ...]:
-    """Run ``kernel`` over the tiles, writing each into preallocated outputs (a single tile is returned as is).
+def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: KernelOptions, plan: Plan, kernel: Callable,
+               graph: bool) -> tuple[tuple[Tensor, ...], dict[int, Carried]]:
+    """Run ``kernel`` over the plan's tiles, writing each tile's outputs into preallocated full-size outputs (a
+    single tile is returned as it is); with ``graph`` under the caller's grad mode on the calling thread, else
+    without autograd on ``plan.threads`` workers.
 
-    Without autograd (the caller is under ``no_grad``) the eager kernel's tiles run on the CPU workers; a
-    compiled kernel or a graph being built stays on the calling thread.
+    ``kernel`` returns a tile's outputs, or (for :func:`~torchphong.kernel.shade_tile_carrying`) its outputs and
+    its :class:`~torchphong.kernel.Carried`, which are returned as they are, by tile start (copying them into
+    full-size buffers would cost a pass over memory that the backward reads once).
     """
-    return _run_tiles_carrying(pixels, scene, opts, plan, kernel, 0)[0]
-
-
-def _run_tiles_carrying(pixels: PixelInputs, scene: SceneInputs, opts: ShadingOptions, plan: Plan, kernel: Kernel,
-                        outputs: int) -> tuple[tuple[Tensor, ...], dict[int, tuple[Tensor, ...]]]:
-    """:func:`_run_tiles`, where only the first ``outputs`` of each tile's results (0: all) are written into the
-    full-size outputs; the others are returned as they are, by tile start (the carried Jacobians: copying them
-    into full-size buffers would cost a pass over memory that the backward reads once)."""
     num_pixels = pixels.normal.shape[2]
     spans = _spans(num_pixels, plan.tile)
-    if len(spans) == 1:
-        part = kernel(pixels, scene, opts, plan)
-        return (part, {}) if not outputs else (part[:outputs], {0: part[outputs:]})
-    parallel = kernel is shade_tile and not torch.is_grad_enabled()
+    carried: dict[int, Carried] = {}
+
+    def tile(start: int, stop: int) -> list[Tensor]:
+        # Grad mode is per thread: workers need no_grad set; the calling thread keeps the caller's mode.
+        piece = pixels if len(spans) == 1 else _pixel_slice(pixels, start, stop)
+        with contextlib.nullcontext() if graph else torch.no_grad():
+            part = list(kernel(piece, scene, opts, plan.spec))
+        if isinstance(part[-1], Carried):
+            carried[start] = part.pop()
+        return part
+
+    if len(spans) == 1:  # (no lock: a traced call builds its graph here)
+        return tuple(tile(*spans[0])), carried
     outs: list[Tensor] = []
-    carried: dict[int, tuple[Tensor, ...]] = {}
     lock = threading.Lock()
 
     def run(start: int, stop: int) -> None:
-        # Grad mode is per thread: workers need no_grad set; the calling thread keeps the caller's mode.
-        with torch.no_grad() if parallel else contextlib.nullcontext():
-            part = kernel(_pixel_slice(pixels, start, stop), scene, opts, plan)
-        if outputs:
-            part, carried[start] = part[:outputs], part[outputs:]
+        part = tile(start, stop)
         with lock:
             if not outs:
                 outs.extend(t.new_empty(t.shape[0], 3, num_pixels) for t in part)
         for out, t in zip(outs, part):
             out[..., start:stop].copy_(t)
 
-    if parallel:
-        _map_tiles(run, spans, pixels.normal.device.type == "cpu")
-    else:
-        for start, stop in spans:
-            run(start, stop)
+    _map_tiles(run, spans, 1 if graph else plan.threads)
     return tuple(outs), carried
 
 
 class _TiledShading(torch.autograd.Function):
-    """The eager kernel under autograd: tiles shaded without a graph, then differentiated one by one in backward.
+    """The eager kernel under autograd: tiles shaded without a graph, differentiated tile by tile in backward.
 
-    Forward keeps only its inputs (the user's tensors, or views of them). Backward recomputes each tile with
-    autograd on, takes that tile's gradients and writes them into full-size gradients allocated once, so that
-    memory holds one tile's graph at a time and does not grow with the number of lights. Under
-    ``create_graph=True`` it differentiates one pass with a graph instead, so that the gradients it returns are
-    themselves differentiable (gradient penalties, Hessian-vector products).
+    Forward keeps only its inputs (the user's tensors, or views of them). Under ``create_graph=True`` backward
+    differentiates one pass with a graph instead, so that the gradients it returns are themselves
+    differentiable (gradient penalties, Hessian-vector products). The subclasses differ in the first-order
+    backward of one tile (:meth:`tile_grads`).
     """
 
     @staticmethod
-    def forward(ctx, tree, opts: ShadingOptions, plan: Plan, *leaves: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
+    def forward(ctx, tree, opts: KernelOptions, plan: Plan, *leaves: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
         ctx.spec = pytree.tree_structure(tree)
         ctx.num_pixel_leaves = len(pytree.tree_leaves(tree[0]))
         ctx.opts, ctx.plan = opts, plan
         ctx.save_for_backward(*leaves)
-        with torch.no_grad():
-            # With carried Jacobians, each tile's light sums and rows are kept for backward (not outputs).
-            outs, ctx.carried = _run_tiles_carrying(*tree, opts, plan, shade_tile, 4 if plan.split_terms else 1)
+        kernel = shade_tile
+        if plan.carry is not None:
+            def kernel(*args):
+                outs, carried = shade_tile_carrying(*args, plan.carry)
+                return (*outs, carried)
+        outs, ctx.carried = _run_tiles(*tree, opts, plan, kernel, graph=False)
         return outs
 
     @staticmethod
-    def backward(ctx, *grad_outputs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+    def tile_grads(ctx, start: int, pieces: list[Tensor], wanted: list[int],
+                   grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+        raise NotImplementedError
+
+    @classmethod
+    def backward(cls, ctx, *grad_outputs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         leaves = ctx.saved_tensors
         needs = ctx.needs_input_grad[3:]
         if torch.is_grad_enabled():
             grads = _one_pass_grads(ctx, leaves, needs, grad_outputs)
         else:
-            grads = _tiled_grads(ctx, leaves, needs, grad_outputs)
+            grads = _tiled_grads(ctx, leaves, needs, grad_outputs, cls.tile_grads)
         return (None, None, None, *grads)
+
+
+class _RecomputingShading(_TiledShading):
+    """``TILES_RECOMPUTING``: backward recomputes each tile with autograd on and takes that tile's gradients,
+    so that memory holds one tile's graph at a time and does not grow with the number of lights."""
+
+    @staticmethod
+    def tile_grads(ctx, start: int, pieces: list[Tensor], wanted: list[int],
+                   grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+        with torch.enable_grad():
+            pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
+            outs = shade_tile(pixels, scene, ctx.opts, ctx.plan.spec)
+        return _outputs_and_grads(outs, grad_outputs, [pieces[k] for k in wanted], create_graph=False)
+
+
+_NORMAL = PixelInputs._fields.index("normal")
+_SHININESS = PixelInputs._fields.index("shininess")
+
+
+class _CarryingShading(_TiledShading):
+    """``TILES_CARRYING``: one tile's first-order gradients from the light sums and derivatives its forward
+    carried, with per-pixel arithmetic only.
+
+    The material step (:func:`~torchphong.kernel.combine`) is differentiated by autograd, with the light sums
+    as its leaves; the light sums' gradients then go to the normal and alpha through the carried derivatives
+    (:func:`~torchphong.kernel.carried_normal_grad`, :func:`~torchphong.kernel.carried_shininess_grad`).
+    """
+
+    @staticmethod
+    def tile_grads(ctx, start: int, pieces: list[Tensor], wanted: list[int],
+                   grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+        carried: Carried = ctx.carried[start]
+        through_light = carried.by_diffuse is not None or carried.by_shininess is not None
+        batch, width = grad_outputs[0].shape[0], grad_outputs[0].shape[2]
+        placeholder = grad_outputs[0].new_zeros(1, 1, 1).expand(batch, 3, width)
+        with torch.enable_grad():
+            pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
+            # A sum that no material gradient needs is not carried: its value multiplies nothing that needs grad.
+            sums = LightSums(*(placeholder if s is None else s for s in carried.sums))
+            if through_light:
+                sums = sums._replace(diffuse=sums.diffuse.detach().requires_grad_(),
+                                     specular=sums.specular.detach().requires_grad_())
+            outs = combine(pixels, scene, ctx.plan.spec, sums)
+        inputs = [pieces[k] for k in wanted] + ([sums.diffuse, sums.specular] if through_light else [])
+        grads = _outputs_and_grads(outs, grad_outputs, inputs, create_graph=False)
+        if not through_light:
+            return grads
+        # The sums require grad and every output uses them: their gradients are never None.
+        grads, g_diffuse, g_specular = grads[:len(wanted)], grads[-2], grads[-1]
+        if carried.by_diffuse is not None:
+            _add_grad(grads, wanted, _NORMAL, carried_normal_grad(carried, g_diffuse, g_specular, pieces[_NORMAL]))
+        if carried.by_shininess is not None:
+            _add_grad(grads, wanted, _SHININESS, carried_shininess_grad(carried, g_specular, pieces[_SHININESS]))
+        return grads
+
+
+def _add_grad(grads: list[Tensor | None], wanted: list[int], key: int, g: Tensor) -> None:
+    i = wanted.index(key)
+    grads[i] = g if grads[i] is None else grads[i] + g
 
 
 def _outputs_and_grads(outs: tuple[Tensor, ...], grad_outputs: tuple[Tensor, ...], inputs: list[Tensor],
@@ -639,19 +500,18 @@ def _one_pass_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
                     grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
     """Gradients with a graph of their own, for a second derivative: one pass over the saved inputs."""
     pixels, scene = pytree.tree_unflatten(list(leaves), ctx.spec)
-    plan = ctx.plan._replace(tile=None, jacobians=None)
-    outs = shade_tile(pixels, scene, ctx.opts, plan)
+    outs = shade_tile(pixels, scene, ctx.opts, ctx.plan.spec)
     wanted = [t for t, need in zip(leaves, needs) if need]
     it = iter(_outputs_and_grads(outs, grad_outputs, wanted, create_graph=True))
     return [next(it) if need else None for need in needs]
 
 
-def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
-                 grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
+def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...], grad_outputs: tuple[Tensor, ...],
+                 tile_grads: Callable) -> list[Tensor | None]:
     """First-order gradients tile by tile: per-pixel ones written slice by slice, the others summed.
 
-    Tiles run on the CPU workers; the gradients of inputs shared by all tiles are summed afterwards in tile
-    order, so that the result does not depend on which worker finished first.
+    Tiles run on the plan's CPU workers; the gradients of inputs shared by all tiles are summed afterwards in
+    tile order, so that the result does not depend on which worker finished first.
     """
     num_pixels = leaves[0].shape[2]
     sliced = [k < ctx.num_pixel_leaves and t is not None and t.shape[-1] != 1 for k, t in enumerate(leaves)]
@@ -663,87 +523,23 @@ def _tiled_grads(ctx, leaves: tuple[Tensor, ...], needs: tuple[bool, ...],
         # Grad mode is per thread, and a worker's is on: without no_grad, arithmetic on the pieces (which
         # require grad) would build graphs, and copying its results into the shared gradients would race.
         with torch.no_grad():
-            return run_tile(start, stop)
+            pieces = [t[..., start:stop] if cut else t for t, cut in zip(leaves, sliced)]
+            pieces = [p.detach().requires_grad_() if need else p for p, need in zip(pieces, needs)]
+            tile_grad_outputs = tuple(g[..., start:stop] for g in grad_outputs)
+            shared = []
+            for k, g in zip(wanted, tile_grads(ctx, start, pieces, wanted, tile_grad_outputs)):
+                if sliced[k] and g is not None:
+                    grads[k][..., start:stop].copy_(g)
+                elif sliced[k]:
+                    grads[k][..., start:stop].zero_()
+                else:
+                    shared.append(g)
+            return shared
 
-    def run_tile(start: int, stop: int) -> list[Tensor | None]:
-        pieces = [t[..., start:stop] if cut else t for t, cut in zip(leaves, sliced)]
-        pieces = [p.detach().requires_grad_() if need else p for p, need in zip(pieces, needs)]
-        tile_grad_outputs = tuple(g[..., start:stop] for g in grad_outputs)
-        if ctx.plan.jacobians is not None:
-            tile_grads = _carried_grads(ctx, pieces, wanted, list(ctx.carried[start]), tile_grad_outputs)
-        else:
-            with torch.enable_grad():
-                pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
-                outs = shade_tile(pixels, scene, ctx.opts, ctx.plan)
-            tile_grads = _outputs_and_grads(outs, tile_grad_outputs, [pieces[k] for k in wanted],
-                                            create_graph=False)
-        shared = []
-        for k, g in zip(wanted, tile_grads):
-            if sliced[k] and g is not None:
-                grads[k][..., start:stop].copy_(g)
-            elif sliced[k]:
-                grads[k][..., start:stop].zero_()
-            else:
-                shared.append(g)
-        return shared
-
-    per_tile = _map_tiles(run, _spans(num_pixels, ctx.plan.tile), leaves[0].device.type == "cpu")
+    per_tile = _map_tiles(run, _spans(num_pixels, ctx.plan.tile), ctx.plan.threads)
     shared_keys = [k for k in wanted if not sliced[k]]
     for i, k in enumerate(shared_keys):
         parts = [tile[i] for tile in per_tile if tile[i] is not None]
         grads[k] = torch.stack(parts).sum(0) if len(parts) > 1 else (parts[0] if parts else torch.zeros_like(
             leaves[k]))
     return grads
-
-
-_NORMAL = PixelInputs._fields.index("normal")
-_SHININESS = PixelInputs._fields.index("shininess")
-
-
-def _carried_grads(ctx, pieces: list[Tensor], wanted: list[int], carried: list[Tensor],
-                   grad_outputs: tuple[Tensor, ...]) -> list[Tensor | None]:
-    """One tile's first-order gradients from the light sums and Jacobian rows its forward carried.
-
-    Only per-pixel arithmetic runs: the material step is differentiated by autograd (the light sums are
-    leaves of it), the light sums' gradients are contracted with the rows into gradients for the unit normal
-    (before the flip) and alpha, and the former goes back through the normalisation by
-    :func:`~torchphong._safe_math.safe_normalize_vjp`.
-    """
-    jacobians: Jacobians = ctx.plan.jacobians
-    carried_sums = iter(carried[:sum(jacobians.sums)])
-    rows = carried[sum(jacobians.sums):]
-    batch, width = grad_outputs[0].shape[0], grad_outputs[0].shape[2]
-    placeholder = grad_outputs[0].new_zeros(1, 1, 1)
-    with torch.enable_grad():
-        pixels, scene = pytree.tree_unflatten(pieces, ctx.spec)
-        # A sum that no material gradient needs is not carried: its value multiplies nothing that needs grad.
-        ambient, diffuse, specular = (next(carried_sums) if kept else placeholder.expand(batch, 3, width)
-                                      for kept in jacobians.sums)
-        if rows:
-            diffuse, specular = diffuse.detach().requires_grad_(), specular.detach().requires_grad_()
-        outs = _combine(pixels, scene, ctx.plan, ambient, diffuse, specular)
-    inputs = [pieces[k] for k in wanted] + ([diffuse, specular] if rows else [])
-    grads = _outputs_and_grads(outs, grad_outputs, inputs, create_graph=False)
-    if not rows:
-        return grads
-    # The sums require grad and every output uses them: their gradients are never None.
-    grads, g_diffuse, g_specular = grads[:len(wanted)], grads[-2], grads[-1]
-    offset = 0
-    if jacobians.normal:
-        by_diffuse, by_specular = (r.reshape(batch, 3, 3, width) for r in rows[:2])  # (component, channel)
-        # Broadcast over the outer axis only: a broadcast inner axis runs a slow loop on CPU.
-        g_unit = torch.addcmul(g_diffuse[:, None] * by_diffuse, g_specular[:, None], by_specular).sum(2)
-        offset = 2
-        # Back through the normalisation by hand (per pixel; autograd would rebuild the tile's surface graph).
-        normal = pieces[_NORMAL]
-        _add_grad(grads, wanted, _NORMAL, safe_normalize_vjp(normal, g_unit, dim=1).sum_to_size(normal.shape))
-    if jacobians.shininess:
-        g_alpha = (g_specular * rows[offset]).sum(1, keepdim=True)
-        _add_grad(grads, wanted, _SHININESS, g_alpha.sum_to_size(pieces[_SHININESS].shape))
-    return grads
-
-
-def _add_grad(grads: list[Tensor | None], wanted: list[int], key: int, g: Tensor | None) -> None:
-    i = wanted.index(key)
-    if g is not None:
-        grads[i] = g if grads[i] is None else grads[i] + g

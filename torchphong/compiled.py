@@ -12,49 +12,16 @@ process.
 
 from __future__ import annotations
 
-import torch
+from typing import Any
+
+import torch  # noqa: F401  (the docstring examples use it)
 from torch import Tensor
 
-from ._execution import shade_tile
 from .lights import Lights
 from .material import Material
-from .shading import ShadingTerms, _Arguments, _prepare, _render
+from .shading import CallArguments, ShadingOptions, ShadingTerms, prepare_call, render_call, resolve_options
 
 __all__ = ["shade_compiled", "shade_terms_compiled"]
-
-_compiled_tile = None
-
-# Inductor copies a pointwise value into its own buffer when several consumers read it and it costs more than
-# about 30 ops: the per-light factors would then make a round trip through memory for each channel's sum.
-# Raised, every per-light value stays in registers within the one loop over pixels that writes the output
-# (the tile writes squares as square(): with everything inlined, x * x would evaluate x twice, 2^n times
-# after n squarings, and compilation would take minutes).
-_INDUCTOR_OPTIONS = {"realize_opcount_threshold": 10_000, "realize_reads_threshold": 100,
-                     "realize_acc_reads_threshold": 100}
-
-# Each combination of model options, of optional inputs given or not, of grad mode and of sizes 1 (which
-# torch specialises) is a graph of its own: far more than dynamo's default limit of 8 per function.
-_RECOMPILE_LIMIT = 256
-
-
-def _config():
-    return torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT,
-                                      accumulated_recompile_limit=4 * _RECOMPILE_LIMIT)
-
-
-def _tile_kernel():
-    global _compiled_tile
-    if _compiled_tile is None:
-        # Patched at creation and around each call (the limits are read when a call compiles).
-        with _config():
-            _compiled_tile = torch.compile(shade_tile, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
-    return _compiled_tile
-
-
-def _compiled_tile_call(*args):
-    kernel = _tile_kernel()
-    with _config():
-        return kernel(*args)
 
 
 def shade_compiled(
@@ -66,13 +33,11 @@ def shade_compiled(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     background: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> Tensor:
     """:func:`torchphong.shade` through ``torch.compile``: same arguments, same result, same gradients.
 
@@ -86,9 +51,10 @@ def shade_compiled(
         >>> image = shade_compiled(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 5.0]), lights,
         ...                        Material(0.0, 1.0, 0.0, 1.0))  # doctest: +SKIP
     """
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, background, model, squarings, lambda_form, two_sided, visibility))
-    (image,) = _render(call, split_terms=False, compiled=True, kernel=_compiled_tile_call)
+    opts = resolve_options(options, option_overrides, "shade_compiled")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, background, opts, visibility))
+    (image,) = render_call(call, split_terms=False, compiled=True)
     return image
 
 
@@ -101,14 +67,13 @@ def shade_terms_compiled(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> ShadingTerms:
     """:func:`torchphong.shade_terms` through ``torch.compile``."""
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, None, model, squarings, lambda_form, two_sided, visibility))
-    return ShadingTerms(*_render(call, split_terms=True, compiled=True, kernel=_compiled_tile_call))
+    opts = resolve_options(options, option_overrides, "shade_terms_compiled")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, None, opts, visibility))
+    return ShadingTerms(*render_call(call, split_terms=True, compiled=True))

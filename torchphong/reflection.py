@@ -1,9 +1,15 @@
 r"""The Phong reflection model, one function per physical quantity (see ``docs/model.md``).
 
-Every execution path (eager tiles, the compiled kernel, the exported ONNX graph, the twice-differentiable
-pass) calls these same functions; only how the pixels and lights are cut into pieces differs
-(``torchphong/_execution.py``). Each function is branch-free on tensor values, so it traces, compiles and
-exports as written.
+The bottom layer of the shading core: :mod:`torchphong.kernel` sums these over the lights of a tile, and
+``torchphong/_execution.py`` decides how a call is cut into tiles. Every execution path (eager tiles, the
+compiled kernel, the exported ONNX graph, the twice-differentiable pass) calls these same functions. Each
+function is branch-free on tensor values, so it traces, compiles and exports as written.
+
+Each specular model is a value function and, beside it, the same value with its partial derivatives with
+respect to :math:`\hat L\cdot\hat N`, :math:`\hat N\cdot\hat V` and :math:`\alpha` (for the backward that
+carries them); :data:`SPECULAR_MODELS` is the one table that :func:`specular_factor` and
+:func:`specular_partials` dispatch on. A new model is a pair of functions and an entry there
+(``torchphong.MODELS`` lists the table's names), and its description in ``docs/model.md``.
 
 Layout: pixels are flattened, ``P = H * W`` (or a tile of them). Per-pixel vectors are ``(B, 3, P)``,
 per-light rows ``(B, M, k)``, per-light per-pixel scalars ``(B, M, P)`` and vectors ``(B, M, 3, P)``. Any
@@ -13,12 +19,14 @@ batch size may be 1 and broadcasts. All vectors are in the one world frame of th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from ._safe_math import (
+    base_floor,
     ceil_at,
     floor_at,
     length_floor,
@@ -28,6 +36,7 @@ from ._safe_math import (
     positive_step,
     safe_normalize,
     safe_pow,
+    safe_pow_parts,
     zero_below,
 )
 
@@ -49,7 +58,14 @@ __all__ = [
     "fast_lambda",
     "fast_specular",
     "fast_specular_powers",
+    "SpecularPartials",
+    "SpecularModel",
+    "SPECULAR_MODELS",
+    "specular_model",
     "specular_factor",
+    "specular_partials",
+    "diffuse_slope",
+    "power_slope",
 ]
 
 
@@ -387,14 +403,153 @@ def fast_specular_powers(lam: Tensor, shininess: Tensor, squarings: int,
     return base * gate, powers[:-1] if squarings else [positive_step(base)]
 
 
-def specular_factor(model: str, squarings: int, lambda_form: str, geometry: LightGeometry, surf: Surface,
-                    shininess: Tensor) -> Tensor:
-    """The specular factor of ``model`` (``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``), ``(B, M, P)``."""
-    if model == "blinn-phong":
-        n_dot_h = normal_dot_half(geometry, surf)
-        return blinn_phong_specular(n_dot_h, shininess, specular_gate(geometry.n_dot_l, n_dot_h))
+class SpecularPartials(NamedTuple):
+    r"""A specular factor and its partial derivatives, every field ``(B, M, P)``.
+
+    ``value`` is bit for bit the factor's value function's. ``d_n_dot_l``, ``d_n_dot_v`` and ``d_shininess`` are
+    its derivatives with respect to :math:`\hat L\cdot\hat N`, :math:`\hat N\cdot\hat V` and :math:`\alpha`,
+    each holding the other two (and :math:`\hat L\cdot\hat V`, :math:`|\hat L|`, :math:`|\hat V|`) fixed;
+    ``None`` where not asked for. The slopes are those autograd forms from the same arithmetic: ``max(0, x)``
+    and every floor pass slope 1 above and 0 at or below their threshold, and 0/1 gates are constants (below
+    the floor ``exp(log_floor)`` that a power is held at, the held value still passes its own slope, where
+    autograd passes 0: far below any tolerance).
+    """
+
+    value: Tensor
+    d_n_dot_l: Tensor | None
+    d_n_dot_v: Tensor | None
+    d_shininess: Tensor | None
+
+
+def diffuse_slope(n_dot_l: Tensor) -> Tensor:
+    r"""Derivative of :func:`diffuse_factor` with respect to :math:`\hat L\cdot\hat N`: 1 where it is positive,
+    else 0; ``(B, M, P)``."""
+    return positive_step(n_dot_l)
+
+
+def power_slope(power: Tensor, exponent: Tensor, floored: Tensor, base: Tensor) -> Tensor:
+    """Derivative of :func:`~torchphong._safe_math.safe_pow` with respect to its base, from its parts.
+
+    ``power``, ``floored`` as :func:`~torchphong._safe_math.safe_pow_parts` returns them for ``base``:
+    :math:`e\\,b^{e-1}` inside the gate, 0 outside it and where the base is at or under its floor (``1e-19`` in
+    float32), finite everywhere (``floored`` is at least the floor).
+    """
+    return power * exponent / floored * positive_step(base - base_floor(base.dtype))
+
+
+def _reflection_partials(d_rv: Tensor | None, geometry: LightGeometry, surf: Surface) -> tuple[Tensor | None, ...]:
+    r"""Slopes through :math:`\hat R\cdot\hat V = 2(\hat L\cdot\hat N)(\hat N\cdot\hat V) - \hat L\cdot\hat V`:
+    from ``d S / d (R.V)`` to ``(d S / d (L.N), d S / d (N.V))``."""
+    if d_rv is None:
+        return None, None
+    return d_rv * (2.0 * surf.n_dot_v), d_rv * (2.0 * geometry.n_dot_l)
+
+
+# Each specular model is a value function and, beside it, a function giving the same value with its partials.
+# Both take ``(geometry, surf, shininess, squarings, lambda_form)``; the partials function also takes
+# ``normal`` (form d_n_dot_l and d_n_dot_v) and ``alpha`` (form d_shininess).
+
+
+def _phong_value(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int,
+                 lambda_form: str) -> Tensor:
+    r_dot_v = reflection_dot_view(geometry, surf)
+    return phong_specular(r_dot_v, shininess, specular_gate(geometry.n_dot_l, r_dot_v))
+
+
+def _phong_partials(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int, lambda_form: str,
+                    normal: bool, alpha: bool) -> SpecularPartials:
+    r_dot_v = reflection_dot_view(geometry, surf)
+    value, floored, log_base = safe_pow_parts(r_dot_v, shininess, specular_gate(geometry.n_dot_l, r_dot_v))
+    d_rv = power_slope(value, shininess, floored, r_dot_v) if normal else None
+    return SpecularPartials(value, *_reflection_partials(d_rv, geometry, surf), value * log_base if alpha else None)
+
+
+def _blinn_phong_value(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int,
+                       lambda_form: str) -> Tensor:
+    n_dot_h = normal_dot_half(geometry, surf)
+    return blinn_phong_specular(n_dot_h, shininess, specular_gate(geometry.n_dot_l, n_dot_h))
+
+
+def _blinn_phong_partials(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int,
+                          lambda_form: str, normal: bool, alpha: bool) -> SpecularPartials:
+    # N.H = (L.N + N.V) s with s = 1/|L + V| independent of both: the same slope for the two of them.
+    scale = half_scale(geometry, surf)
+    n_dot_h = (geometry.n_dot_l + surf.n_dot_v) * scale
+    value, floored, log_base = safe_pow_parts(n_dot_h, shininess, specular_gate(geometry.n_dot_l, n_dot_h))
+    d_base = power_slope(value, shininess, floored, n_dot_h) * scale if normal else None
+    return SpecularPartials(value, d_base, d_base, value * log_base if alpha else None)
+
+
+def _fast_value(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int,
+                lambda_form: str) -> Tensor:
     r_dot_v = reflection_dot_view(geometry, surf)
     gate = specular_gate(geometry.n_dot_l, r_dot_v)
-    if model == "phong":
-        return phong_specular(r_dot_v, shininess, gate)
     return fast_specular(fast_lambda(lambda_form, r_dot_v, geometry, surf), shininess, squarings, gate)
+
+
+def _fast_partials(geometry: LightGeometry, surf: Surface, shininess: Tensor, squarings: int, lambda_form: str,
+                   normal: bool, alpha: bool) -> SpecularPartials:
+    r_dot_v = reflection_dot_view(geometry, surf)
+    gate = specular_gate(geometry.n_dot_l, r_dot_v)
+    lam = fast_lambda(lambda_form, r_dot_v, geometry, surf)
+    value, factors = fast_specular_powers(lam, shininess, squarings, gate)
+    # (1 - alpha lam / g)^g: d/d lam = -alpha b^(g-1), d/d alpha = -lam b^(g-1), b^(g-1) = prod(factors).
+    slope = factors[0]
+    for f in factors[1:]:
+        slope = slope * f
+    slope = slope * gate
+    d_rv = None
+    if normal:
+        # d lam / d (R.V): -1 for "dot" and "difference", -R.V for "cross".
+        d_lam = slope * shininess
+        d_rv = d_lam * r_dot_v if lambda_form == "cross" else d_lam
+    return SpecularPartials(value, *_reflection_partials(d_rv, geometry, surf), -(slope * lam) if alpha else None)
+
+
+class SpecularModel(NamedTuple):
+    """One specular model: its value function and its value-with-partials function (see above)."""
+
+    value: Callable[..., Tensor]
+    partials: Callable[..., SpecularPartials]
+
+
+#: The specular models by name, the one table that :func:`specular_factor` and :func:`specular_partials`
+#: dispatch on; ``torchphong.MODELS`` is its names.
+SPECULAR_MODELS: dict[str, SpecularModel] = {
+    "phong": SpecularModel(_phong_value, _phong_partials),
+    "blinn-phong": SpecularModel(_blinn_phong_value, _blinn_phong_partials),
+    "phong-fast": SpecularModel(_fast_value, _fast_partials),
+}
+
+
+def specular_model(model: str) -> SpecularModel:
+    """The entry of :data:`SPECULAR_MODELS` for ``model``; ``ValueError`` for a name it does not hold."""
+    entry = SPECULAR_MODELS.get(model)
+    if entry is None:
+        raise ValueError(f"model: expected one of {', '.join(map(repr, SPECULAR_MODELS))}, got {model!r}")
+    return entry
+
+
+def specular_factor(model: str, squarings: int, lambda_form: str, geometry: LightGeometry, surf: Surface,
+                    shininess: Tensor) -> Tensor:
+    """The specular factor of ``model`` (a key of :data:`SPECULAR_MODELS`), ``(B, M, P)``.
+
+    ``squarings`` and ``lambda_form`` are read by ``"phong-fast"`` only; ``shininess`` is ``(B, 1, P)`` or
+    ``(B, 1, 1)``.
+    """
+    return specular_model(model).value(geometry, surf, shininess, squarings, lambda_form)
+
+
+def specular_partials(model: str, squarings: int, lambda_form: str, geometry: LightGeometry, surf: Surface,
+                      shininess: Tensor, normal: bool, alpha: bool) -> SpecularPartials:
+    """The specular factor of ``model`` with the partial derivatives asked for.
+
+    Args:
+        model, squarings, lambda_form, geometry, surf, shininess: as :func:`specular_factor`.
+        normal: form ``d_n_dot_l`` and ``d_n_dot_v``.
+        alpha: form ``d_shininess``.
+
+    Returns:
+        :class:`SpecularPartials`; its ``value`` is :func:`specular_factor`'s, bit for bit.
+    """
+    return specular_model(model).partials(geometry, surf, shininess, squarings, lambda_form, normal, alpha)

@@ -12,14 +12,16 @@ spot factor:
 
 with :math:`S` the specular factor of the chosen model (``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``
 with its three forms of lambda), 0 unless :math:`\hat L\cdot\hat N > 0` and the model's own dot product is
-positive. Each quantity is one function in :mod:`torchphong.reflection`; how a call is cut into tiles and how
-its gradients are formed is in ``torchphong/_execution.py``. This module checks the inputs, brings them to
-the flat layout ``(B, C, H * W)`` with every default resolved, and hands them over.
+positive. Each quantity is one function in :mod:`torchphong.reflection`, summed over lights by
+:mod:`torchphong.kernel`; how a call is cut into tiles and how its gradients are formed is decided in
+``torchphong/_execution.py``. This module checks the inputs, brings them to the flat layout ``(B, C, H * W)``
+with every default resolved, and hands them over.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -33,14 +35,15 @@ from ._checks import (
     first_bad,
     values_readable,
 )
-from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
+from ._execution import choose_plan, execute
+from .kernel import KernelOptions, LightSet, PixelInputs, SceneInputs
 from .lights import Lights
 from .material import Material, check_constant_range, check_map_shapes, material_to_pixels
-from .reflection import coordinate_scale
+from .reflection import SPECULAR_MODELS, coordinate_scale
 
-__all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
+__all__ = ["MODELS", "LAMBDA_FORMS", "ShadingOptions", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
 
-MODELS = ("phong", "blinn-phong", "phong-fast")
+MODELS = tuple(SPECULAR_MODELS)  # ("phong", "blinn-phong", "phong-fast"): the models reflection.py defines
 LAMBDA_FORMS = ("dot", "difference", "cross")
 MAX_SQUARINGS = 16
 
@@ -92,19 +95,69 @@ def check_options(model: str, squarings: int, lambda_form: str) -> None:
         raise ValueError(f"squarings: expected an int in 0..{MAX_SQUARINGS}, got {squarings}")
 
 
+@dataclasses.dataclass(frozen=True)
+class ShadingOptions:
+    r"""The shading model and its settings: everything about a call that is not a tensor.
+
+    Args:
+        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"`` (:data:`MODELS`).
+        squarings: ``n`` in 0..16 for ``"phong-fast"``: :math:`\gamma = 2^n`.
+        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"`` (:data:`LAMBDA_FORMS`).
+        two_sided: flip normals that face away from the viewer, so that both sides of a surface are lit.
+
+    Checked when made: ``ValueError`` or ``TypeError`` naming the field.
+
+    Example:
+        >>> ShadingOptions(model="phong-fast", squarings=4)
+        ShadingOptions(model='phong-fast', squarings=4, lambda_form='dot', two_sided=False)
+        >>> ShadingOptions(model="phong").replace(two_sided=True).two_sided
+        True
+    """
+
+    model: str = "phong"
+    squarings: int = 3
+    lambda_form: str = "dot"
+    two_sided: bool = False
+
+    def __post_init__(self) -> None:
+        check_options(self.model, self.squarings, self.lambda_form)
+        check_two_sided(self.two_sided)
+
+    def replace(self, **changes: Any) -> ShadingOptions:
+        """A copy with ``changes`` applied (checked as a new one); ``TypeError`` for a name that is no field."""
+        return resolve_options(self, changes, "ShadingOptions.replace")
+
+
+_OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(ShadingOptions))
+
+
+def resolve_options(options: ShadingOptions | None, overrides: dict[str, Any], caller: str) -> ShadingOptions:
+    """The options of one call: ``options`` (default ``ShadingOptions()``) with the keywords given beside it
+    (``model=``, ``squarings=``, ``lambda_form=``, ``two_sided=``) applied over it. ``TypeError``, as Python's own,
+    for a keyword that is no option, and for an ``options`` of another type."""
+    if options is None:
+        options = ShadingOptions()
+    elif not isinstance(options, ShadingOptions):
+        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
+    for name in overrides:
+        if name not in _OPTION_FIELDS:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
+    return dataclasses.replace(options, **overrides) if overrides else options
+
+
 class _Call(NamedTuple):
     """One validated call: its inputs in the flat layout, its static options, and the output's shape and dtype."""
 
     pixels: PixelInputs
     scene: SceneInputs
-    options: ShadingOptions
+    options: KernelOptions
     batch: int
     height: int
     width: int
     out_dtype: torch.dtype
 
 
-class _Arguments(NamedTuple):
+class CallArguments(NamedTuple):
     """The arguments of one public call, as the user gave them."""
 
     normal: Tensor
@@ -116,10 +169,7 @@ class _Arguments(NamedTuple):
     ambient_light: Tensor | None
     mask: Tensor | None
     background: Tensor | None
-    model: str
-    squarings: int
-    lambda_form: str
-    two_sided: bool
+    options: ShadingOptions
     visibility: Tensor | None = None
 
 
@@ -132,7 +182,7 @@ def check_visibility_values(visibility: Tensor) -> None:
         raise ValueError(f"visibility: expected values in [0, 1], got {bad}")
 
 
-def check_arguments(args: _Arguments) -> int:
+def check_arguments(args: CallArguments) -> int:
     """Check every input of one call (metadata, Python numbers and the values that are free to read), before any
     arithmetic; the broadcast batch size.
 
@@ -140,9 +190,9 @@ def check_arguments(args: _Arguments) -> int:
     :func:`torchphong.onnx.inputs`, so that all of them refuse the same inputs with the same messages.
     """
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     model, squarings, lambda_form, two_sided, visibility) = args
-    check_options(model, squarings, lambda_form)
-    check_two_sided(two_sided)
+     options, visibility) = args
+    if not isinstance(options, ShadingOptions):
+        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
     check_tensor(normal, "normal")
     check_shape(normal, "normal", ["B", 3, "H", "W"])
     _, _, height, width = normal.shape
@@ -210,11 +260,12 @@ def check_arguments(args: _Arguments) -> int:
     return batch
 
 
-def _prepare(args: _Arguments) -> _Call:
-    """Check every input (:func:`check_arguments`), flatten to ``(B, C, P)``, resolve defaults."""
+def prepare_call(args: CallArguments) -> _Call:
+    """Check every input (:func:`check_arguments`), flatten to ``(B, C, P)``, resolve defaults; shared by the
+    eager and the compiled entry points."""
     batch = check_arguments(args)
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     model, squarings, lambda_form, two_sided, visibility) = args
+     shading, visibility) = args
     _, _, height, width = normal.shape
     cdt = compute_dtype(normal.dtype)
     pixels = height * width
@@ -235,9 +286,9 @@ def _prepare(args: _Arguments) -> _Call:
         material_to_pixels(getattr(material, name), f"material.{name}", ch, batch, height, width, n).to(cdt)
         for name, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("emission", 3), ("shininess", 1)))
     m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
-    options = ShadingOptions(model, squarings, lambda_form, two_sided, view_direction is not None,
-                             attenuated=lights.attenuation is not None, spots=lights.spot_direction is not None,
-                             light_ambient=lights.ambient is not None)
+    options = KernelOptions(shading.model, shading.squarings, shading.lambda_form, shading.two_sided,
+                            view_direction is not None, attenuated=lights.attenuation is not None,
+                            spots=lights.spot_direction is not None, light_ambient=lights.ambient is not None)
     light_set = _light_set(lights, cdt)
     pos = flat(position)
     # One scale per batch element for the whole call (1 up to coordinates of 2^60), so that tiles agree.
@@ -257,10 +308,11 @@ def _light_set(lights: Lights, dtype: torch.dtype) -> LightSet:
     return LightSet(*(getattr(r, name).to(dtype) for name in LightSet._fields))
 
 
-def _render(call: _Call, split_terms: bool, compiled: bool = False, kernel=shade_tile) -> tuple[Tensor, ...]:
-    """Shade a validated call as the one planner decides; images ``(B, 3, H, W)`` in the output dtype."""
+def render_call(call: _Call, split_terms: bool, compiled: bool = False) -> tuple[Tensor, ...]:
+    """Shade a validated call as the one planner decides (``compiled``: the entry point asks for the compiled
+    kernel); images ``(B, 3, H, W)`` in the output dtype. Shared by the eager and the compiled entry points."""
     plan = choose_plan(call.pixels, call.scene, call.batch, split_terms, compiled)
-    outs = execute(call.pixels, call.scene, call.options, plan, kernel)
+    outs = execute(call.pixels, call.scene, call.options, plan)
     return tuple(t.reshape(call.batch, 3, call.height, call.width).to(call.out_dtype) for t in outs)
 
 
@@ -273,12 +325,10 @@ def shade_terms(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> ShadingTerms:
     """The ambient, diffuse, specular and emission terms separately; see :func:`shade` for the arguments.
 
@@ -294,9 +344,10 @@ def shade_terms(
         >>> round(float(terms.diffuse[0, 0, 0, 0]), 4)  # cos(45 deg)
         0.7071
     """
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, None, model, squarings, lambda_form, two_sided, visibility))
-    return ShadingTerms(*_render(call, split_terms=True))
+    opts = resolve_options(options, option_overrides, "shade_terms")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, None, opts, visibility))
+    return ShadingTerms(*render_call(call, split_terms=True))
 
 
 def shade(
@@ -308,13 +359,11 @@ def shade(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     background: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> Tensor:
     r"""Shade a batched G-buffer with the Phong reflection model.
 
@@ -330,10 +379,6 @@ def shade(
         material: :class:`~torchphong.Material`; fields broadcast to ``(B, 3, H, W)`` (shininess ``(B, 1, H, W)``).
         view_direction: ``(B, 3)`` or ``(B, 3, H, W)`` toward the viewer (orthographic / infinite viewer).
         ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity :math:`i_a`; default 0.
-        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
-        squarings: ``n`` in 0..16 for ``"phong-fast"``: :math:`\gamma = 2^n`.
-        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"``.
-        two_sided: flip normals that face away from the viewer.
         mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
             gradient. Other values are rejected where they can be read for free (README, "Layouts and
             broadcasting").
@@ -343,11 +388,15 @@ def shade(
             diffuse and specular terms only: the lights' ambient and ``ambient_light`` stay unshadowed, as in
             OpenGL, so a pixel hidden from every light gets exactly ambient plus emission. Differentiable;
             read one light chunk at a time, so memory does not grow with ``M``. Default: every light visible.
+        options: :class:`ShadingOptions`, the model and its settings; default ``ShadingOptions()`` (Phong,
+            one-sided).
+        **option_overrides: the fields of :class:`ShadingOptions` by keyword (``model=``, ``squarings=``,
+            ``lambda_form=``, ``two_sided=``), applied over ``options``.
 
     Returns:
         ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
-        computed in float32). Differentiable once: the backward recomputes tile by tile and is not itself
-        differentiable (no double backward).
+        computed in float32). Differentiable with respect to every tensor input, twice as well (a backward with
+        ``create_graph=True`` gives differentiable gradients).
 
     Example:
         >>> normal = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(1, 3, 2, 2)
@@ -356,10 +405,16 @@ def shade(
         >>> image = shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights, Material(0.1, 0.5, 0.5, 8.0))
         >>> image.shape, round(float(image[0, 0, 0, 0]), 4)
         (torch.Size([1, 3, 2, 2]), 1.0)
+        >>> blinn = shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights, Material(0.1, 0.5, 0.5, 8.0),
+        ...               options=ShadingOptions(model="blinn-phong"))
+        >>> bool(torch.equal(blinn, shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights,
+        ...                               Material(0.1, 0.5, 0.5, 8.0), model="blinn-phong")))
+        True
     """
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, background, model, squarings, lambda_form, two_sided, visibility))
-    (image,) = _render(call, split_terms=False)
+    opts = resolve_options(options, option_overrides, "shade")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, background, opts, visibility))
+    (image,) = render_call(call, split_terms=False)
     return image
 
 
@@ -367,10 +422,9 @@ class PhongShading(nn.Module):
     r"""``nn.Module`` form of :func:`shade`; it stores the model options only.
 
     Args:
-        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
-        squarings: ``n`` for ``"phong-fast"`` (:math:`\gamma = 2^n`), 0..16.
-        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"``.
-        two_sided: flip normals that face away from the viewer.
+        options: :class:`ShadingOptions`; default ``ShadingOptions()``.
+        **option_overrides: its fields by keyword (``model=``, ``squarings=``, ``lambda_form=``,
+            ``two_sided=``), applied over ``options``.
 
     Example:
         >>> layer = PhongShading(model="blinn-phong")
@@ -379,17 +433,41 @@ class PhongShading(nn.Module):
         >>> layer(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 1.0]), lights,
         ...       Material(0.0, 0.5, 0.5, 10.0)).flatten()
         tensor([1., 1., 1.])
+        >>> PhongShading(ShadingOptions(model="phong-fast", squarings=4))
+        PhongShading(model='phong-fast', squarings=4, lambda_form='dot', two_sided=False)
     """
 
-    def __init__(self, model: str = "phong", squarings: int = 3, lambda_form: str = "dot",
-                 two_sided: bool = False) -> None:
+    def __init__(self, options: ShadingOptions | str | None = None, *positional: Any,
+                 **option_overrides: Any) -> None:
         super().__init__()
-        check_options(model, squarings, lambda_form)
-        check_two_sided(two_sided)
-        self.model = model
-        self.squarings = squarings
-        self.lambda_form = lambda_form
-        self.two_sided = two_sided
+        if isinstance(options, str):
+            # PhongShading("phong-fast", 4): the fields by position, in ShadingOptions' order.
+            if len(positional) >= len(_OPTION_FIELDS):
+                raise TypeError(f"PhongShading() takes at most {len(_OPTION_FIELDS)} options by position")
+            given = dict(zip(_OPTION_FIELDS, (options, *positional)))
+            twice = sorted(set(given) & set(option_overrides))
+            if twice:
+                raise TypeError(f"PhongShading() got multiple values for argument {twice[0]!r}")
+            options, option_overrides = None, {**given, **option_overrides}
+        elif positional:
+            raise TypeError("PhongShading() takes options by position only after a model name")
+        self.options = resolve_options(options, option_overrides, "PhongShading")
+
+    @property
+    def model(self) -> str:
+        return self.options.model
+
+    @property
+    def squarings(self) -> int:
+        return self.options.squarings
+
+    @property
+    def lambda_form(self) -> str:
+        return self.options.lambda_form
+
+    @property
+    def two_sided(self) -> bool:
+        return self.options.two_sided
 
     def forward(
         self,
@@ -405,11 +483,10 @@ class PhongShading(nn.Module):
         background: Tensor | None = None,
         visibility: Tensor | None = None,
     ) -> Tensor:
-        """:func:`shade` with this module's model options; ``visibility`` ``(B, M, H, W)`` as there."""
+        """:func:`shade` with this module's options; ``visibility`` ``(B, M, H, W)`` as there."""
         return shade(normal, position, camera_position, lights, material, view_direction=view_direction,
-                     ambient_light=ambient_light, model=self.model, squarings=self.squarings,
-                     lambda_form=self.lambda_form, two_sided=self.two_sided, mask=mask, background=background,
-                     visibility=visibility)
+                     ambient_light=ambient_light, mask=mask, background=background, visibility=visibility,
+                     options=self.options)
 
     def extra_repr(self) -> str:
         extra = f", squarings={self.squarings}, lambda_form={self.lambda_form!r}" if self.model == "phong-fast" else ""

@@ -32,7 +32,7 @@ from .._checks import first_line
 from ..gbuffer import GBuffer
 from ..lights import Lights
 from ..material import Material, check_constant_range
-from ..shading import _Arguments, check_arguments
+from ..shading import CallArguments, ShadingOptions, check_arguments
 from .interface import INPUT_NAMES, INPUTS, VISIBILITY, Port, check_inputs, dtype_name
 
 __all__ = ["inputs", "save_inputs", "load_inputs"]
@@ -140,8 +140,8 @@ def inputs(
         # tp.shade would take view_direction instead; the graph has no such input.
         raise TypeError(f"camera_position: expected a torch.Tensor, got {type(camera_position).__name__}")
     # tp.shade's own checks, so that what it refuses is refused here with the same message.
-    check_arguments(_Arguments(normal, position, camera_position, lights, material, None, ambient_light, mask,
-                               None, "phong", 3, "dot", False, visibility))
+    check_arguments(CallArguments(normal, position, camera_position, lights, material, None, ambient_light, mask,
+                               None, ShadingOptions(), visibility))
     check_constant_range(material, dtype)
     full = lights.resolved()
     batch = max(normal.shape[0], position.shape[0], full.batch_size,
