@@ -18,7 +18,8 @@ from kornia.geometry.camera import PinholeCamera
 from torch import Tensor
 
 from .camera import camera_position, look_at
-from .gbuffer import GBuffer, _trimesh, from_mesh, visibility
+from .gbuffer import GBuffer, from_mesh, visibility
+from .gbuffer.mesh import _trimesh
 from .lights import Lights
 from .material import Material
 

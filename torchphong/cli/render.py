@@ -466,7 +466,7 @@ def _has_embree() -> bool:
 
 def _usable_bounds(meshes: list) -> tuple[np.ndarray, np.ndarray]:
     """Bounding box of the vertices of the faces :func:`~torchphong.gbuffer.from_mesh` ray casts."""
-    from ..gbuffer import _usable_faces
+    from ..gbuffer.mesh import _usable_faces
 
     points = np.concatenate([np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)[_usable_faces(m)]]
                              .reshape(-1, 3) for m in meshes])

@@ -1,21 +1,17 @@
-"""G-buffers: the per-pixel surface description that :func:`torchphong.shade` consumes, and where they come from.
+"""G-buffers from triangle meshes: mesh loading, and ray casting into a :class:`~torchphong.gbuffer.GBuffer`.
 
-- :class:`GBuffer`, the dataclass every source returns;
-- :func:`from_mesh`: ray casting triangle meshes (trimesh: Embree through ``embreex`` when installed, its
-  pure-numpy intersector otherwise) seen by kornia ``PinholeCamera`` s;
-- :func:`from_depth`: depth maps unprojected with kornia's own depth geometry
-  (:func:`kornia.geometry.depth.depth_to_3d_v2`, :func:`kornia.geometry.depth.depth_to_normals`).
+- :func:`load_meshes`: mesh files, ``trimesh`` meshes and scenes into a flat list of triangle meshes;
+- :func:`from_mesh`: one ray per pixel through the meshes, seen by kornia ``PinholeCamera`` s (trimesh: Embree
+  through ``embreex`` when installed, its pure-numpy intersector otherwise; :func:`available_backends`).
 
-Every source returns world-frame positions and unit normals facing the side the camera sees, so that
-``gbuffer.shade(camera_position, lights)`` or ``tp.shade(**gbuffer, ...)`` needs nothing else.
+The loading and the packed ray-casting scene here also serve the shadow rays of
+:func:`~torchphong.gbuffer.visibility`, so that shadows see exactly the geometry the G-buffer was cast from.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,25 +19,18 @@ import numpy as np
 import torch
 from kornia.color import rgb_to_linear_rgb
 from kornia.geometry.camera import PinholeCamera
-from kornia.geometry.depth import depth_to_3d_v2, depth_to_normals
 from kornia.geometry.grid import create_meshgrid
-from kornia.geometry.linalg import inverse_transformation
 from torch import Tensor
 
-from ._checks import check_shape, check_tensor
-from .camera import camera_position, check_camera
-from .lights import Lights
-from .material import Material
-from .shading import shade
+from ..camera import camera_position, check_camera
+from ..material import Material
+from .buffer import GBuffer
 
 if TYPE_CHECKING:  # trimesh is the optional ``[mesh]`` extra: imported when a mesh is used
     import trimesh
 
-__all__ = ["GBuffer", "from_mesh", "from_depth", "visibility", "load_meshes", "BACKENDS", "NORMALS",
-           "DEFAULT_MATERIAL", "SHADOW_BIAS", "available_backends"]
-
-# The fields that tp.shade takes by name, in the order ``**gbuffer`` yields them.
-_SHADE_KEYS = ("normal", "position", "mask", "material")
+__all__ = ["from_mesh", "load_meshes", "available_backends", "BACKENDS", "NORMALS", "DEFAULT_MATERIAL",
+           "MAX_COORDINATE"]
 
 BACKENDS = ("auto", "embree", "numpy")
 NORMALS = ("smooth", "flat", "auto")
@@ -55,83 +44,6 @@ MAX_COORDINATE = 1e18
 
 # What from_mesh shades a mesh with when no material is given (its colours, if any, modulate the diffuse).
 DEFAULT_MATERIAL = Material(ambient=0.1, diffuse=0.8, specular=0.3, shininess=32.0)
-
-
-@dataclass(eq=False)
-class GBuffer:
-    """A batch of G-buffers, NCHW, all in one world frame.
-
-    Attributes:
-        position: ``(B, 3, H, W)`` surface points, world frame.
-        normal: ``(B, 3, H, W)`` unit surface normals (0 on background pixels).
-        mask: ``(B, 1, H, W)`` bool, ``True`` where a surface was hit.
-        depth: ``(B, 1, H, W)`` camera-space z of the hit (0 on background), or ``None``.
-        face_index: ``(B, 1, H, W)`` int64 index of the face hit (-1 on background), or ``None``.
-        material_id: ``(B, 1, H, W)`` int64 material group of the hit (-1 on background), or ``None``.
-        material: per-pixel :class:`~torchphong.Material` maps, or ``None``.
-        barycentric: ``(B, 3, H, W)`` barycentric coordinates of the hit in its face (0 on background), or
-            ``None`` (meshes only).
-
-    ``tp.shade(**gbuffer, camera_position=..., lights=...)`` passes normal, position, mask and material.
-    """
-
-    position: Tensor
-    normal: Tensor
-    mask: Tensor
-    depth: Tensor | None = None
-    face_index: Tensor | None = None
-    material_id: Tensor | None = None
-    material: Material | None = None
-    barycentric: Tensor | None = None
-
-    # Mapping protocol, so that ``**gbuffer`` unpacks into tp.shade.
-    def keys(self) -> list[str]:
-        return [k for k in _SHADE_KEYS if getattr(self, k) is not None]
-
-    def __getitem__(self, key: str):
-        if key not in _SHADE_KEYS:
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.keys())
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        """``(B, H, W)``."""
-        b, _, h, w = self.position.shape
-        return b, h, w
-
-    def apply(self, fn) -> GBuffer:
-        """A new GBuffer with ``fn`` applied to every tensor (materials included)."""
-        out = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = v.apply(fn) if isinstance(v, Material) else (fn(v) if isinstance(v, Tensor) else v)
-        return GBuffer(**out)
-
-    def to(self, *args, **kwargs) -> GBuffer:
-        """:meth:`torch.Tensor.to` on every floating point tensor; integer and bool maps keep their dtype."""
-        def move(t: Tensor) -> Tensor:
-            if t.is_floating_point():
-                return t.to(*args, **kwargs)
-            device = kwargs.get("device") or next((a for a in args if isinstance(a, (str, torch.device))), None)
-            return t if device is None else t.to(device)
-        return self.apply(move)
-
-    def shade(self, camera_position: Tensor | None, lights: Lights, material: Material | None = None,
-              **kwargs) -> Tensor:
-        """Shade this G-buffer: :func:`torchphong.shade` with its normal, position and mask.
-
-        ``material`` defaults to the G-buffer's own material maps. Other keyword arguments go to ``shade``.
-        """
-        material = material if material is not None else self.material
-        if material is None:
-            raise ValueError("material: this GBuffer has no material maps; pass material=")
-        return shade(self.normal, self.position, camera_position, lights, material, mask=self.mask, **kwargs)
-
-
-# ---------------------------------------------------------------------------------------------------- meshes
 
 
 def _trimesh():
@@ -617,220 +529,3 @@ def from_mesh(
         barycentric=image(stack("bary")).to(dtype),
     )
 
-
-# ---------------------------------------------------------------------------------------------------- shadows
-# The default shadow-ray offset, relative to the scene's size (see visibility): float32 ray casting places a hit
-# within about 1e-7 of the coordinates' magnitude, so 1e-4 clears that with a wide margin while staying far
-# below any feature a shadow should resolve.
-SHADOW_BIAS = 1e-4
-
-
-def _scene_size(scenes: list[list[list[trimesh.Trimesh]]], positions: np.ndarray) -> float:
-    """The largest of the meshes' bounding-box diagonal and the magnitude of any coordinate (meshes and pixels)."""
-    vertices = [np.asarray(m.vertices, dtype=np.float64) for scene in scenes for g in scene for m in g]
-    points = np.concatenate([v[np.isfinite(v).all(1) & (np.abs(v) <= MAX_COORDINATE).all(1)] for v in vertices]
-                            + [positions.reshape(-1, 3)])
-    if len(points) == 0:
-        return 1.0
-    size = max(float(np.linalg.norm(points.max(0) - points.min(0))), float(np.abs(points).max()))
-    return size if size > 0 else 1.0
-
-
-def visibility(
-    gbuffer: GBuffer,
-    lights: Lights,
-    meshes: Any,
-    *,
-    bias: float | None = None,
-    backend: str = "auto",
-    progress: bool = False,
-) -> Tensor:
-    r"""Hard shadows: which lights each pixel of a G-buffer sees, by casting shadow rays through the meshes.
-
-    For every foreground pixel and light with :math:`\hat N\cdot\hat L > 0` (the others get no direct light,
-    so no ray is cast for them) one ray leaves the surface point, offset by ``bias`` along the normal, toward
-    the light: for a point or spot light (``w = 1``) the segment up to the light's position, for a directional
-    light (``w = 0``) the half-line along its direction. The light is visible (1) if no triangle of ``meshes``
-    crosses it, else 0. The result is ``tp.shade``'s ``visibility`` argument.
-
-    Args:
-        gbuffer: a :class:`GBuffer` ``(B, ., H, W)``, for instance from :func:`from_mesh` on the same meshes.
-        lights: :class:`~torchphong.Lights` with batch 1 or ``B`` (spot lights use their position, as point
-            lights do; their cone is the shading's business).
-        meshes: the occluders, in any form :func:`from_mesh` takes: a path, a ``trimesh.Trimesh`` or ``Scene``,
-            a sequence of those, or one such scene per batch element.
-        bias: how far shadow rays start off the surface, along its normal, in world units, so that a surface
-            does not shadow itself through the rounding of its own hit point (shadow acne). Default
-            ``1e-4 * size``, with ``size`` the larger of the meshes' bounding-box diagonal and the largest
-            coordinate magnitude of meshes and pixels: it scales with the scene, and with its distance from the
-            origin, where float32 rounding grows. Raise it if a curved, coarsely tessellated mesh shows acne near
-            its terminator; contact shadows thinner than ``bias`` are lost.
-        backend: ``"embree"``, ``"numpy"`` or ``"auto"``, as for :func:`from_mesh`.
-        progress: show a progress bar (tqdm) over batch elements and lights.
-
-    Returns:
-        ``(B', M, H, W)`` in ``{0, 1}``, in the dtype and on the device of ``gbuffer.position``, with ``B'`` the
-        broadcast of the G-buffer's and the lights' batch sizes; 1 on background pixels and where
-        :math:`\hat N\cdot\hat L \le 0` (no ray needed: those pixel-lights get no direct light anyway).
-
-    Raises:
-        TypeError: a ``gbuffer`` or ``lights`` of the wrong type.
-        ValueError: batch sizes that do not broadcast, a negative or non-finite ``bias``, an unknown backend,
-            or meshes :func:`from_mesh` would refuse.
-
-    Note:
-        Not differentiable (a ray test); the shading with it is, in every input including the visibility.
-
-    Example:
-        >>> import trimesh
-        >>> import torchphong as tp
-        >>> from torchphong.camera import look_at
-        >>> scene = [trimesh.creation.box((4.0, 4.0, 0.1)), trimesh.creation.icosphere(radius=0.5)]
-        >>> _ = scene[0].apply_translation((0.0, 0.0, -0.55))  # a floor under the ball
-        >>> g = from_mesh(scene, look_at((0.0, -3.0, 3.0), height=32, width=32))
-        >>> sun = tp.Lights.directional(torch.tensor([[[0.0, 0.0, 1.0]]]), torch.ones(1, 1, 3), torch.ones(1, 1, 3))
-        >>> vis = visibility(g, sun, scene)
-        >>> vis.shape, bool((vis == 0).any())
-        (torch.Size([1, 1, 32, 32]), True)
-    """
-    if not isinstance(gbuffer, GBuffer):
-        raise TypeError(f"gbuffer: expected a torchphong.gbuffer.GBuffer, got {type(gbuffer).__name__}")
-    if not isinstance(lights, Lights):
-        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
-    _check_backend(backend)
-    b_g, _, height, width = gbuffer.position.shape
-    b_l = lights.batch_size
-    if b_g != b_l and 1 not in (b_g, b_l):
-        raise ValueError(f"lights: batch size {b_l} does not broadcast with the G-buffer's ({b_g})")
-    batch = max(b_g, b_l)
-    num = lights.num_lights
-    scenes = _scene_groups(meshes, batch)
-    dtype, device = gbuffer.position.dtype, gbuffer.position.device
-    position = gbuffer.position.detach().double().cpu().permute(0, 2, 3, 1).reshape(b_g, -1, 3).numpy()
-    normal = gbuffer.normal.detach().double().cpu().permute(0, 2, 3, 1).reshape(b_g, -1, 3).numpy()
-    mask = gbuffer.mask.detach().cpu().reshape(gbuffer.mask.shape[0], -1).numpy() != 0
-    light_pos = lights.position.detach().double().cpu().numpy()  # (b, M, 4)
-    if bias is None:
-        rows = max(b_g, mask.shape[0])
-        fg_points = np.broadcast_to(position, (rows, *position.shape[1:]))[np.broadcast_to(mask, (rows, mask.shape[1]))]
-        bias = SHADOW_BIAS * _scene_size(scenes, fg_points)
-    elif isinstance(bias, bool) or not isinstance(bias, (int, float)) or not (np.isfinite(bias) and bias >= 0):
-        raise ValueError(f"bias: expected a finite number >= 0, got {bias!r}")
-    bias = float(bias)
-    out = np.ones((batch, num, height * width))
-    if num == 0:
-        return torch.from_numpy(out.reshape(batch, 0, height, width)).to(dtype=dtype, device=device)
-    # Only the occluders' geometry is needed: flat normals are the cheapest to prepare.
-    packed = [_PackedScene(s, ["flat"] * len(s), backend) for s in scenes]
-    steps: Any = [(b, m) for b in range(batch) for m in range(num)]
-    if progress:
-        from tqdm.auto import tqdm
-        steps = tqdm(steps, desc="shadow rays", unit="light")
-    for b, m in steps:
-        p, n = position[b if b_g > 1 else 0], normal[b if b_g > 1 else 0]
-        fg = mask[b if mask.shape[0] > 1 else 0]
-        xyz, w = light_pos[b if b_l > 1 else 0, m, :3], light_pos[b if b_l > 1 else 0, m, 3]
-        to_light = (xyz[None] - p) if w != 0 else np.broadcast_to(xyz, p.shape)
-        length = np.linalg.norm(to_light, axis=1)
-        direction = to_light / np.maximum(length, 1e-300)[:, None]
-        ray = np.flatnonzero(fg & (np.einsum("nc,nc->n", n, direction) > 0) & (length > 0))
-        if len(ray) == 0:
-            continue
-        origin = p[ray] + bias * n[ray]
-        if w != 0:
-            # Re-aim from the offset origin so the segment still ends exactly at the light.
-            seg = xyz[None] - origin
-            reach = np.linalg.norm(seg, axis=1)
-            dirs = seg / np.maximum(reach, 1e-300)[:, None]
-        else:
-            reach, dirs = np.full(len(ray), np.inf), direction[ray]
-        hit = packed[b if len(packed) > 1 else 0].cast(origin, dirs)
-        distance = np.linalg.norm(hit["position"] - origin, axis=1)
-        blocked = (hit["face"] >= 0) & (distance < reach)
-        out[b, m, ray[blocked]] = 0.0
-    return torch.from_numpy(out.reshape(batch, num, height, width)).to(dtype=dtype, device=device)
-
-
-# ---------------------------------------------------------------------------------------------------- depth maps
-
-
-def from_depth(
-    depth: Tensor,
-    camera: PinholeCamera | Tensor,
-    *,
-    mask: Tensor | None = None,
-    material: Material | None = None,
-) -> GBuffer:
-    r"""Positions and normals from a depth map, with kornia's depth geometry; differentiable in ``depth``.
-
-    Points come from :func:`kornia.geometry.depth.depth_to_3d_v2` and normals from
-    :func:`kornia.geometry.depth.depth_to_normals` (Sobel tangents of the point map), flipped to face the camera
-    and, for a ``PinholeCamera``, rotated into the world frame.
-
-    Args:
-        depth: ``(B, 1, H, W)`` camera-frame z (kornia's convention), ``H, W >= 2``. Pixels with depth
-            ``<= 0`` or not finite are background.
-        camera: a kornia ``PinholeCamera`` (results in its world frame; batch 1 or ``B``), or ``(B, 3, 3)`` /
-            ``(B, 4, 4)`` intrinsics (results in the camera frame: x right, y down, z forward).
-        mask: ``(B, 1, H, W)`` bool; ``False`` marks more background pixels (for instance a segmentation).
-        material: material to attach as ``gbuffer.material`` (for ``gbuffer.shade``).
-
-    Returns:
-        A :class:`GBuffer` with ``(B, 3, H, W)`` ``position`` and unit ``normal`` facing the camera (0 on
-        background), ``(B, 1, H, W)`` bool ``mask`` and ``depth`` (0 on background), in ``depth.dtype``.
-
-    Note:
-        Sobel normals mix the neighbours of a pixel: within one pixel of a depth discontinuity (a silhouette)
-        they are not the surface's. Gradients are exactly 0 on background pixels and finite elsewhere.
-
-    Example:
-        >>> K = torch.tensor([[[20.0, 0.0, 7.5], [0.0, 20.0, 7.5], [0.0, 0.0, 1.0]]])
-        >>> g = from_depth(torch.full((1, 1, 16, 16), 2.0), K)
-        >>> g.normal[0, :, 8, 8].tolist()  # a fronto-parallel plane faces the camera (-z in the camera frame)
-        [-0.0, -0.0, -1.0]
-    """
-    check_tensor(depth, "depth")
-    check_shape(depth, "depth", ["B", 1, "H", "W"])
-    b, _, h, w = depth.shape
-    if h < 2 or w < 2:
-        raise ValueError(f"depth: expected H, W >= 2 (normals need two tangent directions), got {h}x{w}")
-    extrinsics = None
-    if isinstance(camera, PinholeCamera):
-        ch, cw = check_camera(camera)
-        if (ch, cw) != (h, w):
-            raise ValueError(f"camera: image size {ch}x{cw} does not match depth {h}x{w}")
-        intrinsics, extrinsics = camera.intrinsics[:, :3, :3], camera.extrinsics
-    elif isinstance(camera, Tensor):
-        check_tensor(camera, "camera")
-        if camera.dim() != 3 or camera.shape[-2:] not in ((3, 3), (4, 4)):
-            raise ValueError(f"camera: expected a PinholeCamera or (B, 3, 3) / (B, 4, 4) intrinsics, "
-                             f"got shape {tuple(camera.shape)}")
-        intrinsics = camera[:, :3, :3]
-        if not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
-            fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
-            if not bool(((fx > 0) & (fy > 0)).all()):
-                raise ValueError(f"camera: expected positive focal lengths, got fx={fx.tolist()} fy={fy.tolist()}")
-    else:
-        raise TypeError(f"camera: expected a PinholeCamera or an intrinsics tensor, got {type(camera).__name__}")
-    if intrinsics.shape[0] not in (1, b):
-        raise ValueError(f"camera: batch size {intrinsics.shape[0]} does not match depth batch {b}")
-    intrinsics = intrinsics.to(depth.dtype).expand(b, 3, 3)
-
-    valid = torch.isfinite(depth) & (depth > 0)
-    if mask is not None:
-        if not isinstance(mask, Tensor) or mask.shape != depth.shape:
-            raise ValueError(f"mask: expected a {tuple(depth.shape)} tensor, got "
-                             f"{tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__}")
-        valid = valid & mask.bool()
-    # Background depth becomes 0 *before* the geometry, so NaN/Inf never reach it (nor its gradient).
-    d = torch.where(valid, depth, torch.zeros_like(depth))
-    points = depth_to_3d_v2(d[:, 0], intrinsics).permute(0, 3, 1, 2)  # (B, 3, H, W), camera frame
-    normal = -depth_to_normals(d, intrinsics)  # kornia's normals point away from the camera
-    if extrinsics is not None:
-        cam_to_world = inverse_transformation(extrinsics.to(depth.dtype)).expand(b, 4, 4)
-        rot, trans = cam_to_world[:, :3, :3], cam_to_world[:, :3, 3]
-        points = torch.einsum("bij,bjhw->bihw", rot, points) + trans[:, :, None, None]
-        normal = torch.einsum("bij,bjhw->bihw", rot, normal)
-    zero = torch.zeros((), dtype=depth.dtype, device=depth.device)
-    return GBuffer(position=torch.where(valid, points, zero), normal=torch.where(valid, normal, zero), mask=valid,
-                   depth=d, material=material)
