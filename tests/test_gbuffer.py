@@ -691,6 +691,28 @@ class TestFromDepth:
         with pytest.raises(ValueError, match="mask"):
             from_depth(torch.ones(1, 1, 4, 4), k, mask=torch.ones(4, 4, dtype=torch.bool))
 
+    def test_focal_check_reads_values_only_where_free(self, monkeypatch):
+        # The focal-length check reads the intrinsics' values, so it asks values_readable first: where reading
+        # is not free (an accelerator would synchronise, a trace has no values) the check is skipped.
+        import torchphong.gbuffer.depth as depth_module
+
+        asked = []
+
+        def unreadable(t: torch.Tensor) -> bool:
+            asked.append(t)
+            return False
+
+        monkeypatch.setattr(depth_module, "values_readable", unreadable)
+        k = intrinsics(4, 4, 3.0, torch.float32)
+        g = from_depth(torch.ones(1, 1, 4, 4), -k)  # read, these focal lengths would be refused
+        assert len(asked) == 1 and torch.equal(asked[0], -k) and g.shape == (1, 4, 4)
+
+    def test_focal_check_on_meta_tensors(self):
+        # Meta tensors have no values to read: the check must not try (it would raise on the read).
+        k = intrinsics(4, 4, 3.0, torch.float32)
+        g = from_depth(torch.ones(1, 1, 4, 4, device="meta"), (-k).to("meta"))
+        assert g.position.device.type == "meta" and g.shape == (1, 4, 4)
+
 
 # ---------------------------------------------------------------------------------------------------- cameras
 

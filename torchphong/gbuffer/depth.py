@@ -12,7 +12,7 @@ from kornia.geometry.depth import depth_to_3d_v2, depth_to_normals
 from kornia.geometry.linalg import inverse_transformation
 from torch import Tensor
 
-from .._checks import check_shape, check_tensor
+from .._checks import check_shape, check_tensor, values_readable
 from ..camera import check_camera
 from ..material import Material
 from .buffer import GBuffer
@@ -37,7 +37,9 @@ def from_depth(
         depth: ``(B, 1, H, W)`` camera-frame z (kornia's convention), ``H, W >= 2``. Pixels with depth
             ``<= 0`` or not finite are background.
         camera: a kornia ``PinholeCamera`` (results in its world frame; batch 1 or ``B``), or ``(B, 3, 3)`` /
-            ``(B, 4, 4)`` intrinsics (results in the camera frame: x right, y down, z forward).
+            ``(B, 4, 4)`` intrinsics (results in the camera frame: x right, y down, z forward). Focal lengths
+            must be positive; intrinsics tensors are checked where their values are free to read (on CPU,
+            outside a trace).
         mask: ``(B, 1, H, W)`` bool; ``False`` marks more background pixels (for instance a segmentation).
         material: material to attach as ``gbuffer.material`` (for ``gbuffer.shade``).
 
@@ -72,7 +74,9 @@ def from_depth(
             raise ValueError(f"camera: expected a PinholeCamera or (B, 3, 3) / (B, 4, 4) intrinsics, "
                              f"got shape {tuple(camera.shape)}")
         intrinsics = camera[:, :3, :3]
-        if not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+        # A value check, so only where reading the values is free (CPU, no trace): on an accelerator it would
+        # wait for the device, and in a trace the values are symbolic.
+        if values_readable(intrinsics):
             fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
             if not bool(((fx > 0) & (fy > 0)).all()):
                 raise ValueError(f"camera: expected positive focal lengths, got fx={fx.tolist()} fy={fy.tolist()}")
