@@ -25,9 +25,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ._graph_ports import INPUT_NAMES, dtype_name
 from .lights import Lights
 from .material import Material
-from .onnx.interface import INPUT_NAMES, dtype_name
 
 __all__ = ["random_gbuffer", "random_lights", "random_material", "example_inputs"]
 

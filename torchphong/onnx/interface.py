@@ -1,10 +1,12 @@
 r"""The graph interface of an exported shading graph: one spec of its inputs and output, and the checks built on it.
 
-Deployed code binds to this interface, so it is written once, here, as :data:`INPUTS` and :data:`OUTPUTS`;
-everything else is derived from them: :data:`INPUT_NAMES` (the graph's and :class:`~torchphong.onnx.ShadingGraph`'s
-argument order), :data:`DYNAMIC_AXES` (the ONNX axis names), :func:`check_interface` (a file's inputs and
-output), :func:`check_inputs` (tensors fed to :func:`~torchphong.onnx.validate`) and :func:`interface_table`
-(the table in the README, which a test compares with this spec).
+Deployed code binds to this interface, so it is written once, as :data:`INPUTS` and :data:`OUTPUTS` (with
+:class:`Port`, :data:`VISIBILITY` and :func:`dtype_name`, in :mod:`torchphong._graph_ports`, below this package
+and :mod:`torchphong.testing`, and re-exported here); everything else is derived from them: :data:`INPUT_NAMES`
+(the graph's and :class:`~torchphong.onnx.ShadingGraph`'s argument order), :data:`DYNAMIC_AXES` (the ONNX axis
+names), :func:`check_interface` (a file's inputs and output), :func:`check_inputs` (tensors fed to
+:func:`~torchphong.onnx.validate`) and :func:`interface_table` (the table in the README, which a test compares
+with this spec).
 
 Shape symbols: ``B``, ``H``, ``W`` and ``M`` (batch, height, width, lights) are shared by every input that uses
 them; ``M`` may be 0. Lower-case axes are the input's own and broadcast: ``b`` is 1 or ``B``, ``c`` 1 or 3,
@@ -35,6 +37,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_broadcast_dim, format_shape
+from .._graph_ports import INPUT_NAMES, INPUTS, OUTPUT_NAMES, OUTPUTS, OWN_AXES, VISIBILITY, Port, dtype_name
 from ._optional import require
 
 __all__ = [
@@ -63,86 +66,7 @@ __all__ = [
 SHARED_AXES: dict[str, int] = {"B": 1, "H": 1, "W": 1, "M": 0}
 """The shared axis symbols and the least size each may have."""
 
-# An input's own broadcast axis: the suffix of its ONNX axis name, and the size it broadcasts to (a shared axis
-# or a fixed size) besides 1.
-_OWN_AXES: dict[str, tuple[str, str | int]] = {"b": ("batch", "B"), "c": ("channels", 3), "h": ("height", "H"),
-                                               "w": ("width", "W")}
-
-
-@dataclass(frozen=True)
-class Port:
-    """One input or output of the graph.
-
-    Args:
-        name: the ONNX name, also the keyword of :class:`~torchphong.onnx.ShadingGraph`.
-        shape: ints are fixed sizes; ``"B"``, ``"H"``, ``"W"``, ``"M"`` shared axes; ``"b"``, ``"c"``, ``"h"``,
-            ``"w"`` the port's own axes, 1 or ``B`` / 3 / ``H`` / ``W``.
-        meaning: what the tensor holds (Markdown, one line: a cell of the README's table).
-        dtype: ``"T"``, the graph's one float dtype.
-
-    Example:
-        >>> Port("mask", ("b", 1, "H", "W"), "0: background").dims
-        ('mask_batch', 1, 'H', 'W')
-    """
-
-    name: str
-    shape: tuple[int | str, ...]
-    meaning: str
-    dtype: str = "T"
-
-    @property
-    def dims(self) -> tuple[int | str, ...]:
-        """The shape as the ONNX file records it: fixed sizes and dynamic axis names."""
-        return tuple(f"{self.name}_{_OWN_AXES[s][0]}" if isinstance(s, str) and s in _OWN_AXES else s
-                     for s in self.shape)
-
-    @property
-    def broadcasts(self) -> bool:
-        """Whether the port has axes of its own (checked after the shared axes are known)."""
-        return any(isinstance(s, str) and s in _OWN_AXES for s in self.shape)
-
-
-def _material(name: str, channels: int | str, meaning: str) -> Port:
-    return Port(f"material_{name}", ("b", channels, "h", "w"), meaning)
-
-
-INPUTS: tuple[Port, ...] = (
-    Port("normal", ("B", 3, "H", "W"), "world frame, any length (normalised inside)"),
-    Port("position", ("B", 3, "H", "W"), "world frame, like every position and direction"),
-    Port("camera_position", ("B", 3), "the eye"),
-    Port("light_position", ("B", "M", 4), "`w = 1` point or spot, `w = 0` directional"),
-    Port("light_diffuse", ("B", "M", 3), "diffuse intensity per RGB channel"),
-    Port("light_specular", ("B", "M", 3), "specular intensity per RGB channel"),
-    Port("light_ambient", ("B", "M", 3), "the light's own ambient intensity"),
-    Port("light_attenuation", ("B", "M", 3), "`(c, l, q)` of `1 / (c + l d + q d^2)`; `(1, 0, 0)`: none"),
-    Port("light_spot_direction", ("B", "M", 3), "any length; zero: no spot"),
-    Port("light_spot_cos_cutoff", ("B", "M"), "cosine of the cone's half angle; `-1`: no cone"),
-    Port("light_spot_exponent", ("B", "M"), "`0`: hard-edged cone"),
-    _material("ambient", "c", "`k_a`"),
-    _material("diffuse", "c", "`k_d`"),
-    _material("specular", "c", "`k_s`"),
-    _material("emission", "c", "`k_e`, added unlit"),
-    _material("shininess", 1, "`alpha >= 0`"),
-    Port("ambient_light", ("B", 3), "global ambient intensity"),
-    Port("mask", ("b", 1, "H", "W"), "0 marks background (output 0)"),
-)
-"""The graph's inputs, in argument order: the default graph's, which deployed code binds to."""
-
-VISIBILITY = Port("light_visibility", ("b", "M", "H", "W"), "light `m` reaching each pixel, in [0, 1] (shadows)")
-"""The one extra input of a graph exported with ``visibility=True``, after :data:`INPUTS`.
-
-Optional rather than part of :data:`INPUTS`, so that the default graph keeps its interface (a graph input cannot
-be omitted in ONNX, and feeding ones would cost a full ``(B, M, H, W)`` tensor per call).
-"""
-
-OUTPUTS: tuple[Port, ...] = (Port("image", ("B", 3, "H", "W"), "linear radiance, not clamped"),)
-"""The graph's outputs."""
-
 _PORTS: dict[str, Port] = {p.name: p for p in (*INPUTS, VISIBILITY, *OUTPUTS)}
-
-INPUT_NAMES: tuple[str, ...] = tuple(p.name for p in INPUTS)
-"""The input names, in the graph's (and :class:`~torchphong.onnx.ShadingGraph`'s) argument order."""
-OUTPUT_NAMES: tuple[str, ...] = tuple(p.name for p in OUTPUTS)
 
 DYNAMIC_AXES: dict[str, dict[int, str]] = {
     p.name: {i: d for i, d in enumerate(p.dims) if isinstance(d, str)} for p in (*INPUTS, *OUTPUTS)
@@ -178,20 +102,6 @@ DEFAULT_OPSET = 18
 
 META_PREFIX = "torchphong."
 """Prefix of the metadata keys torchphong writes (``torchphong.model``, ``torchphong.version``, ...)."""
-
-_DTYPE_NAMES: dict[torch.dtype, str] = {torch.float32: "float32", torch.float16: "float16"}
-
-
-def dtype_name(dtype: torch.dtype) -> str:
-    """The name of an exportable dtype (``T``), or ``ValueError`` for any other.
-
-    Example:
-        >>> dtype_name(torch.float16)
-        'float16'
-    """
-    if dtype not in _DTYPE_NAMES:
-        raise ValueError(f"dtype: expected torch.float32 or torch.float16, got {dtype}")
-    return _DTYPE_NAMES[dtype]
 
 
 def interface_table() -> str:
@@ -304,8 +214,8 @@ def check_inputs(inputs: Mapping[str, Tensor], dtype: torch.dtype, where: str,
             if isinstance(s, int):
                 if d != s:
                     raise bad
-            elif s in _OWN_AXES:
-                target = _OWN_AXES[s][1]
+            elif s in OWN_AXES:
+                target = OWN_AXES[s][1]
                 allowed = {1, sizes[target] if isinstance(target, str) else target}
                 if d not in allowed:
                     raise ValueError(f"{where}: {name}: expected shape {format_shape(spec)} with each axis 1 or "
