@@ -212,7 +212,9 @@ def _map_tiles(fn: Callable[[int, int], _T], spans: Sequence[tuple[int, int]], t
 
 # ---------------------------------------------------------------------------------------------- the plan
 def _traced() -> bool:
-    return torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
+    from ._checks import tracing  # the package's one answer to "is a trace running?", shared with the value checks
+
+    return tracing()
 
 
 def _transformed(leaves: list[Tensor | None]) -> bool:

@@ -18,28 +18,14 @@ from torch import Tensor
 
 from ._checks import (
     check_finite_number,
-    check_same_dtype_device,
+    check_lights,
+    check_lights_to_join,
     check_shape,
+    check_spot_exponent,
     check_tensor,
-    common_batch,
-    first_bad,
-    one_or,
-    values_readable,
 )
 
 __all__ = ["Lights"]
-
-# (field name, trailing shape) for every optional field; position is (B, M, 4), colours are (B, M, 3).
-_FIELDS: tuple[tuple[str, tuple[int, ...]], ...] = (
-    ("position", (4,)),
-    ("diffuse", (3,)),
-    ("specular", (3,)),
-    ("ambient", (3,)),
-    ("attenuation", (3,)),
-    ("spot_direction", (3,)),
-    ("spot_cos_cutoff", ()),
-    ("spot_exponent", ()),
-)
 
 
 @dataclass(eq=False)
@@ -91,55 +77,16 @@ class Lights:
     spot_exponent: Tensor | None = None
 
     def __post_init__(self) -> None:
-        pos = check_tensor(self.position, "lights.position")
-        check_shape(pos, "lights.position", ["B", "M", 4])
-        sizes = {"B": pos.shape[0], "M": pos.shape[1]}
-        given = []
-        for name, tail in _FIELDS[1:]:
-            value = getattr(self, name)
-            if value is None and name in ("diffuse", "specular"):
-                raise TypeError(f"lights.{name}: expected a (B, M, 3) tensor, got None")
-            if value is None:
-                continue
-            check_tensor(value, f"lights.{name}")
-            check_shape(value, f"lights.{name}", ["B", "M", *tail], dict(sizes))
-            given.append((f"lights.{name}", value))
-        check_same_dtype_device(given, "lights.position", pos.dtype, pos.device)
-        # Each field was checked against position's batch size, which may be 1: the others must also agree
-        # among themselves (1, 4 and 2 do not broadcast), or shade would fail mid-computation.
-        common_batch({name: t.shape[0] for name, t in self.tensors()})
-        self._check_values()
+        check_lights(self)
 
-    def _check_values(self) -> None:
-        """Reject values that can only be wrong, where reading them is free (README, "Layouts and broadcasting").
-
-        ``w`` must be 0 or 1; the attenuation of a point light must be ``>= 0`` and not all zero (else its
-        denominator ``c + l d + q d^2`` reaches 0 and the light is scaled by ``1 / eps``); the cone's cosine must
-        be in ``[-1, 1]``. NaN fails every one of these.
-        """
-        pos = self.position
-        if not all(values_readable(t) for _, t in self.tensors()):
-            return
-        with torch.no_grad():
-            w = pos[..., 3]
-            bad = first_bad(~((w == 0) | (w == 1)), w)
-            if bad is not None:
-                raise ValueError(f"lights.position: expected w = position[..., 3] to be 0 (directional) or 1 "
-                                 f"(point or spot), got {bad}")
-            if self.attenuation is not None:
-                att = self.attenuation
-                negative = ~(att >= 0).all(-1)
-                bad = first_bad(negative, att)
-                if bad is None:
-                    bad = first_bad((att == 0).all(-1) & (w != 0), att)
-                if bad is not None:
-                    raise ValueError(f"lights.attenuation: expected coefficients (c, l, q) >= 0, not all zero for "
-                                     f"a point or spot light, got {bad}")
-            if self.spot_cos_cutoff is not None:
-                cut = self.spot_cos_cutoff
-                bad = first_bad(~((cut >= -1) & (cut <= 1)), cut)
-                if bad is not None:
-                    raise ValueError(f"lights.spot_cos_cutoff: expected a cosine in [-1, 1], got {bad}")
+    @classmethod
+    def _checked(cls, **fields: Tensor | None) -> Lights:
+        """A :class:`Lights` of fields that are already known to pass :func:`~torchphong._checks.check_lights`
+        together (a checked set and defaults made to match it), built without running the checks again."""
+        lights = cls.__new__(cls)
+        for f in dataclasses.fields(cls):
+            setattr(lights, f.name, fields.get(f.name))
+        return lights
 
     # ------------------------------------------------------------------ properties
     @property
@@ -178,11 +125,15 @@ class Lights:
         return self.apply(Tensor.detach)
 
     def resolved(self) -> Lights:
-        """A copy with every optional field filled with its default (for code that needs all eight)."""
+        """A copy with every optional field filled with its default (for code that needs all eight).
+
+        The defaults are made in the shape, dtype and device of ``position``, and are valid values, so the copy
+        passes every check this one passed: it is not checked again.
+        """
         pos = self.position
         b, m = pos.shape[:2]
         kw = {"dtype": pos.dtype, "device": pos.device}
-        return Lights(
+        return Lights._checked(
             position=pos,
             diffuse=self.diffuse,
             specular=self.specular,
@@ -263,20 +214,13 @@ class Lights:
         check_shape(position, "position", ["B", "M", 3])
         b, m = position.shape[:2]
         kw = {"dtype": position.dtype, "device": position.device}
-        if not isinstance(cutoff_degrees, Tensor):
-            check_finite_number(cutoff_degrees, "cutoff_degrees")
         if isinstance(cutoff_degrees, Tensor):
             cos_cutoff = torch.cos(torch.deg2rad(cutoff_degrees))
         else:
+            check_finite_number(cutoff_degrees, "cutoff_degrees")
             cos_cutoff = torch.full((b, m), math.cos(math.radians(float(cutoff_degrees))), **kw)
         if not isinstance(exponent, Tensor):
-            check_finite_number(exponent, "exponent")
-            if float(exponent) < 0:
-                raise ValueError(f"exponent: expected >= 0, got {exponent}")
-            if float(exponent) > torch.finfo(position.dtype).max:  # torch.full would fail on it
-                raise ValueError(f"exponent: expected at most {torch.finfo(position.dtype).max:.6g} (the "
-                                 f"{str(position.dtype).removeprefix('torch.')} range), got {exponent:.6g}")
-            exponent = torch.full((b, m), float(exponent), **kw)
+            exponent = torch.full((b, m), check_spot_exponent(exponent, position.dtype), **kw)
         return cls(_homogeneous(position, 1.0), diffuse, specular, ambient, attenuation,
                    direction, cos_cutoff, exponent)
 
@@ -290,15 +234,7 @@ class Lights:
             >>> Lights.cat([a, b]).num_lights
             3
         """
-        if len(lights) == 0:
-            raise ValueError("lights: expected at least one Lights to concatenate, got an empty sequence")
-        for i, item in enumerate(lights):
-            if not isinstance(item, Lights):
-                raise TypeError(f"lights[{i}]: expected Lights, got {type(item).__name__}")
-        batch = max(item.batch_size for item in lights)
-        for i, item in enumerate(lights):
-            if not one_or(item.batch_size, batch):
-                raise ValueError(f"lights[{i}]: batch size {item.batch_size} does not match {batch}")
+        batch = check_lights_to_join(lights, Lights)
         if len(lights) == 1:
             return lights[0]
         full = [item.resolved() for item in lights]

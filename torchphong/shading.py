@@ -15,7 +15,8 @@ with its three forms of lambda), 0 unless :math:`\hat L\cdot\hat N > 0` and the 
 positive. Each quantity is one function in :mod:`torchphong.reflection`, summed over lights by
 :mod:`torchphong.kernel`; how a call is cut into tiles and how its gradients are formed is decided in
 ``torchphong/_execution.py``. This module checks the inputs, brings them to the flat layout ``(B, C, H * W)``
-with every default resolved, and hands them over.
+with every default resolved, and hands them over;
+the checks themselves are in ``torchphong/_checks.py``.
 """
 
 from __future__ import annotations
@@ -26,26 +27,14 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import (
-    check_same_dtype_device,
-    check_shape,
-    check_tensor,
-    common_batch,
-    compute_dtype,
-    first_bad,
-    values_readable,
-)
+from ._checks import LAMBDA_FORMS, MODELS, check_arguments, check_shading_options, compute_dtype
 from ._execution import choose_plan, execute
 from .kernel import KernelOptions, LightSet, PixelInputs, SceneInputs
 from .lights import Lights
-from .material import Material, check_constant_range, check_map_shapes, material_to_pixels
-from .reflection import SPECULAR_MODELS, coordinate_scale
+from .material import Material, material_to_pixels
+from .reflection import coordinate_scale
 
 __all__ = ["MODELS", "LAMBDA_FORMS", "ShadingOptions", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
-
-MODELS = tuple(SPECULAR_MODELS)  # ("phong", "blinn-phong", "phong-fast"): the models reflection.py defines
-LAMBDA_FORMS = ("dot", "difference", "cross")
-MAX_SQUARINGS = 16
 
 
 class ShadingTerms(NamedTuple):
@@ -59,40 +48,6 @@ class ShadingTerms(NamedTuple):
     diffuse: Tensor
     specular: Tensor
     emission: Tensor
-
-
-def check_two_sided(two_sided: object) -> None:
-    """``TypeError`` unless ``two_sided`` is a bool (a string such as ``"no"`` would otherwise count as True)."""
-    if not isinstance(two_sided, bool):
-        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
-
-
-def check_mask_values(mask: Tensor) -> None:
-    """A mask that is not bool must hold only 0 and 1, where its values can be read for free.
-
-    A soft mask (coverage 0.5) or NaN would otherwise be taken as foreground in full; on accelerators and
-    under tracing the values are not read and every non-zero value counts as foreground (README, "Layouts and
-    broadcasting").
-    """
-    if mask.dtype == torch.bool or not values_readable(mask):
-        return
-    bad = first_bad((mask != 0) & (mask != 1), mask)
-    if bad is not None:
-        raise ValueError(f"mask: expected a bool mask or the values 0 and 1, got {bad}")
-
-
-def check_options(model: str, squarings: int, lambda_form: str) -> None:
-    """Validate the model options; raises ``ValueError`` naming the option."""
-    if model not in MODELS:
-        raise ValueError(f"model: expected one of {', '.join(repr(m) for m in MODELS)}, got {model!r}")
-    if lambda_form not in LAMBDA_FORMS:
-        raise ValueError(
-            f"lambda_form: expected one of {', '.join(repr(m) for m in LAMBDA_FORMS)}, got {lambda_form!r}"
-        )
-    if isinstance(squarings, bool) or not isinstance(squarings, int):
-        raise TypeError(f"squarings: expected an int, got {type(squarings).__name__}")
-    if not 0 <= squarings <= MAX_SQUARINGS:
-        raise ValueError(f"squarings: expected an int in 0..{MAX_SQUARINGS}, got {squarings}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,8 +75,7 @@ class ShadingOptions:
     two_sided: bool = False
 
     def __post_init__(self) -> None:
-        check_options(self.model, self.squarings, self.lambda_form)
-        check_two_sided(self.two_sided)
+        check_shading_options(self)
 
     def replace(self, **changes: Any) -> ShadingOptions:
         """A copy with ``changes`` applied (checked as a new one); ``TypeError`` for a name that is no field."""
@@ -173,96 +127,9 @@ class CallArguments(NamedTuple):
     visibility: Tensor | None = None
 
 
-def check_visibility_values(visibility: Tensor) -> None:
-    """Visibility must lie in [0, 1] (NaN rejected), where its values can be read for free (as for the mask)."""
-    if not values_readable(visibility):
-        return
-    bad = first_bad(~((visibility >= 0) & (visibility <= 1)), visibility)
-    if bad is not None:
-        raise ValueError(f"visibility: expected values in [0, 1], got {bad}")
-
-
-def check_arguments(args: CallArguments) -> int:
-    """Check every input of one call (metadata, Python numbers and the values that are free to read), before any
-    arithmetic; the broadcast batch size.
-
-    The one copy of the checks behind :func:`shade`, :func:`shade_terms`, the compiled path and
-    :func:`torchphong.onnx.inputs`, so that all of them refuse the same inputs with the same messages.
-    """
-    (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     options, visibility) = args
-    if not isinstance(options, ShadingOptions):
-        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
-    check_tensor(normal, "normal")
-    check_shape(normal, "normal", ["B", 3, "H", "W"])
-    _, _, height, width = normal.shape
-    check_tensor(position, "position")
-    check_shape(position, "position", ["B", 3, height, width])
-    if not isinstance(lights, Lights):
-        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
-    if not isinstance(material, Material):
-        raise TypeError(f"material: expected torchphong.Material, got {type(material).__name__}")
-    if (camera_position is None) == (view_direction is None):
-        raise ValueError(
-            "camera_position, view_direction: expected exactly one of them, got "
-            + ("both" if camera_position is not None else "neither")
-        )
-    batches = {"normal": normal.shape[0], "position": position.shape[0], "lights": lights.batch_size}
-    others: list[tuple[str, Tensor]] = [("position", position), *lights.tensors(), *material.tensors()]
-    if camera_position is not None:
-        check_tensor(camera_position, "camera_position")
-        if camera_position.dim() == 1:
-            check_shape(camera_position, "camera_position", [3])
-        else:
-            check_shape(camera_position, "camera_position", ["B", 3])
-            batches["camera_position"] = camera_position.shape[0]
-        others.append(("camera_position", camera_position))
-    else:
-        assert view_direction is not None
-        check_tensor(view_direction, "view_direction")
-        if view_direction.dim() == 2:
-            check_shape(view_direction, "view_direction", ["B", 3])
-        else:
-            check_shape(view_direction, "view_direction", ["B", 3, height, width])
-        batches["view_direction"] = view_direction.shape[0]
-        others.append(("view_direction", view_direction))
-    for name, value in (("ambient_light", ambient_light), ("background", background)):
-        if value is None:
-            continue
-        check_tensor(value, name)
-        if value.dim() == 1:
-            check_shape(value, name, [3])
-        else:
-            check_shape(value, name, ["B", 3])
-            batches[name] = value.shape[0]
-        others.append((name, value))
-    if mask is not None:
-        if not isinstance(mask, Tensor):
-            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
-        check_shape(mask, "mask", ["B", 1, height, width])
-        if mask.device != normal.device:
-            raise ValueError(f"mask: expected device {normal.device} (the device of normal), got {mask.device}")
-        check_mask_values(mask)
-        batches["mask"] = mask.shape[0]
-    for name, t in material.tensors():
-        if t.dim() == 4:
-            batches[name] = t.shape[0]
-    if visibility is not None:
-        check_tensor(visibility, "visibility")
-        check_shape(visibility, "visibility", ["B", lights.num_lights, height, width])
-        check_visibility_values(visibility)
-        batches["visibility"] = visibility.shape[0]
-        others.append(("visibility", visibility))
-    check_same_dtype_device(others, "normal", normal.dtype, normal.device)
-    batch = common_batch(batches)
-    check_map_shapes(material, batch, height, width)
-    check_constant_range(material, compute_dtype(normal.dtype))
-    return batch
-
-
 def prepare_call(args: CallArguments) -> _Call:
-    """Check every input (:func:`check_arguments`), flatten to ``(B, C, P)``, resolve defaults; shared by the
-    eager and the compiled entry points."""
+    """Check every input (:func:`torchphong._checks.check_arguments`), flatten to ``(B, C, P)``, resolve defaults;
+    shared by the eager and the compiled entry points."""
     batch = check_arguments(args)
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
      shading, visibility) = args

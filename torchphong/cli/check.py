@@ -14,7 +14,8 @@ import json
 import math
 import re
 
-from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
+from .._checks import MAX_SQUARINGS
+from ..shading import LAMBDA_FORMS, MODELS
 from ._output import check_output_file
 
 

@@ -6,7 +6,8 @@ import argparse
 
 import torch
 
-from ..shading import LAMBDA_FORMS, MAX_SQUARINGS, MODELS
+from .._checks import MAX_SQUARINGS
+from ..shading import LAMBDA_FORMS, MODELS
 from ._output import check_output_file
 from .check import onnx_tools
 

@@ -18,9 +18,10 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
+from .._checks import check_options
 from ..lights import Lights
 from ..material import Material
-from ..shading import ShadingTerms, check_options, shade, shade_terms
+from ..shading import ShadingTerms, shade, shade_terms
 from .groups import Grouping
 from .inputs import check_choice, check_mask, check_observed, check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants

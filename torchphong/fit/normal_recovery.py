@@ -22,11 +22,11 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import check_shape, check_tensor
+from .._checks import check_options, check_shape, check_tensor
 from .._safe_math import safe_normalize
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, shade, shade_terms
+from ..shading import shade, shade_terms
 from .groups import Grouping
 from .inputs import check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants

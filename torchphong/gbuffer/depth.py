@@ -12,8 +12,7 @@ from kornia.geometry.depth import depth_to_3d_v2, depth_to_normals
 from kornia.geometry.linalg import inverse_transformation
 from torch import Tensor
 
-from .._checks import check_shape, check_tensor, values_readable
-from ..camera import check_camera
+from .._checks import check_depth, check_depth_camera, check_depth_mask, check_focal_lengths, values_readable
 from ..material import Material
 from .buffer import GBuffer
 
@@ -57,40 +56,23 @@ def from_depth(
         >>> g.normal[0, :, 8, 8].tolist()  # a fronto-parallel plane faces the camera (-z in the camera frame)
         [-0.0, -0.0, -1.0]
     """
-    check_tensor(depth, "depth")
-    check_shape(depth, "depth", ["B", 1, "H", "W"])
+    check_depth(depth)
     b, _, h, w = depth.shape
-    if h < 2 or w < 2:
-        raise ValueError(f"depth: expected H, W >= 2 (normals need two tangent directions), got {h}x{w}")
+    check_depth_camera(camera, b, h, w)
+    check_depth_mask(mask, depth)
     extrinsics = None
     if isinstance(camera, PinholeCamera):
-        ch, cw = check_camera(camera)
-        if (ch, cw) != (h, w):
-            raise ValueError(f"camera: image size {ch}x{cw} does not match depth {h}x{w}")
         intrinsics, extrinsics = camera.intrinsics[:, :3, :3], camera.extrinsics
-    elif isinstance(camera, Tensor):
-        check_tensor(camera, "camera")
-        if camera.dim() != 3 or camera.shape[-2:] not in ((3, 3), (4, 4)):
-            raise ValueError(f"camera: expected a PinholeCamera or (B, 3, 3) / (B, 4, 4) intrinsics, "
-                             f"got shape {tuple(camera.shape)}")
+    else:
         intrinsics = camera[:, :3, :3]
         # A value check, so only where reading the values is free (CPU, no trace): on an accelerator it would
         # wait for the device, and in a trace the values are symbolic.
         if values_readable(intrinsics):
-            fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
-            if not bool(((fx > 0) & (fy > 0)).all()):
-                raise ValueError(f"camera: expected positive focal lengths, got fx={fx.tolist()} fy={fy.tolist()}")
-    else:
-        raise TypeError(f"camera: expected a PinholeCamera or an intrinsics tensor, got {type(camera).__name__}")
-    if intrinsics.shape[0] not in (1, b):
-        raise ValueError(f"camera: batch size {intrinsics.shape[0]} does not match depth batch {b}")
+            check_focal_lengths(intrinsics[:, 0, 0], intrinsics[:, 1, 1], "camera")
     intrinsics = intrinsics.to(depth.dtype).expand(b, 3, 3)
 
     valid = torch.isfinite(depth) & (depth > 0)
     if mask is not None:
-        if not isinstance(mask, Tensor) or mask.shape != depth.shape:
-            raise ValueError(f"mask: expected a {tuple(depth.shape)} tensor, got "
-                             f"{tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__}")
         valid = valid & mask.bool()
     # Background depth becomes 0 *before* the geometry, so NaN/Inf never reach it (nor its gradient).
     d = torch.where(valid, depth, torch.zeros_like(depth))

@@ -22,7 +22,8 @@ from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.grid import create_meshgrid
 from torch import Tensor
 
-from ..camera import camera_position, check_camera
+from .._checks import check_backend, check_camera, check_choices, check_materials, check_mesh_material_value
+from ..camera import camera_position
 from ..material import Material
 from .buffer import GBuffer
 
@@ -331,12 +332,8 @@ def _intersector(geometry: trimesh.Trimesh, backend: str):
 
 
 def _check_backend(backend: str) -> str:
-    if backend not in BACKENDS:
-        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
-    if backend == "embree" and not _trimesh().ray.has_embree:
-        raise ValueError("backend: 'embree' needs the embreex package (pip install 'torchphong[fast]'); "
-                         "use backend='numpy' or 'auto'")
-    return backend
+    """:func:`torchphong._checks.check_backend` against the backends of this installation."""
+    return check_backend(backend, BACKENDS, backend == "embree" and _trimesh().ray.has_embree)
 
 
 def _per_group(value: Any, name: str, count: int) -> list:
@@ -349,10 +346,8 @@ def _per_group(value: Any, name: str, count: int) -> list:
 
 def _material_value(value: Any, name: str, channels: int, dtype: torch.dtype, device) -> Tensor:
     """A per-mesh material constant as a ``(channels,)`` tensor (gradients flow to a tensor given)."""
+    check_mesh_material_value(value, name, channels)
     if isinstance(value, Tensor):
-        if value.dim() > 1 or (value.dim() == 1 and value.shape[0] not in (1, channels)):
-            raise ValueError(f"{name}: a per-mesh material value must be a float, a 0-d or a ({channels},) tensor, "
-                             f"got shape {tuple(value.shape)}")
         return value.to(dtype=dtype, device=device).reshape(-1).expand(channels)
     return torch.full((channels,), float(value), dtype=dtype, device=device)
 
@@ -467,13 +462,9 @@ def from_mesh(
     scenes = _scene_groups(meshes, batch)
     count = len(scenes[0])
     normals_list = _per_group(normals, "normals", count)
-    for i, mode in enumerate(normals_list):
-        if mode not in NORMALS:
-            raise ValueError(f"normals[{i}]: expected one of {NORMALS}, got {mode!r}")
+    check_choices(normals_list, "normals", NORMALS)
     mats = _per_group(DEFAULT_MATERIAL if materials is None else materials, "materials", count)
-    for i, m in enumerate(mats):
-        if not isinstance(m, Material):
-            raise TypeError(f"materials[{i}]: expected a torchphong.Material, got {type(m).__name__}")
+    check_materials(mats, Material)
     device = camera.device() if device is None else torch.device(device)
     # Validate the material constants before the ray casting, so bad input fails fast.
     for i, m in enumerate(mats):

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import check_bias, check_shadow_inputs
 from ..lights import Lights
 from .buffer import GBuffer
 from .mesh import MAX_COORDINATE, _check_backend, _PackedScene, _scene_groups
@@ -97,16 +98,10 @@ def visibility(
         >>> vis.shape, bool((vis == 0).any())
         (torch.Size([1, 1, 32, 32]), True)
     """
-    if not isinstance(gbuffer, GBuffer):
-        raise TypeError(f"gbuffer: expected a torchphong.gbuffer.GBuffer, got {type(gbuffer).__name__}")
-    if not isinstance(lights, Lights):
-        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
+    batch = check_shadow_inputs(gbuffer, lights, GBuffer, Lights)
     _check_backend(backend)
     b_g, _, height, width = gbuffer.position.shape
     b_l = lights.batch_size
-    if b_g != b_l and 1 not in (b_g, b_l):
-        raise ValueError(f"lights: batch size {b_l} does not broadcast with the G-buffer's ({b_g})")
-    batch = max(b_g, b_l)
     num = lights.num_lights
     scenes = _scene_groups(meshes, batch)
     dtype, device = gbuffer.position.dtype, gbuffer.position.device
@@ -118,9 +113,8 @@ def visibility(
         rows = max(b_g, mask.shape[0])
         fg_points = np.broadcast_to(position, (rows, *position.shape[1:]))[np.broadcast_to(mask, (rows, mask.shape[1]))]
         bias = SHADOW_BIAS * _scene_size(scenes, fg_points)
-    elif isinstance(bias, bool) or not isinstance(bias, (int, float)) or not (np.isfinite(bias) and bias >= 0):
-        raise ValueError(f"bias: expected a finite number >= 0, got {bias!r}")
-    bias = float(bias)
+    else:
+        bias = check_bias(bias)
     out = np.ones((batch, num, height * width))
     if num == 0:
         return torch.from_numpy(out.reshape(batch, 0, height, width)).to(dtype=dtype, device=device)

@@ -28,10 +28,10 @@ import torch
 from torch import Tensor, nn
 
 from .. import __version__
-from .._checks import format_shape
+from .._checks import check_options, check_two_sided, format_shape
 from ..lights import Lights
 from ..material import Material
-from ..shading import check_options, check_two_sided, shade
+from ..shading import shade
 from ..testing import example_inputs
 from ._optional import require
 from .interface import (

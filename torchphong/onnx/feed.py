@@ -28,11 +28,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import first_line
+from .._checks import check_arguments, check_constant_range, first_line
 from ..gbuffer import GBuffer
 from ..lights import Lights
-from ..material import Material, check_constant_range
-from ..shading import CallArguments, ShadingOptions, check_arguments
+from ..material import Material
+from ..shading import CallArguments, ShadingOptions
 from .interface import INPUT_NAMES, INPUTS, VISIBILITY, Port, check_inputs, dtype_name
 
 __all__ = ["inputs", "save_inputs", "load_inputs"]

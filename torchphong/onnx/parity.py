@@ -35,7 +35,8 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from ..shading import MODELS, check_options, check_two_sided
+from .._checks import check_options, check_two_sided
+from ..shading import MODELS
 from ..testing import example_inputs
 from .exporter import ShadingGraph
 from .interface import META_PREFIX, GraphInfo, check_inputs, check_interface
