@@ -183,3 +183,151 @@ class TestCameraReflection:
         ext[1, 0] = -ext[1, 0]
         with pytest.raises(ValueError, match=r"det R = \[1\.0, -1\.0\]"):
             check_camera(PinholeCamera(cams.intrinsics, ext, cams.height, cams.width))
+
+
+# ------------------------------------------------------------------------------ one checks module, one trace test
+def unreadable(monkeypatch) -> list[torch.Tensor]:
+    """Make ``values_readable`` say no everywhere in the checks module; the tensors it was asked about."""
+    import torchphong._checks as checks
+
+    asked: list[torch.Tensor] = []
+
+    def no(t: torch.Tensor) -> bool:
+        asked.append(t)
+        return False
+
+    monkeypatch.setattr(checks, "values_readable", no)
+    return asked
+
+
+def reading_fails(monkeypatch) -> None:
+    """Make every way a check reads a tensor's values fail the test."""
+    for name in ("__bool__", "item", "tolist", "__float__", "__int__"):
+        monkeypatch.setattr(torch.Tensor, name, lambda self, *a, **k: pytest.fail("a value was read"))
+
+
+class TestValuesReadOnlyWhereFree:
+    def test_check_camera_does_not_read_a_camera_that_is_not_free(self, monkeypatch):
+        # A mirrored camera is refused where its values can be read; where they cannot, only its layout is
+        # checked, and the image size the caller builds is the one value read.
+        bad = mirrored(look_at((1.0, 2.0, 4.0), height=8, width=8), (1.0, 1.0, -1.0))
+        with pytest.raises(ValueError, match="reflection"):
+            check_camera(bad)
+        asked = unreadable(monkeypatch)
+        assert check_camera(bad) == (8, 8)
+        assert len(asked) == 1  # the camera's first tensor, and nothing after it
+        with pytest.raises(TypeError, match="camera: expected a kornia"):
+            check_camera(None)
+
+    def test_from_depth_does_not_read_a_camera_that_is_not_free(self, monkeypatch):
+        bad = mirrored(look_at((1.0, 2.0, 4.0), height=8, width=8), (1.0, 1.0, -1.0))
+        with pytest.raises(ValueError, match="reflection"):
+            from_depth(torch.ones(1, 1, 8, 8), bad)
+        unreadable(monkeypatch)
+        import torchphong._checks as checks
+
+        monkeypatch.setattr(checks, "check_camera_values", lambda *a, **k: pytest.fail("camera values read"))
+        g = from_depth(torch.ones(1, 1, 8, 8), bad)
+        assert g.shape == (1, 8, 8)
+        # Its size is not read either: a size other than the depth's is not seen.
+        assert from_depth(torch.ones(1, 1, 4, 4), bad).shape == (1, 4, 4)
+
+    def test_look_at_does_not_read_coordinates_that_are_not_free(self, monkeypatch):
+        with pytest.raises(ValueError, match="eye: expected finite coordinates"):
+            look_at((math.nan, 0.0, 3.0))
+        with pytest.raises(ValueError, match="eye, target: expected target != eye"):
+            look_at((0.0, 0.0, 0.0))
+        unreadable(monkeypatch)
+        reading_fails(monkeypatch)
+        assert look_at((math.nan, 0.0, 3.0), height=4, width=4).batch_size == 1
+        assert look_at((0.0, 0.0, 0.0), height=4, width=4).batch_size == 1
+
+    def test_fits_do_not_read_observations_that_are_not_free(self, monkeypatch):
+        from torchphong._checks import finite_weight
+
+        observed = torch.tensor([1.0, math.nan]).view(2, 1, 1, 1)
+        valid = torch.ones(2, 1, 1, 1, dtype=torch.bool)
+        with pytest.raises(ValueError, match=r"observed: 1 pixel\(s\) to fit hold NaN or Inf"):
+            finite_weight(observed, valid, "raise")
+        unreadable(monkeypatch)
+        reading_fails(monkeypatch)
+        weight = finite_weight(observed, valid, "raise")
+        monkeypatch.undo()
+        assert weight.flatten().tolist() == [True, False]  # left out, as with nan_policy="mask"
+
+    def test_meta_tensors_are_not_read(self):
+        # Meta tensors have no values: the checks must take them without a read (which would raise).
+        from torchphong._checks import check_vectors, finite_weight
+
+        check_vectors(torch.zeros(1, 3, device="meta"), "eye", torch.float32)
+        observed = torch.zeros(2, 3, 1, 1, device="meta")
+        assert finite_weight(observed, torch.ones(2, 1, 1, 1, dtype=torch.bool, device="meta"), "raise").is_meta
+
+
+class TestOneTraceQuestion:
+    def test_the_planner_asks_the_checks_module(self, monkeypatch):
+        import torchphong._checks as checks
+        import torchphong._execution as execution
+
+        assert not execution._traced()
+        monkeypatch.setattr(checks, "tracing", lambda: True)
+        assert execution._traced()
+
+    def test_values_readable_asks_it(self, monkeypatch):
+        import torchphong._checks as checks
+
+        assert checks._tracing is checks.tracing
+        assert checks.values_readable(torch.zeros(1))
+        monkeypatch.setattr(checks, "_tracing", lambda: True)
+        assert not checks.values_readable(torch.zeros(1))
+
+    def test_no_other_spelling_in_the_package(self):
+        # The planner asks torch.compiler.is_compiling() itself only to pick the fused kernel under compile.
+        from pathlib import Path
+
+        root = Path(tp.__file__).resolve().parent
+        for path in sorted(root.rglob("*.py")):
+            text = path.read_text()
+            name = path.relative_to(root).as_posix()
+            for spelling in ("is_tracing(", "is_in_onnx_export(", "is_exporting(", "is_compiling("):
+                if spelling in text and name != "_checks.py":
+                    assert (name, spelling) == ("_execution.py", "is_compiling("), f"{name} asks {spelling}"
+
+
+class TestLightsCheckedOnce:
+    def test_resolved_does_not_check_again(self, monkeypatch):
+        import torchphong._checks as checks
+        import torchphong.lights as lights_module
+
+        calls = []
+
+        def counting(lights):
+            calls.append(lights)
+            checks.check_lights(lights)
+
+        monkeypatch.setattr(lights_module, "check_lights", counting)
+        fields = light_fields(2, 3)
+        lights = tp.Lights(fields["position"], fields["diffuse"], fields["specular"])
+        assert len(calls) == 1
+        full = lights.resolved()
+        full.resolved()
+        n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+        tp.shade(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 3.0]), lights, tp.Material(0.1, 0.5, 0.5, 8.0))
+        assert calls == [lights]
+
+    def test_resolved_fields_are_the_defaults(self):
+        fields = light_fields(2, 3)
+        lights = tp.Lights(fields["position"].double(), fields["diffuse"].double(), fields["specular"].double())
+        full = lights.resolved()
+        assert isinstance(full, tp.Lights) and full.position is lights.position and full.diffuse is lights.diffuse
+        expected = {"ambient": torch.zeros(2, 3, 3), "attenuation": torch.tensor([1.0, 0.0, 0.0]).expand(2, 3, 3),
+                    "spot_direction": torch.zeros(2, 3, 3), "spot_cos_cutoff": torch.full((2, 3), -1.0),
+                    "spot_exponent": torch.zeros(2, 3)}
+        for name, value in expected.items():
+            torch.testing.assert_close(getattr(full, name), value.double(), rtol=0, atol=0)
+        # The copy is one a user could have made: checking it again finds nothing.
+        from torchphong._checks import check_lights
+
+        check_lights(full)
+        given = tp.Lights(**{**fields, "spot_exponent": torch.full((2, 3), 2.0)})
+        assert all(getattr(given.resolved(), n) is getattr(given, n) for n in fields)
