@@ -242,18 +242,19 @@ class TestValuesReadOnlyWhereFree:
         assert look_at((math.nan, 0.0, 3.0), height=4, width=4).batch_size == 1
         assert look_at((0.0, 0.0, 0.0), height=4, width=4).batch_size == 1
 
-    def test_fits_do_not_read_observations_that_are_not_free(self, monkeypatch):
+    def test_fit_nan_policy_raise_reads_on_every_device(self, monkeypatch):
+        # A fit syncs on its loss every step: "raise" keeps its promise where values_readable says no (as on an
+        # accelerator), rather than leaving the pixel out silently.
         from torchphong._checks import finite_weight
 
         observed = torch.tensor([1.0, math.nan]).view(2, 1, 1, 1)
         valid = torch.ones(2, 1, 1, 1, dtype=torch.bool)
-        with pytest.raises(ValueError, match=r"observed: 1 pixel\(s\) to fit hold NaN or Inf"):
-            finite_weight(observed, valid, "raise")
-        unreadable(monkeypatch)
-        reading_fails(monkeypatch)
-        weight = finite_weight(observed, valid, "raise")
-        monkeypatch.undo()
-        assert weight.flatten().tolist() == [True, False]  # left out, as with nan_policy="mask"
+        for readable in (True, False):
+            if not readable:
+                unreadable(monkeypatch)
+            with pytest.raises(ValueError, match=r"observed: 1 pixel\(s\) to fit hold NaN or Inf"):
+                finite_weight(observed, valid, "raise")
+        assert finite_weight(observed, valid, "mask").flatten().tolist() == [True, False]
 
     def test_meta_tensors_are_not_read(self):
         # Meta tensors have no values: the checks must take them without a read (which would raise).

@@ -1003,8 +1003,9 @@ def finite_weight(observed: Tensor, valid: Tensor, nan_policy: str, name: str = 
     """``valid`` without the pixels whose observation is NaN or Inf in any channel.
 
     ``observed`` ``(N, C, H, W)``, ``valid`` ``(N, 1, H, W)`` bool. With ``nan_policy="raise"``, such a pixel
-    among the ``valid`` ones is a ``ValueError`` where the values can be read for free (:func:`values_readable`);
-    elsewhere it is left out, as with ``"mask"``.
+    among the ``valid`` ones is a ``ValueError`` on every device: unlike the shading checks, this one reads the
+    values also where :func:`values_readable` says no, because a fit reads its loss every step anyway (one more
+    read is no new host sync), and a fit is never traced. Only meta tensors, which hold no values, are not read.
 
     Example:
         >>> observed = torch.tensor([1.0, float("nan")]).view(2, 1, 1, 1)
@@ -1012,7 +1013,7 @@ def finite_weight(observed: Tensor, valid: Tensor, nan_policy: str, name: str = 
         [True, False]
     """
     finite = torch.isfinite(observed).all(1, keepdim=True)
-    if nan_policy == "raise" and values_readable(observed) and values_readable(valid):
+    if nan_policy == "raise" and not observed.is_meta and not valid.is_meta:
         bad = int((valid & ~finite).sum())
         if bad:
             raise ValueError(
