@@ -12,37 +12,29 @@ spot factor:
 
 with :math:`S` the specular factor of the chosen model (``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``
 with its three forms of lambda), 0 unless :math:`\hat L\cdot\hat N > 0` and the model's own dot product is
-positive. Each quantity is one function in :mod:`torchphong.reflection`; how a call is cut into tiles and how
-its gradients are formed is in ``torchphong/_execution.py``. This module checks the inputs, brings them to
-the flat layout ``(B, C, H * W)`` with every default resolved, and hands them over.
+positive. Each quantity is one function in :mod:`torchphong.reflection`, summed over lights by
+:mod:`torchphong.kernel`; how a call is cut into tiles and how its gradients are formed is decided in
+``torchphong/_execution.py``. This module checks the inputs, brings them to the flat layout ``(B, C, H * W)``
+with every default resolved, and hands them over;
+the checks themselves are in ``torchphong/_checks.py``.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from ._checks import (
-    check_same_dtype_device,
-    check_shape,
-    check_tensor,
-    common_batch,
-    compute_dtype,
-    first_bad,
-    values_readable,
-)
-from ._execution import LightSet, PixelInputs, SceneInputs, ShadingOptions, choose_plan, execute, shade_tile
+from ._checks import LAMBDA_FORMS, MODELS, check_arguments, check_shading_options, compute_dtype
+from ._execution import choose_plan, execute
+from .kernel import KernelOptions, LightSet, PixelInputs, SceneInputs
 from .lights import Lights
-from .material import Material, check_constant_range, check_map_shapes, material_to_pixels
+from .material import Material, material_to_pixels
 from .reflection import coordinate_scale
 
-__all__ = ["MODELS", "LAMBDA_FORMS", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
-
-MODELS = ("phong", "blinn-phong", "phong-fast")
-LAMBDA_FORMS = ("dot", "difference", "cross")
-MAX_SQUARINGS = 16
+__all__ = ["MODELS", "LAMBDA_FORMS", "ShadingOptions", "ShadingTerms", "shade", "shade_terms", "PhongShading"]
 
 
 class ShadingTerms(NamedTuple):
@@ -58,38 +50,53 @@ class ShadingTerms(NamedTuple):
     emission: Tensor
 
 
-def check_two_sided(two_sided: object) -> None:
-    """``TypeError`` unless ``two_sided`` is a bool (a string such as ``"no"`` would otherwise count as True)."""
-    if not isinstance(two_sided, bool):
-        raise TypeError(f"two_sided: expected a bool, got {type(two_sided).__name__}")
+@dataclasses.dataclass(frozen=True)
+class ShadingOptions:
+    r"""The shading model and its settings: everything about a call that is not a tensor.
 
+    Args:
+        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"`` (:data:`MODELS`).
+        squarings: ``n`` in 0..16 for ``"phong-fast"``: :math:`\gamma = 2^n`.
+        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"`` (:data:`LAMBDA_FORMS`).
+        two_sided: flip normals that face away from the viewer, so that both sides of a surface are lit.
 
-def check_mask_values(mask: Tensor) -> None:
-    """A mask that is not bool must hold only 0 and 1, where its values can be read for free.
+    Checked when made: ``ValueError`` or ``TypeError`` naming the field.
 
-    A soft mask (coverage 0.5) or NaN would otherwise be taken as foreground in full; on accelerators and
-    under tracing the values are not read and every non-zero value counts as foreground (README, "Layouts and
-    broadcasting").
+    Example:
+        >>> ShadingOptions(model="phong-fast", squarings=4)
+        ShadingOptions(model='phong-fast', squarings=4, lambda_form='dot', two_sided=False)
+        >>> ShadingOptions(model="phong").replace(two_sided=True).two_sided
+        True
     """
-    if mask.dtype == torch.bool or not values_readable(mask):
-        return
-    bad = first_bad((mask != 0) & (mask != 1), mask)
-    if bad is not None:
-        raise ValueError(f"mask: expected a bool mask or the values 0 and 1, got {bad}")
+
+    model: str = "phong"
+    squarings: int = 3
+    lambda_form: str = "dot"
+    two_sided: bool = False
+
+    def __post_init__(self) -> None:
+        check_shading_options(self)
+
+    def replace(self, **changes: Any) -> ShadingOptions:
+        """A copy with ``changes`` applied (checked as a new one); ``TypeError`` for a name that is no field."""
+        return resolve_options(self, changes, "ShadingOptions.replace")
 
 
-def check_options(model: str, squarings: int, lambda_form: str) -> None:
-    """Validate the model options; raises ``ValueError`` naming the option."""
-    if model not in MODELS:
-        raise ValueError(f"model: expected one of {', '.join(repr(m) for m in MODELS)}, got {model!r}")
-    if lambda_form not in LAMBDA_FORMS:
-        raise ValueError(
-            f"lambda_form: expected one of {', '.join(repr(m) for m in LAMBDA_FORMS)}, got {lambda_form!r}"
-        )
-    if isinstance(squarings, bool) or not isinstance(squarings, int):
-        raise TypeError(f"squarings: expected an int, got {type(squarings).__name__}")
-    if not 0 <= squarings <= MAX_SQUARINGS:
-        raise ValueError(f"squarings: expected an int in 0..{MAX_SQUARINGS}, got {squarings}")
+_OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(ShadingOptions))
+
+
+def resolve_options(options: ShadingOptions | None, overrides: dict[str, Any], caller: str) -> ShadingOptions:
+    """The options of one call: ``options`` (default ``ShadingOptions()``) with the keywords given beside it
+    (``model=``, ``squarings=``, ``lambda_form=``, ``two_sided=``) applied over it. ``TypeError``, as Python's own,
+    for a keyword that is no option, and for an ``options`` of another type."""
+    if options is None:
+        options = ShadingOptions()
+    elif not isinstance(options, ShadingOptions):
+        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
+    for name in overrides:
+        if name not in _OPTION_FIELDS:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
+    return dataclasses.replace(options, **overrides) if overrides else options
 
 
 class _Call(NamedTuple):
@@ -97,14 +104,14 @@ class _Call(NamedTuple):
 
     pixels: PixelInputs
     scene: SceneInputs
-    options: ShadingOptions
+    options: KernelOptions
     batch: int
     height: int
     width: int
     out_dtype: torch.dtype
 
 
-class _Arguments(NamedTuple):
+class CallArguments(NamedTuple):
     """The arguments of one public call, as the user gave them."""
 
     normal: Tensor
@@ -116,105 +123,16 @@ class _Arguments(NamedTuple):
     ambient_light: Tensor | None
     mask: Tensor | None
     background: Tensor | None
-    model: str
-    squarings: int
-    lambda_form: str
-    two_sided: bool
+    options: ShadingOptions
     visibility: Tensor | None = None
 
 
-def check_visibility_values(visibility: Tensor) -> None:
-    """Visibility must lie in [0, 1] (NaN rejected), where its values can be read for free (as for the mask)."""
-    if not values_readable(visibility):
-        return
-    bad = first_bad(~((visibility >= 0) & (visibility <= 1)), visibility)
-    if bad is not None:
-        raise ValueError(f"visibility: expected values in [0, 1], got {bad}")
-
-
-def check_arguments(args: _Arguments) -> int:
-    """Check every input of one call (metadata, Python numbers and the values that are free to read), before any
-    arithmetic; the broadcast batch size.
-
-    The one copy of the checks behind :func:`shade`, :func:`shade_terms`, the compiled path and
-    :func:`torchphong.onnx.inputs`, so that all of them refuse the same inputs with the same messages.
-    """
-    (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     model, squarings, lambda_form, two_sided, visibility) = args
-    check_options(model, squarings, lambda_form)
-    check_two_sided(two_sided)
-    check_tensor(normal, "normal")
-    check_shape(normal, "normal", ["B", 3, "H", "W"])
-    _, _, height, width = normal.shape
-    check_tensor(position, "position")
-    check_shape(position, "position", ["B", 3, height, width])
-    if not isinstance(lights, Lights):
-        raise TypeError(f"lights: expected torchphong.Lights, got {type(lights).__name__}")
-    if not isinstance(material, Material):
-        raise TypeError(f"material: expected torchphong.Material, got {type(material).__name__}")
-    if (camera_position is None) == (view_direction is None):
-        raise ValueError(
-            "camera_position, view_direction: expected exactly one of them, got "
-            + ("both" if camera_position is not None else "neither")
-        )
-    batches = {"normal": normal.shape[0], "position": position.shape[0], "lights": lights.batch_size}
-    others: list[tuple[str, Tensor]] = [("position", position), *lights.tensors(), *material.tensors()]
-    if camera_position is not None:
-        check_tensor(camera_position, "camera_position")
-        if camera_position.dim() == 1:
-            check_shape(camera_position, "camera_position", [3])
-        else:
-            check_shape(camera_position, "camera_position", ["B", 3])
-            batches["camera_position"] = camera_position.shape[0]
-        others.append(("camera_position", camera_position))
-    else:
-        assert view_direction is not None
-        check_tensor(view_direction, "view_direction")
-        if view_direction.dim() == 2:
-            check_shape(view_direction, "view_direction", ["B", 3])
-        else:
-            check_shape(view_direction, "view_direction", ["B", 3, height, width])
-        batches["view_direction"] = view_direction.shape[0]
-        others.append(("view_direction", view_direction))
-    for name, value in (("ambient_light", ambient_light), ("background", background)):
-        if value is None:
-            continue
-        check_tensor(value, name)
-        if value.dim() == 1:
-            check_shape(value, name, [3])
-        else:
-            check_shape(value, name, ["B", 3])
-            batches[name] = value.shape[0]
-        others.append((name, value))
-    if mask is not None:
-        if not isinstance(mask, Tensor):
-            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
-        check_shape(mask, "mask", ["B", 1, height, width])
-        if mask.device != normal.device:
-            raise ValueError(f"mask: expected device {normal.device} (the device of normal), got {mask.device}")
-        check_mask_values(mask)
-        batches["mask"] = mask.shape[0]
-    for name, t in material.tensors():
-        if t.dim() == 4:
-            batches[name] = t.shape[0]
-    if visibility is not None:
-        check_tensor(visibility, "visibility")
-        check_shape(visibility, "visibility", ["B", lights.num_lights, height, width])
-        check_visibility_values(visibility)
-        batches["visibility"] = visibility.shape[0]
-        others.append(("visibility", visibility))
-    check_same_dtype_device(others, "normal", normal.dtype, normal.device)
-    batch = common_batch(batches)
-    check_map_shapes(material, batch, height, width)
-    check_constant_range(material, compute_dtype(normal.dtype))
-    return batch
-
-
-def _prepare(args: _Arguments) -> _Call:
-    """Check every input (:func:`check_arguments`), flatten to ``(B, C, P)``, resolve defaults."""
+def prepare_call(args: CallArguments) -> _Call:
+    """Check every input (:func:`torchphong._checks.check_arguments`), flatten to ``(B, C, P)``, resolve defaults;
+    shared by the eager and the compiled entry points."""
     batch = check_arguments(args)
     (normal, position, camera_position, lights, material, view_direction, ambient_light, mask, background,
-     model, squarings, lambda_form, two_sided, visibility) = args
+     shading, visibility) = args
     _, _, height, width = normal.shape
     cdt = compute_dtype(normal.dtype)
     pixels = height * width
@@ -235,9 +153,9 @@ def _prepare(args: _Arguments) -> _Call:
         material_to_pixels(getattr(material, name), f"material.{name}", ch, batch, height, width, n).to(cdt)
         for name, ch in (("ambient", 3), ("diffuse", 3), ("specular", 3), ("emission", 3), ("shininess", 1)))
     m = None if mask is None else (mask != 0).reshape(mask.shape[0], 1, pixels)
-    options = ShadingOptions(model, squarings, lambda_form, two_sided, view_direction is not None,
-                             attenuated=lights.attenuation is not None, spots=lights.spot_direction is not None,
-                             light_ambient=lights.ambient is not None)
+    options = KernelOptions(shading.model, shading.squarings, shading.lambda_form, shading.two_sided,
+                            view_direction is not None, attenuated=lights.attenuation is not None,
+                            spots=lights.spot_direction is not None, light_ambient=lights.ambient is not None)
     light_set = _light_set(lights, cdt)
     pos = flat(position)
     # One scale per batch element for the whole call (1 up to coordinates of 2^60), so that tiles agree.
@@ -257,10 +175,11 @@ def _light_set(lights: Lights, dtype: torch.dtype) -> LightSet:
     return LightSet(*(getattr(r, name).to(dtype) for name in LightSet._fields))
 
 
-def _render(call: _Call, split_terms: bool, compiled: bool = False, kernel=shade_tile) -> tuple[Tensor, ...]:
-    """Shade a validated call as the one planner decides; images ``(B, 3, H, W)`` in the output dtype."""
+def render_call(call: _Call, split_terms: bool, compiled: bool = False) -> tuple[Tensor, ...]:
+    """Shade a validated call as the one planner decides (``compiled``: the entry point asks for the compiled
+    kernel); images ``(B, 3, H, W)`` in the output dtype. Shared by the eager and the compiled entry points."""
     plan = choose_plan(call.pixels, call.scene, call.batch, split_terms, compiled)
-    outs = execute(call.pixels, call.scene, call.options, plan, kernel)
+    outs = execute(call.pixels, call.scene, call.options, plan)
     return tuple(t.reshape(call.batch, 3, call.height, call.width).to(call.out_dtype) for t in outs)
 
 
@@ -273,12 +192,10 @@ def shade_terms(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> ShadingTerms:
     """The ambient, diffuse, specular and emission terms separately; see :func:`shade` for the arguments.
 
@@ -294,9 +211,10 @@ def shade_terms(
         >>> round(float(terms.diffuse[0, 0, 0, 0]), 4)  # cos(45 deg)
         0.7071
     """
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, None, model, squarings, lambda_form, two_sided, visibility))
-    return ShadingTerms(*_render(call, split_terms=True))
+    opts = resolve_options(options, option_overrides, "shade_terms")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, None, opts, visibility))
+    return ShadingTerms(*render_call(call, split_terms=True))
 
 
 def shade(
@@ -308,13 +226,11 @@ def shade(
     *,
     view_direction: Tensor | None = None,
     ambient_light: Tensor | None = None,
-    model: str = "phong",
-    squarings: int = 3,
-    lambda_form: str = "dot",
-    two_sided: bool = False,
     mask: Tensor | None = None,
     background: Tensor | None = None,
     visibility: Tensor | None = None,
+    options: ShadingOptions | None = None,
+    **option_overrides: Any,
 ) -> Tensor:
     r"""Shade a batched G-buffer with the Phong reflection model.
 
@@ -330,10 +246,6 @@ def shade(
         material: :class:`~torchphong.Material`; fields broadcast to ``(B, 3, H, W)`` (shininess ``(B, 1, H, W)``).
         view_direction: ``(B, 3)`` or ``(B, 3, H, W)`` toward the viewer (orthographic / infinite viewer).
         ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity :math:`i_a`; default 0.
-        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
-        squarings: ``n`` in 0..16 for ``"phong-fast"``: :math:`\gamma = 2^n`.
-        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"`` for ``"phong-fast"``.
-        two_sided: flip normals that face away from the viewer.
         mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
             gradient. Other values are rejected where they can be read for free (README, "Layouts and
             broadcasting").
@@ -343,11 +255,15 @@ def shade(
             diffuse and specular terms only: the lights' ambient and ``ambient_light`` stay unshadowed, as in
             OpenGL, so a pixel hidden from every light gets exactly ambient plus emission. Differentiable;
             read one light chunk at a time, so memory does not grow with ``M``. Default: every light visible.
+        options: :class:`ShadingOptions`, the model and its settings; default ``ShadingOptions()`` (Phong,
+            one-sided).
+        **option_overrides: the fields of :class:`ShadingOptions` by keyword (``model=``, ``squarings=``,
+            ``lambda_form=``, ``two_sided=``), applied over ``options``.
 
     Returns:
         ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
-        computed in float32). Differentiable once: the backward recomputes tile by tile and is not itself
-        differentiable (no double backward).
+        computed in float32). Differentiable with respect to every tensor input, twice as well (a backward with
+        ``create_graph=True`` gives differentiable gradients).
 
     Example:
         >>> normal = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(1, 3, 2, 2)
@@ -356,10 +272,16 @@ def shade(
         >>> image = shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights, Material(0.1, 0.5, 0.5, 8.0))
         >>> image.shape, round(float(image[0, 0, 0, 0]), 4)
         (torch.Size([1, 3, 2, 2]), 1.0)
+        >>> blinn = shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights, Material(0.1, 0.5, 0.5, 8.0),
+        ...               options=ShadingOptions(model="blinn-phong"))
+        >>> bool(torch.equal(blinn, shade(normal, position, torch.tensor([0.0, 0.0, 2.0]), lights,
+        ...                               Material(0.1, 0.5, 0.5, 8.0), model="blinn-phong")))
+        True
     """
-    call = _prepare(_Arguments(normal, position, camera_position, lights, material, view_direction, ambient_light,
-                               mask, background, model, squarings, lambda_form, two_sided, visibility))
-    (image,) = _render(call, split_terms=False)
+    opts = resolve_options(options, option_overrides, "shade")
+    call = prepare_call(CallArguments(normal, position, camera_position, lights, material, view_direction,
+                                   ambient_light, mask, background, opts, visibility))
+    (image,) = render_call(call, split_terms=False)
     return image
 
 
@@ -367,10 +289,9 @@ class PhongShading(nn.Module):
     r"""``nn.Module`` form of :func:`shade`; it stores the model options only.
 
     Args:
-        model: ``"phong"``, ``"blinn-phong"`` or ``"phong-fast"``.
-        squarings: ``n`` for ``"phong-fast"`` (:math:`\gamma = 2^n`), 0..16.
-        lambda_form: ``"dot"``, ``"difference"`` or ``"cross"``.
-        two_sided: flip normals that face away from the viewer.
+        options: :class:`ShadingOptions`; default ``ShadingOptions()``.
+        **option_overrides: its fields by keyword (``model=``, ``squarings=``, ``lambda_form=``,
+            ``two_sided=``), applied over ``options``.
 
     Example:
         >>> layer = PhongShading(model="blinn-phong")
@@ -379,17 +300,41 @@ class PhongShading(nn.Module):
         >>> layer(n, torch.zeros(1, 3, 1, 1), torch.tensor([0.0, 0.0, 1.0]), lights,
         ...       Material(0.0, 0.5, 0.5, 10.0)).flatten()
         tensor([1., 1., 1.])
+        >>> PhongShading(ShadingOptions(model="phong-fast", squarings=4))
+        PhongShading(model='phong-fast', squarings=4, lambda_form='dot', two_sided=False)
     """
 
-    def __init__(self, model: str = "phong", squarings: int = 3, lambda_form: str = "dot",
-                 two_sided: bool = False) -> None:
+    def __init__(self, options: ShadingOptions | str | None = None, *positional: Any,
+                 **option_overrides: Any) -> None:
         super().__init__()
-        check_options(model, squarings, lambda_form)
-        check_two_sided(two_sided)
-        self.model = model
-        self.squarings = squarings
-        self.lambda_form = lambda_form
-        self.two_sided = two_sided
+        if isinstance(options, str):
+            # PhongShading("phong-fast", 4): the fields by position, in ShadingOptions' order.
+            if len(positional) >= len(_OPTION_FIELDS):
+                raise TypeError(f"PhongShading() takes at most {len(_OPTION_FIELDS)} options by position")
+            given = dict(zip(_OPTION_FIELDS, (options, *positional)))
+            twice = sorted(set(given) & set(option_overrides))
+            if twice:
+                raise TypeError(f"PhongShading() got multiple values for argument {twice[0]!r}")
+            options, option_overrides = None, {**given, **option_overrides}
+        elif positional:
+            raise TypeError("PhongShading() takes options by position only after a model name")
+        self.options = resolve_options(options, option_overrides, "PhongShading")
+
+    @property
+    def model(self) -> str:
+        return self.options.model
+
+    @property
+    def squarings(self) -> int:
+        return self.options.squarings
+
+    @property
+    def lambda_form(self) -> str:
+        return self.options.lambda_form
+
+    @property
+    def two_sided(self) -> bool:
+        return self.options.two_sided
 
     def forward(
         self,
@@ -405,11 +350,10 @@ class PhongShading(nn.Module):
         background: Tensor | None = None,
         visibility: Tensor | None = None,
     ) -> Tensor:
-        """:func:`shade` with this module's model options; ``visibility`` ``(B, M, H, W)`` as there."""
+        """:func:`shade` with this module's options; ``visibility`` ``(B, M, H, W)`` as there."""
         return shade(normal, position, camera_position, lights, material, view_direction=view_direction,
-                     ambient_light=ambient_light, model=self.model, squarings=self.squarings,
-                     lambda_form=self.lambda_form, two_sided=self.two_sided, mask=mask, background=background,
-                     visibility=visibility)
+                     ambient_light=ambient_light, mask=mask, background=background, visibility=visibility,
+                     options=self.options)
 
     def extra_repr(self) -> str:
         extra = f", squarings={self.squarings}, lambda_form={self.lambda_form!r}" if self.model == "phong-fast" else ""
