@@ -32,7 +32,7 @@ import torchphong as tp
 from torchphong.synthetic import sphere_gbuffer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_fit import (  # noqa: E402  (the tests' scene builders: one definition of the synthetic data)
+from fitting_cases import (  # noqa: E402  (the tests' scene builders: one definition of the synthetic data)
     AMBIENT,
     CAMERA,
     angular_error,
@@ -191,7 +191,7 @@ def normal_optimizer_section(size: int, seeds=(0, 1), optimizers=("lm", "lbfgs",
     default_threads = torch.get_num_threads()
     lines = [NORMALS_HEADER, "",
              f"Sphere {size}x{size}, K = 8 directional lights at random directions (`random_light_scene` of "
-             "tests/test_fit.py: azimuth uniform, elevation 30-75 deg, seeded), k_d (0.6, 0.5, 0.4), k_s 0.5, "
+             "tests/fitting_cases.py: azimuth uniform, elevation 30-75 deg, seeded), k_d (0.6, 0.5, 0.4), k_s 0.5, "
              "alpha 50; "
              "`recover_normals` defaults but `optimizer`. Angular error in degrees over the solved pixels: "
              "mean / p99 / max. 'classic' is the untrimmed Lambertian solve (`lambertian_normal`), 'start' the "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from test_fit import AMBIENT, CAMERA, four_lights
+from fitting_cases import AMBIENT, CAMERA, four_lights
 
 import torchphong as tp
 from torchphong.synthetic import sphere_gbuffer

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 
 import torch
-from test_fit import fit, sphere_scene, stereo_scene
+from fitting_cases import fit, sphere_scene, stereo_scene
 
 import torchphong as tp
 import torchphong.fit.material_fit as material_fit

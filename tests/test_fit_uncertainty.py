@@ -4,7 +4,8 @@
   quarter of n, so ``RSS / n`` would be 25 % low), and the whole covariance against ``scipy.optimize.curve_fit``
   on a linear case;
 - calibration: over 100 noise draws, the fitted values lie within 2 sigma of the truth about 95 % of the time;
-- near-singular designs: directions whose eigenvalue is tiny next to the largest are undetermined.
+- near-singular designs: directions whose eigenvalue is tiny next to the largest are undetermined;
+- the tables' layout, the per-pixel maps, and the errors against the truth on the default scene.
 """
 
 from __future__ import annotations
@@ -14,9 +15,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from fitting_cases import AMBIENT, CAMERA, as3, fit, four_lights, sphere_scene
 from scipy.optimize import curve_fit
 from scipy.stats import binom, chi2
-from test_fit import AMBIENT, CAMERA, fit, four_lights, sphere_scene
 
 import torchphong as tp
 from torchphong.fit.uncertainty import _invert
@@ -154,3 +155,65 @@ class TestNearSingular:
         for q in ("ambient", "diffuse"):
             assert not r.determined[q].any(), (q, r.uncertainty[q])
             assert torch.isinf(r.uncertainty[q]).all(), (q, r.uncertainty[q])
+
+
+def default_scene_fit(size, noise, seed):
+    sc = tp.scene.default_scene(*size)
+    g = sc.gbuffer
+    clean = sc.render()
+    gen = torch.Generator().manual_seed(seed)
+    observed = torch.where(g.mask, clean + noise * torch.randn(clean.shape, generator=gen), clean)
+    r = tp.fit.fit_material(observed, g.normal, g.position, sc.camera_position, sc.lights,
+                            ambient_light=sc.ambient_light, mask=g.mask, groups=g.material_id, progress=False)
+    truth = {q: torch.stack([as3(getattr(sc.materials[i], q)).double()[: r.tables[q].shape[1]]
+                             for i in r.ids.tolist()]) for q in tp.fit.material_fit.QUANTITIES}
+    return r, truth
+
+
+class TestUncertainty:
+    def test_layout_and_held_quantities(self):
+        g, lights, true, image = sphere_scene(24, noise=0.01)
+        r = fit(image, g, lights, fixed={"ambient": 0.15}, steps=5)
+        for q in tp.fit.material_fit.QUANTITIES:
+            assert r.uncertainty[q].shape == r.tables[q].shape and r.determined[q].shape == r.tables[q].shape
+        assert (r.uncertainty["ambient"] == 0).all() and r.determined["ambient"].all()  # given: known
+        assert r.determined["diffuse"].all() and (r.uncertainty["diffuse"] > 0).all()
+        r = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, mask=g.mask, progress=False, steps=5)
+        assert torch.isinf(r.uncertainty["ambient"]).all() and not r.determined["ambient"].any()  # no ambient
+        assert "+-" in str(r) and " ?" in str(r) and str(r).startswith(repr(r))
+
+    def test_per_pixel_maps(self):
+        g, lights, true, _ = sphere_scene(16)
+        lights = four_lights(per_image=True)
+        image = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        r = fit(image, g, lights, groups="pixel", fixed={"ambient": true.ambient, "specular": true.specular,
+                                                         "shininess": 35.0}, steps=5)
+        pixels = 16 * 16
+        assert r.uncertainty["diffuse"].shape == (pixels, 3) and r.determined["diffuse"].shape == (pixels, 3)
+        lit = r.lit.any(0).flatten()
+        # Lit pixels seen in 4 images pin k_d down; background pixels (no data) never count as determined.
+        assert r.determined["diffuse"][lit].float().mean() > 0.9 and not r.determined["diffuse"][~lit].any()
+
+    def test_calibration_noisy_default_scene(self):
+        pytest.importorskip("trimesh")
+        count = 0
+        for seed in range(3):
+            r, truth = default_scene_fit((48, 64), 0.01, seed)
+            for q in truth:
+                ok, error = r.determined[q], (r.tables[q].double() - truth[q]).abs()
+                z = error / r.uncertainty[q].double()
+                assert (z[ok] < 4).all(), (seed, q, z)  # measured max 3.2 sigma over 3 seeds at 128 x 128
+                assert (error[ok] <= 0.1 * truth[q][ok]).all(), (seed, q)
+                count += int(ok.sum())
+        assert count >= 30  # most k_d, k_a and the red sphere's highlight are determined
+
+    def test_noise_free_default_scene(self):
+        pytest.importorskip("trimesh")
+        r, truth = default_scene_fit((64, 64), 0.0, 0)
+        for q in truth:
+            ok, error = r.determined[q], (r.tables[q].double() - truth[q]).abs()
+            bound = 0.01 * truth[q] if q == "shininess" else torch.full_like(error, 1e-3)
+            assert (error[ok] <= bound[ok]).all(), q
+        # The blue box's k_s stops near 0.375 for 0.4 at a loss of 1e-15: reported, but not as determined.
+        assert not r.determined["specular"][2].any() and (r.tables["specular"][2] - 0.4).abs().max() > 5e-3
+        assert r.status == "converged"  # about the optimisation only

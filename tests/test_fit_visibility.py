@@ -78,7 +78,7 @@ class TestDefaultSceneShadows:
 
         told = fit_scene(sc, observed, visibility=vis)
         truth = truth_of(sc, told)
-        for q in QUANTITIES:  # the tolerance of the shadow-free fit (tests/test_fit.py, noise-free default scene)
+        for q in QUANTITIES:  # the shadow-free fit's tolerance (test_fit_uncertainty.py, noise-free default scene)
             ok, error = told.determined[q], (told.tables[q].double() - truth[q]).abs()
             bound = 0.01 * truth[q] if q == "shininess" else torch.full_like(error, 1e-3)
             assert (error[ok] <= bound[ok]).all(), (q, error)
@@ -205,7 +205,7 @@ class TestCommandLine:
             assert max(abs(t - f) / t for t, f in rows[i]) > 0.2, rows[i]
 
     def test_fit_shadows_needs_meshes(self, monkeypatch, tmp_path, capsys):
-        from test_fit import stand_in_scene
+        from fitting_cases import stand_in_scene
 
         from torchphong.cli import fit as fit_cli
         from torchphong.cli import main
