@@ -9,11 +9,12 @@ import math
 import torch
 
 import torchphong as tp
+from torchphong.fit.material_fit import QUANTITIES
 from torchphong.synthetic import sphere_gbuffer
 
 __all__ = ["AMBIENT", "CAMERA", "LIGHT_COLOURS", "LIGHT_DIRS", "StandInScene", "angular_error", "as3", "error_stats",
-           "fit", "fit_with", "four_lights", "random_light_scene", "sphere_scene", "stand_in_scene", "stereo_scene",
-           "three_spheres"]
+           "fit", "fit_scene", "fit_with", "four_lights", "random_light_scene", "scene_truth", "sphere_scene",
+           "stand_in_scene", "stereo_scene", "three_spheres"]
 
 CAMERA = torch.zeros(3)
 LIGHT_DIRS = ((1.0, 1.0, 1.0), (-1.0, 0.5, 1.0), (0.3, -1.0, 1.0), (-0.5, -0.6, 1.5))
@@ -68,6 +69,21 @@ def fit(image, g, lights, **kw):
 
 def as3(v):
     return torch.as_tensor(v).flatten().expand(3) if torch.as_tensor(v).numel() == 1 else torch.as_tensor(v).flatten()
+
+
+def fit_scene(sc, observed, **kw):
+    """``fit_material`` of ``observed`` on the G-buffer, camera and lights of the scene ``sc``
+    (a ``tp.scene.Scene``), one group per material id."""
+    g = sc.gbuffer
+    kw.setdefault("progress", False)
+    return tp.fit.fit_material(observed, g.normal, g.position, sc.camera_position, sc.lights,
+                               ambient_light=sc.ambient_light, mask=g.mask, groups=g.material_id, **kw)
+
+
+def scene_truth(sc, r) -> dict[str, torch.Tensor]:
+    """The true values of the scene ``sc`` laid out as the tables of its fit ``r``: one row per fitted id."""
+    return {q: torch.stack([as3(getattr(sc.materials[i], q)).double()[: r.tables[q].shape[1]]
+                            for i in r.ids.tolist()]) for q in QUANTITIES}
 
 
 def stereo_scene(size, noise=0.0, k=8, seed=0):

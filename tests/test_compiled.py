@@ -12,6 +12,7 @@ import types
 import pytest
 import torch
 import torch._functorch.config as functorch_config
+from compiled_gradients import gradients_by_path, phong_of
 from conftest import grad_tol, random_gbuffer, random_lights, random_material
 
 import torchphong as tp
@@ -100,18 +101,9 @@ class TestCompiled:
     def test_gradients_equal_default_and_gradcheck(self):
         n, p, cam, lights, mat = scene(2, 4, 6, 3, dtype=torch.float64)
 
-        def fn(shade, n, p, light_diffuse, kd, shininess):
-            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            return shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess, mat.emission),
-                         model="phong")
-
+        fn = phong_of(cam, lights, mat)
         values = (n, p, lights.diffuse, mat.diffuse, mat.shininess)
-        grads = []
-        for shade in (shade_compiled, tp.shade):
-            leaves = [t.clone().requires_grad_() for t in values]
-            fn(shade, *leaves).square().sum().backward()
-            grads.append([t.grad for t in leaves])
+        grads = gradients_by_path(fn, values)
         for a, b in zip(*grads):
             assert b.abs().sum() > 0
             torch.testing.assert_close(a, b, **grad_tol(torch.float64))

@@ -22,6 +22,8 @@ KW = {"init": "constant", "optimizer": "adam", "steps": 3}
 
 @pytest.fixture
 def saved(tmp_path):
+    """The checkpoint of a short Adam fit of a small sphere, which the resume tests start from (and damage):
+    ``(gbuffer, lights, image, path)``."""
     g, lights, _, image = sphere_scene(12)
     path = tmp_path / "ck.pt"
     fit(image, g, lights, checkpoint=path, **KW)
@@ -152,20 +154,11 @@ class TestCheckpointFiles:
 class TestResume:
     """Item 2 of issue 11: a bad checkpoint or another problem gives one ValueError naming the file."""
 
-    KW = {"init": "constant", "optimizer": "adam", "steps": 3}
-
-    @pytest.fixture
-    def saved(self, tmp_path):
-        g, lights, _, image = sphere_scene(12)
-        path = tmp_path / "ck.pt"
-        fit(image, g, lights, checkpoint=path, **self.KW)
-        return g, lights, image, path
-
     def _refused(self, saved, message, path=None, **kw):
         g, lights, image, good = saved
         path = good if path is None else path
         with pytest.raises(ValueError, match=message) as info:
-            fit(image, g, lights, resume=path, **(self.KW | {"steps": 5} | kw))
+            fit(image, g, lights, resume=path, **(KW | {"steps": 5} | kw))
         assert str(path) in str(info.value) and "\n" not in str(info.value)
 
     def _edited(self, saved, edit):
@@ -177,7 +170,7 @@ class TestResume:
 
     def test_good_checkpoint_resumes(self, saved):
         g, lights, image, path = saved
-        r = fit(image, g, lights, resume=path, **(self.KW | {"steps": 5}))
+        r = fit(image, g, lights, resume=path, **(KW | {"steps": 5}))
         assert r.resumed_from == 3 and r.iterations == 5
 
     def test_unreadable_files(self, saved, tmp_path):
@@ -231,20 +224,20 @@ class TestResume:
                  "lights": (image, g, dataclasses.replace(lights, diffuse=lights.diffuse * 0.9))}
         for what, (im, gb, li) in other.items():
             with pytest.raises(ValueError, match="different problem") as info:
-                fit(im, gb, li, resume=path, **(self.KW | {"steps": 5}))
+                fit(im, gb, li, resume=path, **(KW | {"steps": 5}))
             assert str(path) in str(info.value), what
         with pytest.raises(ValueError, match="different problem"):
             tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, ambient_light=AMBIENT, progress=False,
-                                mask=g.mask & (g.position[:, :1] < 0), resume=path, **(self.KW | {"steps": 5}))
+                                mask=g.mask & (g.position[:, :1] < 0), resume=path, **(KW | {"steps": 5}))
 
     def test_other_group_layout_is_refused(self, tmp_path):
         g, lights, _, image = sphere_scene(12)
         left = torch.where(g.position[:, :1] < 0, 0, 1)
         path = tmp_path / "ids.pt"
-        fit(image, g, lights, groups=left, checkpoint=path, **self.KW)
-        fit(image, g, lights, groups=left, resume=path, **(self.KW | {"steps": 4}))  # its own layout resumes
+        fit(image, g, lights, groups=left, checkpoint=path, **KW)
+        fit(image, g, lights, groups=left, resume=path, **(KW | {"steps": 4}))  # its own layout resumes
         with pytest.raises(ValueError, match="different problem"):
-            fit(image, g, lights, groups=1 - left, resume=path, **(self.KW | {"steps": 4}))
+            fit(image, g, lights, groups=1 - left, resume=path, **(KW | {"steps": 4}))
 
     def test_normals(self, tmp_path):
         g, lights, view, images = stereo_scene(10, k=3)
@@ -274,10 +267,10 @@ class TestResume:
                 lights.diffuse.fill_(float("nan"))
 
         with pytest.warns(RuntimeWarning, match="fit stopped"):
-            r = fit(image, g, lights, checkpoint=path, checkpoint_every=1, callback=corrupt, **(self.KW | {"steps": 9}))
+            r = fit(image, g, lights, checkpoint=path, checkpoint_every=1, callback=corrupt, **(KW | {"steps": 9}))
         assert r.status == "nan"
         state = torch.load(path, weights_only=True)
         assert all(bool(torch.isfinite(t).all()) for t in state["theta"].values())
         assert state["iteration"] == 2
-        resumed = fit(image, g, clean, resume=path, **(self.KW | {"steps": 4}))
+        resumed = fit(image, g, clean, resume=path, **(KW | {"steps": 4}))
         assert resumed.status != "nan" and math.isfinite(resumed.final_loss)

@@ -3,6 +3,8 @@ the images, must reach the result of one process with all of them."""
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -38,18 +40,25 @@ def run_fit(images, g, lights, process_group=None, **kw):
     return {q: t.clone() for q, t in r.tables.items()} | {"loss": torch.tensor(r.final_loss)}
 
 
-def worker(rank: int, world: int, init_file: str, out: str) -> None:
+@contextlib.contextmanager
+def process_share(rank: int, world: int, init_file: str):
+    """Joins the gloo group as process ``rank`` of ``world`` for the block, which gets this process's two of
+    :func:`data`'s four images and their lights: ``(gbuffer, images, lights)``."""
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     try:
         g, lights, images = data()
         half = slice(2 * rank, 2 * rank + 2)
-        mine = lights.apply(lambda t: t[half])
-        results = {name: run_fit(images[half], g, mine, dist.group.WORLD, **kw) for name, kw in CONFIGS.items()}
-        if rank == 0:
-            torch.save(results, out)
+        yield g, images[half], lights.apply(lambda t: t[half])
     finally:
         dist.destroy_process_group()
+
+
+def worker(rank: int, world: int, init_file: str, out: str) -> None:
+    with process_share(rank, world, init_file) as (g, images, lights):
+        results = {name: run_fit(images, g, lights, dist.group.WORLD, **kw) for name, kw in CONFIGS.items()}
+        if rank == 0:
+            torch.save(results, out)
 
 
 def test_ddp_matches_one_process(tmp_path):
@@ -74,34 +83,27 @@ def test_ddp_matches_one_process(tmp_path):
 def checkpoint_worker(rank: int, world: int, init_file: str, folder: str) -> None:
     """Rank 0 alone is given an unwritable checkpoint path: every process must raise before any work (none may wait
     in a collective for it); then a checkpoint written under DDP resumes under DDP, and not on other images."""
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    try:
-        g, lights, images = data()
-        half = slice(2 * rank, 2 * rank + 2)
-        mine = lights.apply(lambda t: t[half])
+    with process_share(rank, world, init_file) as (g, images, lights):
         kw = {"init": "constant", "optimizer": "adam"}
         bad = f"{folder}/missing/ck.pt" if rank == 0 else None
         try:
-            run_fit(images[half], g, mine, dist.group.WORLD, checkpoint=bad, steps=3, **kw)
+            run_fit(images, g, lights, dist.group.WORLD, checkpoint=bad, steps=3, **kw)
         except ValueError as exc:
             message = str(exc)
         else:
             message = "no error"
         assert ("does not exist" if rank == 0 else "another process of the process group refused") in message, message
         path = f"{folder}/ck.pt"
-        run_fit(images[half], g, mine, dist.group.WORLD, checkpoint=path, steps=3, **kw)
+        run_fit(images, g, lights, dist.group.WORLD, checkpoint=path, steps=3, **kw)
         dist.barrier()
-        run_fit(images[half], g, mine, dist.group.WORLD, resume=path, steps=5, **kw)
+        run_fit(images, g, lights, dist.group.WORLD, resume=path, steps=5, **kw)
         try:
-            run_fit(images[half] * (1.01 if rank == 1 else 1.0), g, mine, dist.group.WORLD, resume=path, steps=5,
+            run_fit(images * (1.01 if rank == 1 else 1.0), g, lights, dist.group.WORLD, resume=path, steps=5,
                     **kw)
         except ValueError as exc:
             assert "different problem" in str(exc), str(exc)
         else:
             raise AssertionError("resumed on other images")
-    finally:
-        dist.destroy_process_group()
 
 
 def test_ddp_checkpoints(tmp_path):

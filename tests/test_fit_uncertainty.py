@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from fitting_cases import AMBIENT, CAMERA, as3, fit, four_lights, sphere_scene
+from fitting_cases import AMBIENT, CAMERA, fit, fit_scene, four_lights, scene_truth, sphere_scene
 from scipy.optimize import curve_fit
 from scipy.stats import binom, chi2
 
@@ -35,9 +35,7 @@ class TestResidualVariance:
     def test_per_pixel_noise(self):
         # 4 single-light images, k_d fitted per pixel: 3 parameters for each pixel's 12 values (fewer where a
         # light does not reach), so RSS / (n - p) is the noise variance and RSS / n is about 25 % low.
-        g, _, true, _ = sphere_scene(16)
-        lights = four_lights(per_image=True)
-        clean = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        g, lights, true, clean = sphere_scene(16, lights=four_lights(per_image=True))
         noisy = clean + NOISE * torch.randn(clean.shape, generator=torch.Generator().manual_seed(7))
         r = fit(noisy, g, lights, groups="pixel", fixed={"ambient": true.ambient, "specular": true.specular,
                                                          "shininess": 35.0}, steps=10)
@@ -163,11 +161,8 @@ def default_scene_fit(size, noise, seed):
     clean = sc.render()
     gen = torch.Generator().manual_seed(seed)
     observed = torch.where(g.mask, clean + noise * torch.randn(clean.shape, generator=gen), clean)
-    r = tp.fit.fit_material(observed, g.normal, g.position, sc.camera_position, sc.lights,
-                            ambient_light=sc.ambient_light, mask=g.mask, groups=g.material_id, progress=False)
-    truth = {q: torch.stack([as3(getattr(sc.materials[i], q)).double()[: r.tables[q].shape[1]]
-                             for i in r.ids.tolist()]) for q in tp.fit.material_fit.QUANTITIES}
-    return r, truth
+    r = fit_scene(sc, observed)
+    return r, scene_truth(sc, r)
 
 
 class TestUncertainty:
@@ -183,9 +178,7 @@ class TestUncertainty:
         assert "+-" in str(r) and " ?" in str(r) and str(r).startswith(repr(r))
 
     def test_per_pixel_maps(self):
-        g, lights, true, _ = sphere_scene(16)
-        lights = four_lights(per_image=True)
-        image = tp.shade(g.normal, g.position, CAMERA, lights, true, ambient_light=AMBIENT, mask=g.mask)
+        g, lights, true, image = sphere_scene(16, lights=four_lights(per_image=True))
         r = fit(image, g, lights, groups="pixel", fixed={"ambient": true.ambient, "specular": true.specular,
                                                          "shininess": 35.0}, steps=5)
         pixels = 16 * 16

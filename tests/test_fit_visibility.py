@@ -9,22 +9,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from fitting_cases import AMBIENT, CAMERA, fit, fit_scene, four_lights, scene_truth, sphere_scene, stand_in_scene
 from reference import reference_shade
 
 import torchphong as tp
 from torchphong.fit.material_fit import QUANTITIES
 from torchphong.synthetic import sphere_gbuffer
-
-CAMERA = torch.zeros(3)
-AMBIENT = torch.tensor([0.3, 0.3, 0.3])
-# Directional lights around the view axis, one per image in the per-pixel fit.
-DIRECTIONS = ((1.0, 1.0, 1.0), (-1.0, 0.5, 1.0), (0.3, -1.0, 1.0), (-0.5, -0.6, 1.5))
-COLOURS = ((1.0, 0.9, 0.8), (0.5, 0.5, 0.6), (0.4, 0.4, 0.4), (0.3, 0.35, 0.3))
-
-
-def as3(v) -> torch.Tensor:
-    t = torch.as_tensor(v).flatten()
-    return t.expand(3) if t.numel() == 1 else t
 
 
 def shadowed_default_scene(size=(64, 64)):
@@ -34,30 +24,9 @@ def shadowed_default_scene(size=(64, 64)):
     return sc, vis, sc.render(visibility=vis)
 
 
-def fit_scene(sc, observed, **kw):
-    g = sc.gbuffer
-    kw.setdefault("progress", False)
-    return tp.fit.fit_material(observed, g.normal, g.position, sc.camera_position, sc.lights,
-                               ambient_light=sc.ambient_light, mask=g.mask, groups=g.material_id, **kw)
-
-
-def truth_of(sc, r) -> dict[str, torch.Tensor]:
-    return {q: torch.stack([as3(getattr(sc.materials[i], q)).double()[: r.tables[q].shape[1]]
-                            for i in r.ids.tolist()]) for q in QUANTITIES}
-
-
 def sphere(size=12):
-    g = sphere_gbuffer(size, size)
-    lights = tp.Lights.directional(torch.tensor([DIRECTIONS]), torch.tensor([COLOURS]), torch.ones(1, 4, 3))
-    material = tp.Material(0.15, torch.tensor([0.7, 0.4, 0.2]), 0.3, 35.0)
-    image = tp.shade(g.normal, g.position, CAMERA, lights, material, ambient_light=AMBIENT, mask=g.mask)
+    g, lights, _, image = sphere_scene(size, material=tp.Material(0.15, torch.tensor([0.7, 0.4, 0.2]), 0.3, 35.0))
     return g, lights, image
-
-
-def fit_sphere(image, g, lights, **kw):
-    kw.setdefault("progress", False)
-    return tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, ambient_light=AMBIENT, mask=g.mask,
-                               **kw)
 
 
 class TestDefaultSceneShadows:
@@ -70,14 +39,14 @@ class TestDefaultSceneShadows:
             assert float((vis[0][:, ids == i] == 0).float().mean()) > 0.05
 
         blind = fit_scene(sc, observed)
-        truth = truth_of(sc, blind)
+        truth = scene_truth(sc, blind)
         rel = (blind.tables["diffuse"].double() - truth["diffuse"]).abs() / truth["diffuse"]
         # Shadowed pixels read as a darker material: measured 38% (torus) and 41% (ground) k_d error at 64x64.
         assert rel[1].max() > 0.2 and rel[3].max() > 0.2, rel
         assert blind.residual_variance > 1e-6  # the model cannot explain the shadows
 
         told = fit_scene(sc, observed, visibility=vis)
-        truth = truth_of(sc, told)
+        truth = scene_truth(sc, told)
         for q in QUANTITIES:  # the shadow-free fit's tolerance (test_fit_uncertainty.py, noise-free default scene)
             ok, error = told.determined[q], (told.tables[q].double() - truth[q]).abs()
             bound = 0.01 * truth[q] if q == "shininess" else torch.full_like(error, 1e-3)
@@ -98,8 +67,7 @@ class TestVisibilityFit:
         # the float64 reference; a per-pixel k_d texture is recovered where the pixel is lit at all.
         size = 12
         g = sphere_gbuffer(size, size)
-        d, c = torch.tensor([DIRECTIONS]).transpose(0, 1), torch.tensor([COLOURS]).transpose(0, 1)
-        lights = tp.Lights.directional(d, c, torch.ones_like(c))
+        lights = four_lights(per_image=True)
         gen = torch.Generator().manual_seed(3)
         vis = torch.rand(4, 1, size, size, generator=gen)
         vis[torch.rand(4, 1, size, size, generator=gen) < 0.3] = 0.0  # hard shadows too
@@ -109,18 +77,18 @@ class TestVisibilityFit:
                                                     ambient_light=AMBIENT.double(), mask=g.mask,
                                                     visibility=vis)).float()
         fixed = {"ambient": 0.1, "specular": 0.3, "shininess": 20.0}
-        told = fit_sphere(observed, g, lights, groups="pixel", fixed=fixed, visibility=vis)
+        told = fit(observed, g, lights, groups="pixel", fixed=fixed, visibility=vis)
         lit = told.lit.any(0, keepdim=True).expand(1, 3, size, size)
         assert lit.sum() > 150
         torch.testing.assert_close(told.material.diffuse[lit], kd[lit], atol=1e-4, rtol=0)
-        blind = fit_sphere(observed, g, lights, groups="pixel", fixed=fixed)
+        blind = fit(observed, g, lights, groups="pixel", fixed=fixed)
         assert (blind.material.diffuse[lit] - kd[lit]).abs().max() > 0.1
 
     def test_all_ones_is_bit_identical_to_none(self):
         g, lights, image = sphere()
         image = image + 0.01 * torch.randn(image.shape, generator=torch.Generator().manual_seed(0))
-        a = fit_sphere(image, g, lights, steps=10)
-        b = fit_sphere(image, g, lights, steps=10, visibility=torch.ones(1, 4, 12, 12))
+        a = fit(image, g, lights, steps=10)
+        b = fit(image, g, lights, steps=10, visibility=torch.ones(1, 4, 12, 12))
         assert a.loss_history == b.loss_history and a.final_loss == b.final_loss
         assert a.residual_variance == b.residual_variance
         for q in QUANTITIES:
@@ -141,7 +109,7 @@ class TestVisibilityFit:
         g, lights, image = sphere()
         monkeypatch.setattr(tp.fit.material_fit, "_observability", lambda *a, **k: pytest.fail("work done"))
         with pytest.raises(error, match=message):
-            fit_sphere(image, g, lights, visibility=bad)
+            fit(image, g, lights, visibility=bad)
 
     def test_batch_of_images_and_grad(self):
         # A visibility per image (B = 2 of one view) is taken; one that requires grad is used as given (its
@@ -151,10 +119,10 @@ class TestVisibilityFit:
         material = tp.Material(0.15, torch.tensor([0.7, 0.4, 0.2]), 0.3, 35.0)
         observed = tp.shade(g.normal, g.position, CAMERA, lights, material, ambient_light=AMBIENT, mask=g.mask,
                             visibility=vis)
-        plain = fit_sphere(observed, g, lights, visibility=vis, steps=3)
+        plain = fit(observed, g, lights, visibility=vis, steps=3)
         torch.testing.assert_close(plain.tables["diffuse"][0], material.diffuse, atol=1e-4, rtol=0)
         leaf = vis.clone().requires_grad_(True)
-        graded = fit_sphere(observed, g, lights, visibility=leaf, steps=3)
+        graded = fit(observed, g, lights, visibility=leaf, steps=3)
         assert leaf.grad is not None and bool(leaf.grad.abs().sum() > 0)
         for q in QUANTITIES:
             assert torch.equal(plain.tables[q], graded.tables[q])
@@ -164,12 +132,12 @@ class TestVisibilityFit:
         vis = torch.rand(1, 4, 12, 12, generator=torch.Generator().manual_seed(2))
         path = tmp_path / "fit.pt"
         kw = {"init": "constant", "optimizer": "adam"}
-        first = fit_sphere(image, g, lights, steps=3, checkpoint=path, visibility=vis, **kw)
+        first = fit(image, g, lights, steps=3, checkpoint=path, visibility=vis, **kw)
         assert first.iterations == 3
         for other in (None, vis.flip(-1), torch.ones_like(vis)):
             with pytest.raises(ValueError, match="fit.pt"):
-                fit_sphere(image, g, lights, steps=5, resume=path, visibility=other, **kw)
-        resumed = fit_sphere(image, g, lights, steps=5, resume=path, visibility=vis, **kw)
+                fit(image, g, lights, steps=5, resume=path, visibility=other, **kw)
+        resumed = fit(image, g, lights, steps=5, resume=path, visibility=vis, **kw)
         assert resumed.resumed_from == 3 and resumed.iterations == 5
 
 
@@ -205,8 +173,6 @@ class TestCommandLine:
             assert max(abs(t - f) / t for t, f in rows[i]) > 0.2, rows[i]
 
     def test_fit_shadows_needs_meshes(self, monkeypatch, tmp_path, capsys):
-        from fitting_cases import stand_in_scene
-
         from torchphong.cli import fit as fit_cli
         from torchphong.cli import main
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch._functorch.config as functorch_config
+from compiled_gradients import gradients_by_path, phong_of
 from conftest import grad_tol, tol
 from reference import reference_shade
 
@@ -438,9 +439,7 @@ class TestEveryPath:
     @functorch_config.patch(donated_buffer=False)
     def test_compiled_gradients(self):
         # float64, the layout of test_compiled's gradient test: short and sub-eps normals, and a light past the
-        # float range; gradients finite and those of the eager path.
-        from torchphong.compiled import shade_compiled
-
+        # float range; gradients finite and those of the eager path (the scaffold is tests/compiled_gradients.py).
         # Exactly test_compiled's sizes (2 x 4 x 6 pixels, 3 lights), so that its compiled graph is reused.
         lengths = torch.tensor([1e-3, 1e-8, 1e-12, 1e-17, 1e-20, 1.0] * 4, dtype=torch.float64).view(1, 1, 4, 6)
         n, p = random_gbuffer(2, 4, 6, seed=40)
@@ -451,18 +450,9 @@ class TestEveryPath:
         mat = random_material(2, 4, 6, seed=42, max_shininess=16.0)
         cam = torch.tensor([[0.3, -0.2, 4.0], [0.0, 0.0, 1e307]], dtype=torch.float64)
 
-        def fn(shade, n, p, light_diffuse, kd, shininess):
-            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            return shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess, mat.emission),
-                         model="phong")
-
+        fn = phong_of(cam, lights, mat)
         values = (n, p, lights.diffuse, mat.diffuse, mat.shininess)
-        grads = []
-        for shade in (shade_compiled, tp.shade):
-            leaves = [t.clone().requires_grad_() for t in values]
-            fn(shade, *leaves).square().sum().backward()
-            grads.append([t.grad for t in leaves])
+        grads = gradients_by_path(fn, values)
         for a, b in zip(*grads):
             assert torch.isfinite(a).all()
             torch.testing.assert_close(a, b, **grad_tol(torch.float64))

@@ -4,15 +4,14 @@ the checker, a composed network, and the error cases. onnxruntime is the referen
 from __future__ import annotations
 
 import collections
-import importlib.util
 import os
 import pickle
 import stat
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from export_scripts import export_script
 from reference import reference_shade
 from torch import nn
 
@@ -24,16 +23,7 @@ ort = pytest.importorskip("onnxruntime")
 tponnx = tp.onnx
 
 
-def _release_manifest():
-    """export/manifest.py, the release tooling (a script folder, not a package)."""
-    path = Path(__file__).resolve().parents[1] / "export" / "manifest.py"
-    spec = importlib.util.spec_from_file_location("torchphong_release_manifest", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-manifest_tools = _release_manifest()
+manifest_tools = export_script("manifest.py", "torchphong_release_manifest")  # the release tooling
 
 MODELS = [
     {"model": "phong", "squarings": 3, "lambda_form": "dot"},

@@ -3,7 +3,6 @@ refuses what it refuses; ``load_inputs`` and ``export/run_numpy.py`` on files th
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import subprocess
 import sys
@@ -13,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from export_scripts import EXPORT, export_script
 
 import torchphong as tp
 import torchphong.onnx as tponnx
@@ -198,13 +198,10 @@ def bad_files(tmp_path_factory) -> dict[str, Path]:
 
 def _run_numpy_module():
     """``export/run_numpy.py`` imported as a module (it needs onnxruntime, numpy and Pillow only)."""
-    spec = importlib.util.spec_from_file_location("run_numpy", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return export_script("run_numpy.py", "run_numpy")
 
 
-SCRIPT = Path(__file__).resolve().parents[1] / "export" / "run_numpy.py"
+SCRIPT = EXPORT / "run_numpy.py"
 
 
 @pytest.mark.parametrize("case", CASES)
