@@ -23,7 +23,8 @@ AMBIENT = torch.tensor([0.3, 0.3, 0.3])
 
 
 def four_lights(dtype=torch.float32, per_image=False) -> tp.Lights:
-    """The issue's 4 lights: directional, coloured. ``per_image``: 4 light sets of one light each (B = 4)."""
+    """The 4 lights of the material-fit scenes: directional, coloured. ``per_image``: 4 light sets of one light each
+    (B = 4)."""
     d = torch.tensor([LIGHT_DIRS], dtype=dtype)
     c = torch.tensor([LIGHT_COLOURS], dtype=dtype)
     if per_image:
@@ -87,7 +88,7 @@ def scene_truth(sc, r) -> dict[str, torch.Tensor]:
 
 
 def stereo_scene(size, noise=0.0, k=8, seed=0):
-    """The issue's normal-recovery case: k directional lights around the view axis, shiny (alpha 50, k_s 0.5)."""
+    """The normal-recovery case: k directional lights around the view axis, shiny (alpha 50, k_s 0.5)."""
     g = sphere_gbuffer(size, size)
     az = torch.arange(k) * 2 * math.pi / k
     el = math.radians(50)
@@ -106,8 +107,9 @@ def stereo_scene(size, noise=0.0, k=8, seed=0):
 
 
 def random_light_scene(size, seed, noise=0.0, visibility=None):
-    """Issue 12's case: 8 directional lights at random directions (azimuth uniform, elevation 30-75 degrees,
-    seeded), alpha 50, k_s 0.5, k_d (0.6, 0.5, 0.4); ``visibility`` ``(1, 8, H, W)`` shadows the renders."""
+    """Normal recovery under lights not chosen to suit it: 8 directional lights at random directions (azimuth
+    uniform, elevation 30-75 degrees, seeded), alpha 50, k_s 0.5, k_d (0.6, 0.5, 0.4); ``visibility``
+    ``(1, 8, H, W)`` shadows the renders."""
     gen = torch.Generator().manual_seed(seed)
     az = torch.rand(8, generator=gen, dtype=torch.float64) * 2 * math.pi
     el = torch.deg2rad(30 + 45 * torch.rand(8, generator=gen, dtype=torch.float64))

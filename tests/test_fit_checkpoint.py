@@ -101,7 +101,7 @@ def _no_work(monkeypatch):
 
 
 class TestCheckpointFiles:
-    """Item 1 of issue 11: every checkpoint path is checked before any work, in both fits."""
+    """Every checkpoint path is checked before any work, in both fits."""
 
     @pytest.mark.parametrize("where,message", [
         ("missing/ck.pt", "checkpoint: folder .* does not exist"),
@@ -152,7 +152,7 @@ class TestCheckpointFiles:
 
 
 class TestResume:
-    """Item 2 of issue 11: a bad checkpoint or another problem gives one ValueError naming the file."""
+    """A bad checkpoint, or one of another problem, gives one ValueError naming the file."""
 
     def _refused(self, saved, message, path=None, **kw):
         g, lights, image, good = saved

@@ -33,10 +33,10 @@ class TestCommandLine:
             loss_plot = np.asarray(im.convert("L"))
         assert len(np.unique(loss_plot)) > 10  # axes, labels and a curve, not a blank canvas
         with Image.open(tmp_path / "out" / "images.png") as im:
-            # Labelled panels upscaled to 256 pixels (item 4 of issue 12), no longer the raw 48-pixel strip.
+            # Labelled panels upscaled to 256 pixels, so that a 48-pixel fit can be read by eye.
             assert im.size[0] >= 3 * 256 and im.size[1] >= 256
             assert len(np.unique(np.asarray(im.convert("L")))) > 50
-        # The panels it shows: the same checks of the pixels as before, on the arrays that are drawn.
+        # The panels' pixels, checked on the arrays that are drawn: background masked, error on fitted pixels.
         g = stand_in_scene(48, 48).gbuffer
         image = g.shade(torch.zeros(1, 3), four_lights(), ambient_light=AMBIENT)
         observed, fitted, error = fit_cli._panels(image[0], image[0] + 1e-4, g.mask[0])
@@ -169,7 +169,7 @@ class TestCommandLine:
 
         from torchphong.cli import main
 
-        monkeypatch.setitem(sys.modules, module, None)  # import now raises ImportError
+        monkeypatch.setitem(sys.modules, module, None)  # importing it raises ImportError
         monkeypatch.setattr(tp.fit, "fit_material", lambda *a, **k: pytest.fail("fitted without the extra"))
         assert main(["fit", "--size", "8", "8", "--out", str(tmp_path / "o"), "--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -72,8 +72,8 @@ def test_ddp_matches_one_process(tmp_path):
         # same path (measured: within 6e-16 relative). L-BFGS's line search compares losses that differ in their
         # last bits: it may take other steps near the minimum, where the loss resolves the parameters only to
         # ~sqrt(eps) times their conditioning. Measured, the final losses equal to every digit: shininess within
-        # 6.2e-7 (global fit) and 1.7e-6 (per-pixel, shared shininess) relative; 2.9e-7 before the per-light dot
-        # products were summed by addcmul, which changed the last bits of the losses the line search compares.
+        # 6.2e-7 (global fit) and 1.7e-6 (per-pixel, shared shininess) relative, figures that move with the order
+        # the per-light dot products are summed in, since that sets the last bits of the losses compared.
         rtol = 1e-12 if kw.get("optimizer") == "adam" else 1e-5
         for q, value in single.items():
             torch.testing.assert_close(ddp[name][q], value, rtol=1e-12 if q == "loss" else rtol, atol=1e-14,

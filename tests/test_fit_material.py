@@ -85,7 +85,7 @@ class TestFitMaterial:
         assert (as3(r.materials[0].diffuse) - true.diffuse).abs().max() < 0.01
 
     def test_global_noise_free_target(self):
-        # Issue target: every k within 1e-3 absolute, alpha within 1% (128x128, 4 lights). Checked far tighter:
+        # The target: every k within 1e-3 absolute, alpha within 1% (128x128, 4 lights). Checked far tighter:
         # measured k within 1.3e-6, alpha within 6.3e-6 (relative), loss 3.9e-14.
         g, lights, true, image = sphere_scene(128)
         r = fit(image, g, lights)
@@ -95,7 +95,7 @@ class TestFitMaterial:
         assert r.final_loss < 1e-12
 
     def test_global_noise_target(self):
-        # sigma = 0.01 on [0, 1] images: the issue's target is k within 2e-2, alpha within 5%; measured (seed 3)
+        # sigma = 0.01 on [0, 1] images: the target is k within 2e-2, alpha within 5%; measured (seed 3)
         # k within 1.25e-3, alpha within 0.19%, loss 9.86e-5.
         g, lights, true, image = sphere_scene(128, noise=0.01, seed=3)
         r = fit(image, g, lights)
@@ -354,7 +354,7 @@ class TestFitMaterial:
 
 
 class TestBestParameters:
-    """Item 3 of issue 11: the fit returns the parameters with the lowest finite loss, and reports that loss."""
+    """The fit returns the parameters with the lowest finite loss, and reports that loss."""
 
     def _loss(self, r, g, lights, image):
         pred = tp.shade(g.normal, g.position, CAMERA, lights, r.material, ambient_light=AMBIENT, mask=g.mask)
@@ -391,7 +391,7 @@ class TestBestParameters:
 
 
 class TestSparseIds:
-    """Item 11 of issue 11: cost follows the number of distinct material ids, and the result says which."""
+    """Cost follows the number of distinct material ids, not their largest value, and the result says which."""
 
     @pytest.mark.parametrize("big", [200_000, 10**9, 2**63 - 1])
     def test_one_pixel_with_a_huge_id(self, big):

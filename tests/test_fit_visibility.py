@@ -1,4 +1,4 @@
-"""Fitting under shadows (issue 14, item 4): ``fit_material(visibility=...)``, ``torchphong fit --shadows`` and
+"""Fitting under shadows: ``fit_material(visibility=...)``, ``torchphong fit --shadows`` and
 ``torchphong render --shadows --save-gbuffer``.
 
 The shadowed data are real cast shadows of the default scene (``tp.gbuffer.visibility``) or, for the per-pixel

@@ -72,9 +72,9 @@ class TestRecoverNormals:
     @pytest.mark.parametrize("optimizer", ["lm", "adam", "lbfgs"])
     @pytest.mark.parametrize("seed", [0, 1])
     def test_random_lights_no_stuck_pixels(self, seed, optimizer):
-        # Issue 12: 8 directional lights at random directions (seeded, not chosen), alpha 50, k_s 0.5, noise-free.
-        # Seeds 0 and 1 left single pixels 8-12 degrees off before the restarts from rings of candidates (the
-        # issue's 96x96 case: p99 29.8, max 39.9 degrees). Targets: mean < 0.3, p99 < 2, max < 5 degrees.
+        # 8 directional lights at random directions (seeded, not chosen), alpha 50, k_s 0.5, noise-free. Seeds 0
+        # and 1 hold single pixels that a refinement without the restarts from rings of candidates leaves 8-12
+        # degrees off (at 96x96: p99 29.8, max 39.9 degrees). Targets: mean < 0.3, p99 < 2, max < 5 degrees.
         g, lights, view, images = random_light_scene(64, seed)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer=optimizer)
         mean, p99, worst = error_stats(r, g)
@@ -84,7 +84,7 @@ class TestRecoverNormals:
 
     @pytest.mark.parametrize("seed", [0, 1])
     def test_lm_noise_target(self, seed):
-        # Issue 12 with sigma 0.01: mean < 1 degree; the solver stops because it converged, not at max steps.
+        # The same lights with sigma 0.01: mean < 1 degree; the solver stops because it converged, not at max steps.
         g, lights, view, images = random_light_scene(40, seed, noise=0.01)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
         mean, _, _ = error_stats(r, g)
@@ -102,7 +102,7 @@ class TestRecoverNormals:
 
     def test_lm_alpha_joint_on_the_reference_scene(self):
         # The views' k_s and alpha are unknowns of the same Levenberg-Marquardt step as the normals (Schur
-        # complement), not alternated with them: noise-free they come back to rounding (alternating left alpha
+        # complement), not alternated with them: noise-free they come back to rounding (alternating leaves alpha
         # at 51.2 for 50 here). Images by the independent float64 reference.
         g, lights, view, images, true = reference_stereo_scene(16)
         r = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer="lm")

@@ -68,8 +68,8 @@ class TestShortNormals:
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
     def test_at_and_below_eps_is_zero(self, dtype):
-        # At and below eps a normal is a zero normal, bit for bit: no direct light at all (a normal of length
-        # l < eps used to be normalised to length l / eps and get that fraction of the light).
+        # At and below eps a normal is a zero normal, bit for bit: no direct light at all (dividing by max(l, eps)
+        # would instead give a normal of length l < eps the length l / eps and that fraction of the light).
         eps = EPS[dtype]
         factors = torch.tensor(BELOW[dtype], dtype=torch.float64)
         w = len(factors) + 2
@@ -220,7 +220,7 @@ class TestSafeNormalizeVjp:
 
 
 def _overflow_scene(dtype, k, coefficients):
-    """The issue's point light at ``k`` in each coordinate, seen from the point ``(-k, -k, 0)``: ``L = (2, 2, 1) k``,
+    """A point light at ``k`` in each coordinate, seen from the point ``(-k, -k, 0)``: ``L = (2, 2, 1) k``,
     ``|L| = 3k``, N = z, so ``L . N = 1/3`` and a diffuse constant of 0.5 gives 1/6 without attenuation."""
     normal = torch.tensor([0.0, 0.0, 1.0], dtype=dtype).view(1, 3, 1, 1)
     position = torch.tensor([-k, -k, 0.0], dtype=dtype).view(1, 3, 1, 1)
@@ -340,7 +340,7 @@ def _all_edges():
     camera = torch.zeros(3, 3, dtype=torch.float64)
     light = torch.zeros(3, 2, 4, dtype=torch.float64)
     att = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).repeat(3, 2, 1)
-    # 0: the issue's overflowing light, unattenuated (1, 0, 0) and (1, 1, 1) (the latter 1e-39 at most).
+    # 0: a light past the float range, unattenuated (1, 0, 0) and (1, 1, 1) (the latter 1e-39 at most).
     normal[0] = torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.1, 1.0], [0.0, -0.2, 1.0], [0.1, 0.0, 1.0], [0.0, 0.2, 1.0],
                               [0.2, 0.2, 1.0]]).T
     position[0] = torch.tensor([[-3e38, -3e38, 0.0], [-1e38, 2e38, 0.0], [0.0, 0.0, 0.0], [1e38, -1e38, 1e37],

@@ -276,7 +276,7 @@ class TestNonFinite:
                         assert int((~torch.isfinite(ref)).any(1).sum()) <= 1, (key, value)
 
     def test_whole_nan_camera_and_shininess(self, exported):
-        # The cases of the issue: every value NaN, in phong-fast with each lambda form.
+        # One input NaN in every value (the shininess, the camera), in phong-fast with each lambda form.
         for opts in MODELS[2::2]:
             path = exported(opts)
             graph = tponnx.ShadingGraph(opts["model"], opts["squarings"], opts["lambda_form"])
