@@ -33,6 +33,8 @@ def four_lights(dtype=torch.float32, per_image=False) -> tp.Lights:
 
 
 def sphere_scene(size=64, dtype=torch.float32, material=None, lights=None, noise=0.0, seed=0):
+    """A sphere under :func:`four_lights` (or ``lights``), shaded with a known global material and, given ``noise``,
+    seeded Gaussian noise: ``(gbuffer, lights, material, image)``."""
     g = sphere_gbuffer(size, size, dtype=dtype)
     lights = four_lights(dtype) if lights is None else lights
     material = material or tp.Material(torch.tensor([0.15, 0.1, 0.05], dtype=dtype),
@@ -47,6 +49,8 @@ def sphere_scene(size=64, dtype=torch.float32, material=None, lights=None, noise
 
 
 def three_spheres(size=64, dtype=torch.float32):
+    """Three spheres of material ids 0, 1 and 2, each its own material: ``(gbuffer, lights, (ka, kd, ks, alpha),
+    image)`` with one row per id in the tables."""
     g = sphere_gbuffer(size, size, centers=((-1.2, -0.4, -4.5), (1.2, -0.4, -4.5), (0.0, 1.1, -5.0)),
                        radii=(0.9, 0.9, 0.8), dtype=dtype)
     ka = torch.tensor([[0.1, 0.05, 0.05], [0.05, 0.1, 0.2], [0.2, 0.2, 0.2]], dtype=dtype)
@@ -63,12 +67,15 @@ def three_spheres(size=64, dtype=torch.float32):
 
 
 def fit(image, g, lights, **kw):
+    """``fit_material`` of ``image`` on the G-buffer ``g`` with the scenes' camera and ambient light, no progress bar
+    unless asked."""
     kw.setdefault("progress", False)
     return tp.fit.fit_material(image, g.normal, g.position, CAMERA.to(image.dtype), lights,
                                ambient_light=AMBIENT.to(image.dtype), mask=g.mask, **kw)
 
 
 def as3(v):
+    """A material constant, scalar or RGB, as 3 values."""
     return torch.as_tensor(v).flatten().expand(3) if torch.as_tensor(v).numel() == 1 else torch.as_tensor(v).flatten()
 
 
