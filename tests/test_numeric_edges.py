@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch._functorch.config as functorch_config
+from compiled_gradients import gradients_by_path, phong_of
 from conftest import grad_tol, tol
 from reference import reference_shade
 
@@ -62,8 +63,8 @@ class TestShortNormals:
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
     def test_at_and_below_eps_is_zero(self, dtype):
-        # At and below eps a normal is a zero normal, bit for bit: no direct light at all (a normal of length
-        # l < eps used to be normalised to length l / eps and get that fraction of the light).
+        # At and below eps a normal is a zero normal, bit for bit: no direct light at all (dividing by max(l, eps)
+        # would instead give a normal of length l < eps the length l / eps and that fraction of the light).
         eps = EPS[dtype]
         factors = torch.tensor(BELOW[dtype], dtype=torch.float64)
         w = len(factors) + 2
@@ -212,7 +213,7 @@ class TestSafeNormalizeVjp:
 
 
 def _overflow_scene(dtype, k, coefficients):
-    """The issue's point light at ``k`` in each coordinate, seen from the point ``(-k, -k, 0)``: ``L = (2, 2, 1) k``,
+    """A point light at ``k`` in each coordinate, seen from the point ``(-k, -k, 0)``: ``L = (2, 2, 1) k``,
     ``|L| = 3k``, N = z, so ``L . N = 1/3`` and a diffuse constant of 0.5 gives 1/6 without attenuation."""
     normal = torch.tensor([0.0, 0.0, 1.0], dtype=dtype).view(1, 3, 1, 1)
     position = torch.tensor([-k, -k, 0.0], dtype=dtype).view(1, 3, 1, 1)
@@ -332,7 +333,7 @@ def _all_edges():
     camera = torch.zeros(3, 3, dtype=torch.float64)
     light = torch.zeros(3, 2, 4, dtype=torch.float64)
     att = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).repeat(3, 2, 1)
-    # 0: the issue's overflowing light, unattenuated (1, 0, 0) and (1, 1, 1) (the latter 1e-39 at most).
+    # 0: a light past the float range, unattenuated (1, 0, 0) and (1, 1, 1) (the latter 1e-39 at most).
     normal[0] = torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.1, 1.0], [0.0, -0.2, 1.0], [0.1, 0.0, 1.0], [0.0, 0.2, 1.0],
                               [0.2, 0.2, 1.0]]).T
     position[0] = torch.tensor([[-3e38, -3e38, 0.0], [-1e38, 2e38, 0.0], [0.0, 0.0, 0.0], [1e38, -1e38, 1e37],
@@ -431,9 +432,7 @@ class TestEveryPath:
     @functorch_config.patch(donated_buffer=False)
     def test_compiled_gradients(self):
         # float64, the layout of test_compiled's gradient test: short and sub-eps normals, and a light past the
-        # float range; gradients finite and those of the eager path.
-        from torchphong.compiled import shade_compiled
-
+        # float range; gradients finite and those of the eager path (the scaffold is tests/compiled_gradients.py).
         # Exactly test_compiled's sizes (2 x 4 x 6 pixels, 3 lights), so that its compiled graph is reused.
         lengths = torch.tensor([1e-3, 1e-8, 1e-12, 1e-17, 1e-20, 1.0] * 4, dtype=torch.float64).view(1, 1, 4, 6)
         n, p = random_gbuffer(2, 4, 6, seed=40)
@@ -444,18 +443,9 @@ class TestEveryPath:
         mat = random_material(2, 4, 6, seed=42, max_shininess=16.0)
         cam = torch.tensor([[0.3, -0.2, 4.0], [0.0, 0.0, 1e307]], dtype=torch.float64)
 
-        def fn(shade, n, p, light_diffuse, kd, shininess):
-            lt = tp.Lights(lights.position, light_diffuse, lights.specular, lights.ambient, lights.attenuation,
-                           lights.spot_direction, lights.spot_cos_cutoff, lights.spot_exponent)
-            return shade(n, p, cam, lt, tp.Material(mat.ambient, kd, mat.specular, shininess, mat.emission),
-                         model="phong")
-
+        fn = phong_of(cam, lights, mat)
         values = (n, p, lights.diffuse, mat.diffuse, mat.shininess)
-        grads = []
-        for shade in (shade_compiled, tp.shade):
-            leaves = [t.clone().requires_grad_() for t in values]
-            fn(shade, *leaves).square().sum().backward()
-            grads.append([t.grad for t in leaves])
+        grads = gradients_by_path(fn, values)
         for a, b in zip(*grads):
             assert torch.isfinite(a).all()
             torch.testing.assert_close(a, b, **grad_tol(torch.float64))
