@@ -81,8 +81,7 @@ class TestSpecularModels:
         for dispatch in (lambda: reflection.specular_factor("toy", 3, "dot", geometry, surf, call.pixels.shininess),
                          lambda: reflection.specular_partials("toy", 3, "dot", geometry, surf, call.pixels.shininess,
                                                               normal=True, alpha=False)):
-            with pytest.raises(ValueError, match="model: expected one of 'phong', 'blinn-phong', 'phong-fast', "
-                                                 "got 'toy'"):
+            with pytest.raises(ValueError, match="model: expected one of 'phong', 'blinn-phong', .*got 'toy'"):
                 dispatch()
         # Past the entry points' checks too (a model list and the table that disagreed): refused, not shaded.
         options = call.options._replace(model="toy")
