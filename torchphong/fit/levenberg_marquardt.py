@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -22,9 +22,7 @@ from .._safe_math import safe_normalize
 from ..material import Material
 from ..shading import shade_terms
 from .parameterization import POSITIVE_FLOOR, from_positive, to_alpha, to_positive
-
-if TYPE_CHECKING:  # the data of the fit, built by normal_recovery (which imports this module)
-    from .normal_recovery import _Observations, _Views
+from .stereo_problem import Observations, Views
 
 __all__ = ["PixelModel", "tangents", "pixel_levenberg_marquardt", "joint_polish", "LevenbergMarquardtRefinement"]
 
@@ -37,7 +35,7 @@ class PixelModel:
     that candidates cost one render each and every pixel's problem stays its own.
     """
 
-    def __init__(self, views: _Views, obs: _Observations, theta: Mapping[str, Tensor], columns: int,
+    def __init__(self, views: Views, obs: Observations, theta: Mapping[str, Tensor], columns: int,
                  only: Tensor | None = None):
         n_obs, _, height, width = obs.target.shape
         self.batch, self.k, self.columns = n_obs // obs.k_images, obs.k_images, columns
@@ -127,7 +125,7 @@ class _JointModel:
     ``log alpha`` need a derivative (3 forward differences, one batched render).
     """
 
-    def __init__(self, views: _Views, obs: _Observations):
+    def __init__(self, views: Views, obs: Observations):
         n_obs = obs.target.shape[0]
         self.b, self.k = n_obs // obs.k_images, obs.k_images
         f64 = torch.float64
@@ -368,7 +366,7 @@ def _log_alpha_bounds(alpha_range: tuple[float, float]) -> tuple[float, float]:
     return math.log(alpha_range[0]), math.log(alpha_range[1])
 
 
-def joint_polish(views: _Views, obs: _Observations, theta: dict[str, Tensor], iterations: int,
+def joint_polish(views: Views, obs: Observations, theta: dict[str, Tensor], iterations: int,
                   alpha_range: tuple[float, float]) -> dict[str, Tensor]:
     """``iterations`` of :class:`_JointSolver` from ``theta`` (fewer when it converges): the polish of the start."""
     with torch.no_grad():
@@ -385,7 +383,7 @@ class LevenbergMarquardtRefinement:
     """The refinement by :class:`_JointSolver` (optimizer ``"lm"``) as a :class:`~.optimization.Solver`: it reads
     the parameters of ``theta`` once, iterates in float64 and writes them back after every step."""
 
-    def __init__(self, views: _Views, obs: _Observations, theta: Mapping[str, Tensor], loss_fn, tol: float,
+    def __init__(self, views: Views, obs: Observations, theta: Mapping[str, Tensor], loss_fn, tol: float,
                  floor: float, alpha_range: tuple[float, float]):
         self.theta, self.loss_fn = theta, loss_fn
         self.model = _JointModel(views, obs)

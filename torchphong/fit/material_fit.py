@@ -21,20 +21,12 @@ from torch import Tensor
 from ..lights import Lights
 from ..material import Material
 from ..shading import ShadingTerms, check_options, shade, shade_terms
+from .checkpoints import fingerprint, load_checkpoint
 from .groups import Grouping
 from .inputs import check_choice, check_mask, check_observed, check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
-from .optimization import (
-    Job,
-    Objective,
-    Outcome,
-    fingerprint,
-    load_checkpoint,
-    make_sync,
-    rounding_floor,
-    run_optimizer,
-)
+from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
 from .uncertainty import gauss_newton_uncertainty
@@ -509,7 +501,7 @@ def _fitted_pixels(observed: Tensor, scene: _Scene, request: _Request, run: FitO
 
 
 def _fingerprint(scene: _Scene, px: _Pixels, request: _Request) -> str:
-    """The :func:`~.optimization.fingerprint` of the problem: the fitted observations, the geometry, the
+    """The :func:`~.checkpoints.fingerprint` of the problem: the fitted observations, the geometry, the
     lights, the ambient light, the material-id layout, the held quantities and the visibility (when given, so
     that the checkpoints of fits without one keep their fingerprints)."""
     lights = scene.lights

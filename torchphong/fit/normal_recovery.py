@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -27,6 +27,7 @@ from .._safe_math import safe_normalize
 from ..lights import Lights
 from ..material import Material
 from ..shading import check_options, shade, shade_terms
+from .checkpoints import fingerprint, load_checkpoint
 from .groups import Grouping
 from .inputs import check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
@@ -37,18 +38,10 @@ from .levenberg_marquardt import (
     pixel_levenberg_marquardt,
     tangents,
 )
-from .optimization import (
-    Job,
-    Objective,
-    Outcome,
-    fingerprint,
-    load_checkpoint,
-    make_sync,
-    rounding_floor,
-    run_optimizer,
-)
+from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
 from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
-from .parameterization import from_alpha, from_positive, to_alpha, to_positive
+from .parameterization import from_alpha, from_positive
+from .stereo_problem import Observations, Views
 
 __all__ = ["NormalFit", "recover_normals"]
 
@@ -252,20 +245,6 @@ _DEFAULTS = FitDefaults(optimizers=("lm", "lbfgs", "adam"), optimizer="lm",
                         steps={"lm": 100, "lbfgs": 150, "adam": 600}, lr={"adam": 0.01})
 
 
-class _Observations(NamedTuple):
-    """The images as ``B * K`` single-light observations, those fitted, and how the processes add up."""
-
-    target: Tensor  # (B * K, 3, H, W) the images, 0 outside ``valid``
-    weight: Tensor  # ``valid`` as 0/1 in the images' dtype
-    valid: Tensor  # (B * K, 1, H, W) bool, the observations fitted
-    pixels: Tensor  # (B, 1, H, W) bool, the pixels asked for (``mask``); after the start, those solved among them
-    k_images: int
-    count: float  # fitted values over all processes; known once the Lambertian solve has chosen the pixels
-    sync: Callable[[Tensor], Tensor]
-    world: int
-    rank: int
-
-
 class _Lambertian(NamedTuple):
     """The Lambertian least-squares start: ``(B, 3, H, W)`` unit normals and albedo."""
 
@@ -276,27 +255,8 @@ class _Lambertian(NamedTuple):
     plain_diffuse: Tensor
 
 
-class _Views(NamedTuple):
-    """The renders of the refinement: each observation lit by its own light, seen by an orthographic camera."""
-
-    per_image: Lights  # B * K sets of one directional light
-    position: Tensor  # (1, 3, H, W) zeros: directional lights and an orthographic view need no surface points
-    shade_kw: dict[str, Any]
-    pixel: Grouping  # k_d: one row per pixel of a view
-    per_view: Grouping  # k_s and alpha: one row per view
-
-    def images(self, per_view_map: Tensor) -> Tensor:
-        """A ``(B, C, H, W)`` map of the views -> ``(B * K, C, H, W)``, one per observation."""
-        return per_view_map.repeat_interleave(self.pixel.repeat, 0)
-
-    def material(self, theta: Mapping[str, Tensor]) -> Material:
-        """The material of the parameters: ``k_d`` per pixel, ``k_s`` and alpha per view, no ambient term."""
-        return Material(0.0, to_positive(theta["diffuse"]), self.per_view.gather(to_positive(theta["specular"])),
-                        self.per_view.gather(to_alpha(theta["shininess"])))
-
-
 def _observations(observed: Tensor, lights: Lights, view_direction: Tensor, mask: Tensor | None,
-                  run: FitOptions) -> _Observations:
+                  run: FitOptions) -> Observations:
     """Check the data (:func:`_check_lights_and_view`) and choose the observations to fit (``mask``, non-finite
     values); the Lambertian start then leaves out the pixels it cannot solve."""
     check_tensor(observed, "observed")
@@ -314,7 +274,7 @@ def _observations(observed: Tensor, lights: Lights, view_direction: Tensor, mask
         valid = valid & (mask != 0)
     valid_obs = finite_weight(flat, valid.repeat_interleave(k_images, 0), run.nan_policy)
     target = torch.where(valid_obs, flat, torch.zeros((), dtype=dtype, device=device))
-    return _Observations(target, valid_obs.to(dtype), valid_obs, valid, k_images, 0.0, sync, world, rank)
+    return Observations(target, valid_obs.to(dtype), valid_obs, valid, k_images, 0.0, sync, world, rank)
 
 
 def _check_lights_and_view(observed: Tensor, lights: Lights, view_direction: Tensor,
@@ -362,8 +322,8 @@ def _check_visibility(visibility: object, observed: Tensor) -> Tensor | None:
     return check_visibility(visibility, batch, k_images, height, width, like=observed)
 
 
-def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: float,
-                      visibility: Tensor | None) -> tuple[_Observations, _Lambertian, list[str]]:
+def _lambertian_start(obs: Observations, lights: Lights, shadow_threshold: float,
+                      visibility: Tensor | None) -> tuple[Observations, _Lambertian, list[str]]:
     """The Lambertian least squares (:func:`_lambertian`); the observations narrowed to the pixels it solved,
     which need 3 lit observations, and the notes on those left out. ``visibility`` ``(B, K, H, W)`` or ``None``:
     an observation the light does not reach is left out of the solve as a shadow is, and one it partly reaches
@@ -394,8 +354,8 @@ def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: floa
     return narrowed, _Lambertian(normal, kd, candidates, *plain), notes
 
 
-def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
-           visibility: Tensor | None) -> _Views:
+def _views(obs: Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
+           visibility: Tensor | None) -> Views:
     """The lights split one per observation, the view of each, and the keywords of every render
     (``shading``: the model, squarings and lambda form; ``visibility`` ``(B, K, H, W)``, or ``None``, as each
     observation's ``(B * K, 1, H, W)``)."""
@@ -413,11 +373,11 @@ def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: 
     if visibility is not None:
         shade_kw["visibility"] = visibility.to(obs.target.dtype).expand(batch, k_images, height, width).reshape(
             n_obs, 1, height, width)
-    return _Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
+    return Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
                   Grouping.make("object", batch, k_images, height, width))
 
 
-def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
+def _specular_start(views: Views, obs: Observations, lamb: _Lambertian,
                     alpha_range: tuple[float, float], coarse: bool = False) -> dict[str, Tensor]:
     """The parameters the refinement starts from: the Lambertian normals and albedo, and k_s, alpha per view by
     the variable projection of fit_material with those normals held (``coarse``: a search of 15 renders instead
@@ -452,7 +412,7 @@ def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
     }
 
 
-def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+def _restart_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
                    start: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
     """The normal each pixel starts the refinement from: its polished ``start``, or for a pixel left far from its
     data, the best of many candidates (:func:`_restart_stuck`, each polished by ``iterations`` of
@@ -498,7 +458,7 @@ def _cap_directions(dtype: torch.dtype, device: torch.device) -> Tensor:
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
 
 
-def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+def _restart_stuck(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
                    iterations: int, stuck: Tensor, normal: Tensor, kd: Tensor) -> tuple[Tensor, Tensor]:
     """Restart the ``stuck`` ``(B, H, W)`` pixels from many candidates and keep each one's best.
 
@@ -567,7 +527,7 @@ def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
     return normal_flat.reshape(b, 3, h, w), kd_flat.reshape(b, 3, h, w)
 
 
-def _objective(views: _Views, obs: _Observations, theta: dict[str, Tensor]) -> Objective:
+def _objective(views: Views, obs: Observations, theta: dict[str, Tensor]) -> Objective:
     """The parameters to refine and the squared error of their render."""
 
     def loss_fn(th) -> tuple[Tensor, Tensor]:
@@ -586,7 +546,7 @@ def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
     return torch.where(solved, safe_normalize(normal, dim=1), 0.0)
 
 
-def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _Lambertian, outcome: Outcome,
+def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _Lambertian, outcome: Outcome,
             notes: list[str], init_seconds: float, start_normal: Tensor) -> NormalFit:
     """The refined parameters as a :class:`NormalFit` (``seconds`` up to the refinement's end)."""
     with torch.no_grad():

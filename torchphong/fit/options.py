@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
+from .checkpoints import check_checkpoint_files
 from .inputs import NAN_POLICIES, check_choice, check_steps
-from .optimization import check_checkpoint_files
 
 __all__ = ["FitOptions", "FitDefaults", "merge_options", "UNSET"]
 
