@@ -267,7 +267,7 @@ def _save_loss(path: Path, history: list[float], final: float, title: str, ylabe
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..fit import fit_material
+    from ..fit import FitOptions, fit_material
 
     h, w = args.size
     if h <= 0 or w <= 0:
@@ -302,10 +302,10 @@ def run(args: argparse.Namespace) -> int:
     generator = torch.Generator(device=clean.device).manual_seed(args.seed)
     noise = torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * args.noise
     observed = torch.where(mask, clean + noise, clean)
+    how = FitOptions(optimizer=args.optimizer, steps=args.steps, progress=not args.no_progress)
     result = fit_material(observed, normal, position, eye, scene.lights,
                           ambient_light=scene.ambient_light, mask=mask, model=args.model, groups=groups,
-                          loss=args.loss, optimizer=args.optimizer, steps=args.steps,
-                          progress=not args.no_progress, visibility=vis)
+                          loss=args.loss, visibility=vis, options=how)
     # The fit's rows are the ids that occur (some may not at a small --size), in result.ids.
     ids = result.ids.tolist() if result.ids is not None else [0]
     truth = [scene.materials[i] for i in ids] if args.groups == "ids" else (

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -27,9 +27,14 @@ from .inputs import check_choice, check_mask, check_observed, check_visibility, 
 from .least_squares import residual_per_group, search_alpha, solve_constants
 from .losses import LOSSES, pixel_loss
 from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
-from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
+from .options import FitDefaults, FitOptionKeywords, FitOptions, lists_option_keywords, merge_options
 from .parameterization import from_alpha, from_positive, to_alpha, to_gain, to_positive
 from .uncertainty import gauss_newton_uncertainty
+
+if sys.version_info >= (3, 11):
+    from typing import Unpack
+else:  # a requirement of torch's, so present wherever torch is
+    from typing_extensions import Unpack
 
 __all__ = ["MaterialFit", "fit_material", "QUANTITIES"]
 
@@ -190,6 +195,7 @@ def _groupings(groups: object, shared: Sequence[str], batch: int, bg: int, heigh
     return kind, {q: shared_group if q in shared else main for q in QUANTITIES}, main, member
 
 
+@lists_option_keywords
 def fit_material(
     observed: Tensor,
     normal: Tensor,
@@ -213,17 +219,7 @@ def fit_material(
     fit_lights: bool = False,
     alpha_range: tuple[float, float] = (0.5, 1000.0),
     options: FitOptions | None = None,
-    optimizer: str | Unset = UNSET,
-    steps: int | None | Unset = UNSET,
-    lr: float | None | Unset = UNSET,
-    tol: float | Unset = UNSET,
-    progress: bool | Unset = UNSET,
-    callback: Callable[[int, float, Material], bool | None] | None | Unset = UNSET,
-    checkpoint: str | Path | None | Unset = UNSET,
-    checkpoint_every: int | Unset = UNSET,
-    resume: str | Path | None | Unset = UNSET,
-    process_group: Any = UNSET,
-    nan_policy: str | Unset = UNSET,
+    **overrides: Unpack[FitOptionKeywords],
 ) -> MaterialFit:
     r"""Fit Phong material constants to images whose geometry and lighting are known.
 
@@ -270,9 +266,13 @@ def fit_material(
             from a poor start; the closed-form start is the one that reaches the accuracy of the data.
         fit_lights: also fit each light's diffuse and specular intensity, as per-channel gains whose geometric
             mean over the lights is 1 (an overall scale cannot be told apart from the material's).
-        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
-            for its fields of the same names (their defaults are those of this function); give either
-            ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
+        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. Default ``None``: the option
+            keywords given, the others at their defaults (below).
+        **overrides: the option keywords, ``optimizer`` to ``nan_policy`` below: the fields of
+            :class:`~torchphong.fit.FitOptions` (:class:`~torchphong.fit.options.FitOptionKeywords`), shorthand
+            for ``options=FitOptions(...)``. Give either ``options`` or these keywords, not both (a ``TypeError``
+            names the keywords; :func:`dataclasses.replace` varies a given ``options``); any other keyword is a
+            ``TypeError`` naming it, as Python's own.
         optimizer: ``"lbfgs"``, ``"adam"`` or ``"auto"`` (default: L-BFGS, or Adam for the L1 loss).
         steps: refinement iterations at most; default 100 (L-BFGS) or 500 (Adam). 0 returns the start.
         lr: the optimiser's step size; default 1 (L-BFGS) or 0.02 (Adam, in parameter space).
@@ -295,7 +295,8 @@ def fit_material(
         ValueError: images and G-buffer of different shapes, a ``visibility`` of another shape or device or with
             values outside [0, 1], a group without lit pixels, NaN observations, an under-determined per-pixel
             fit, unknown options.
-        TypeError: ``options`` together with option keywords, a ``visibility`` of another dtype.
+        TypeError: ``options`` not a :class:`~torchphong.fit.FitOptions` or together with option keywords, a
+            keyword that is no field of it, a ``visibility`` of another dtype.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -313,10 +314,7 @@ def fit_material(
     t_start = time.perf_counter()
     request = _Request(ambient_light, mask, model, squarings, lambda_form, groups, shared, fixed, loss, srgb,
                        huber_delta, init, fit_lights, alpha_range, visibility)
-    run = _check_request(request, lights, merge_options("fit_material", options, {
-        "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
-        "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
-        "process_group": process_group, "nan_policy": nan_policy}))
+    run = _check_request(request, lights, merge_options("fit_material", options, overrides))
     scene, px = _fitted_pixels(observed, _Scene(normal, position, camera_position, lights, {}), request, run)
 
     t_init = time.perf_counter()

@@ -13,10 +13,10 @@ batched Levenberg-Marquardt (the pixels' normals and k_d with the views' k_s and
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -39,9 +39,14 @@ from .levenberg_marquardt import (
     tangents,
 )
 from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
-from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
+from .options import FitDefaults, FitOptionKeywords, FitOptions, lists_option_keywords, merge_options
 from .parameterization import from_alpha, from_positive
 from .stereo_problem import Observations, Views
+
+if sys.version_info >= (3, 11):
+    from typing import Unpack
+else:  # a requirement of torch's, so present wherever torch is
+    from typing_extensions import Unpack
 
 __all__ = ["NormalFit", "recover_normals"]
 
@@ -87,6 +92,7 @@ class NormalFit:
                 f"final_loss={self.final_loss:.3e}, seconds={self.seconds:.2f}, status={self.status!r})")
 
 
+@lists_option_keywords
 def recover_normals(
     observed: Tensor,
     lights: Lights,
@@ -101,17 +107,7 @@ def recover_normals(
     polish: int = 20,
     visibility: Tensor | None = None,
     options: FitOptions | None = None,
-    optimizer: str | Unset = UNSET,
-    steps: int | None | Unset = UNSET,
-    lr: float | None | Unset = UNSET,
-    tol: float | Unset = UNSET,
-    progress: bool | Unset = UNSET,
-    callback: Callable[[int, float, Tensor], bool | None] | None | Unset = UNSET,
-    checkpoint: str | Path | None | Unset = UNSET,
-    checkpoint_every: int | Unset = UNSET,
-    resume: str | Path | None | Unset = UNSET,
-    process_group: Any = UNSET,
-    nan_policy: str | Unset = UNSET,
+    **overrides: Unpack[FitOptionKeywords],
 ) -> NormalFit:
     r"""Recover per-pixel normals (and :math:`k_d`) from ``K >= 3`` images under known directional lights.
 
@@ -145,9 +141,11 @@ def recover_normals(
             image ``k`` (shadows, as :func:`~torchphong.shade`'s ``visibility``): every render of the fit is
             shadowed by it, and the Lambertian start leaves out the observations it hides (as detected shadows)
             and reads the partly hidden ones against the light that reaches them. Default ``None``: all lit.
-        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
-            for its fields of the same names (their defaults are those of this function); give either
-            ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
+        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. Default ``None``: the option
+            keywords given, the others at their defaults (below).
+        **overrides: the option keywords, ``optimizer`` to ``nan_policy`` below, as in
+            :func:`~torchphong.fit.fit_material`: the fields of :class:`~torchphong.fit.FitOptions`, shorthand for
+            ``options=FitOptions(...)``, not to be given together with ``options``.
         optimizer: the refinement: ``"lm"`` (default): batched Levenberg-Marquardt in float64, per pixel the
             normal (2 degrees of freedom, its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and
             ``log alpha``, the Jacobian by forward-mode AD through :func:`~torchphong.shading.shade_terms`, the
@@ -171,7 +169,8 @@ def recover_normals(
     Raises:
         ValueError: fewer than 3 lights, lights that are not directional, ``K`` images for another number of
             lights, NaN observations, ``visibility`` of another shape or outside [0, 1], unknown options.
-        TypeError: ``options`` together with option keywords.
+        TypeError: ``options`` not a :class:`~torchphong.fit.FitOptions` or together with option keywords, a
+            keyword that is no field of it.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -189,10 +188,7 @@ def recover_normals(
     """
     t_start = time.perf_counter()
     check_options(model, squarings, lambda_form)
-    run = merge_options("recover_normals", options, {
-        "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
-        "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
-        "process_group": process_group, "nan_policy": nan_policy}).resolve(_DEFAULTS)
+    run = merge_options("recover_normals", options, overrides).resolve(_DEFAULTS)
     obs = _observations(observed, lights, view_direction, mask, run)
     per_light = _check_visibility(visibility, observed)
 

@@ -1,29 +1,32 @@
 """The options every fit shares: optimiser, iterations, stopping, progress, callback, checkpoints, DDP, NaNs.
 
 :class:`FitOptions` holds them; :func:`~torchphong.fit.fit_material` and :func:`~torchphong.fit.recover_normals`
-take one as ``options=`` or the same names as keywords. :func:`merge_options` turns either form into one
-:class:`FitOptions`, and :meth:`FitOptions.resolve` checks it and fills in the defaults of the fit at hand, once,
-before any work.
+take one as ``options=`` or its fields as keywords (:class:`FitOptionKeywords`, gathered in ``**overrides``).
+:func:`merge_options` turns either form into one :class:`FitOptions`, :func:`lists_option_keywords` shows the
+keywords in the fits' signatures, and :meth:`FitOptions.resolve` checks the options and fills in the defaults of
+the fit at hand, once, before any work.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import inspect
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, NamedTuple, TypedDict, TypeVar
 
 from .checkpoints import check_checkpoint_files
 from .inputs import NAN_POLICIES, check_choice, check_steps
 
-__all__ = ["FitOptions", "FitDefaults", "merge_options", "UNSET"]
+__all__ = ["FitOptions", "FitOptionKeywords", "FitDefaults", "merge_options", "lists_option_keywords", "UNSET"]
 
 
 class _Unset(enum.Enum):
-    """The default of a fit's option keywords: tells "not given" apart from every value a user may pass."""
+    """The default a fit's signature shows for its option keywords: "not given", told apart from every value a
+    user may pass; the value is then that of ``options`` (or :class:`FitOptions`' default)."""
 
     UNSET = "unset"
 
@@ -32,7 +35,6 @@ class _Unset(enum.Enum):
 
 
 UNSET = _Unset.UNSET
-Unset = Literal[_Unset.UNSET]
 
 
 @dataclass(frozen=True)
@@ -141,11 +143,39 @@ def _check_path_type(path: object, name: str) -> Path:
     return Path(path)
 
 
-def merge_options(fit: str, options: FitOptions | None, keywords: Mapping[str, object]) -> FitOptions:
-    """The options of a call: ``options``, or the option keywords it was given (those not left at
+class FitOptionKeywords(TypedDict, total=False):
+    """The keywords :func:`~torchphong.fit.fit_material` and :func:`~torchphong.fit.recover_normals` accept in
+    ``**overrides``: the fields of :class:`FitOptions`, of the same names and types (see it for their meaning)."""
+
+    optimizer: str | None
+    steps: int | None
+    lr: float | None
+    tol: float
+    progress: bool
+    callback: Callable[..., bool | None] | None
+    checkpoint: str | Path | None
+    checkpoint_every: int
+    resume: str | Path | None
+    process_group: Any
+    nan_policy: str
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(FitOptions))
+
+
+def merge_options(fit: str, options: FitOptions | None, overrides: Mapping[str, object]) -> FitOptions:
+    """The options of a call of ``fit``: ``options``, or its option keywords ``overrides`` (those not left at
     :data:`UNSET`) as :class:`FitOptions`; both at once is an error naming the keywords, since neither can
-    quietly win."""
-    given = {name: value for name, value in keywords.items() if value is not UNSET}
+    quietly win.
+
+    Raises:
+        TypeError: a keyword that is no field of :class:`FitOptions` (Python's message for an unexpected
+            keyword argument), ``options`` that is not a :class:`FitOptions`, or ``options`` with keywords.
+    """
+    unknown = [name for name in overrides if name not in _FIELDS]
+    if unknown:
+        raise TypeError(f"{fit}() got an unexpected keyword argument {unknown[0]!r}")
+    given = {name: value for name, value in overrides.items() if value is not UNSET}
     if options is None:
         return FitOptions(**given)
     if not isinstance(options, FitOptions):
@@ -155,3 +185,18 @@ def merge_options(fit: str, options: FitOptions | None, keywords: Mapping[str, o
         raise TypeError(f"{fit}: got options= and the keyword(s) {names}, which are fields of FitOptions; "
                         f"give them in one place (e.g. dataclasses.replace(options, {next(iter(given))}=...))")
     return options
+
+
+_Fit = TypeVar("_Fit", bound=Callable[..., Any])
+
+
+def lists_option_keywords(fit: _Fit) -> _Fit:
+    """Decorate a fit whose option keywords arrive in ``**overrides``: its :func:`inspect.signature` (what
+    ``help()``, editors and documentation show) lists them instead, one keyword-only parameter per field of
+    :class:`FitOptions`, annotated with the field's type and defaulting to :data:`UNSET` (not given)."""
+    signature = inspect.signature(fit)
+    own = [p for p in signature.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    keywords = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=UNSET, annotation=f.type)
+                for f in dataclasses.fields(FitOptions)]
+    fit.__signature__ = signature.replace(parameters=own + keywords)
+    return fit
