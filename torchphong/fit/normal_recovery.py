@@ -13,10 +13,10 @@ batched Levenberg-Marquardt (the pixels' normals and k_d with the views' k_s and
 from __future__ import annotations
 
 import math
+import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -27,6 +27,7 @@ from .._safe_math import safe_normalize
 from ..lights import Lights
 from ..material import Material
 from ..shading import shade, shade_terms
+from .checkpoints import fingerprint, load_checkpoint
 from .groups import Grouping
 from .inputs import check_visibility, finite_weight
 from .least_squares import residual_per_group, search_alpha, solve_constants
@@ -37,18 +38,15 @@ from .levenberg_marquardt import (
     pixel_levenberg_marquardt,
     tangents,
 )
-from .optimization import (
-    Job,
-    Objective,
-    Outcome,
-    fingerprint,
-    load_checkpoint,
-    make_sync,
-    rounding_floor,
-    run_optimizer,
-)
-from .options import UNSET, FitDefaults, FitOptions, Unset, merge_options
-from .parameterization import from_alpha, from_positive, to_alpha, to_positive
+from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
+from .options import FitDefaults, FitOptionKeywords, FitOptions, lists_option_keywords, merge_options
+from .parameterization import from_alpha, from_positive
+from .stereo_problem import Observations, Views
+
+if sys.version_info >= (3, 11):
+    from typing import Unpack
+else:  # a requirement of torch's, so present wherever torch is
+    from typing_extensions import Unpack
 
 __all__ = ["NormalFit", "recover_normals"]
 
@@ -94,6 +92,7 @@ class NormalFit:
                 f"final_loss={self.final_loss:.3e}, seconds={self.seconds:.2f}, status={self.status!r})")
 
 
+@lists_option_keywords
 def recover_normals(
     observed: Tensor,
     lights: Lights,
@@ -108,17 +107,7 @@ def recover_normals(
     polish: int = 20,
     visibility: Tensor | None = None,
     options: FitOptions | None = None,
-    optimizer: str | Unset = UNSET,
-    steps: int | None | Unset = UNSET,
-    lr: float | None | Unset = UNSET,
-    tol: float | Unset = UNSET,
-    progress: bool | Unset = UNSET,
-    callback: Callable[[int, float, Tensor], bool | None] | None | Unset = UNSET,
-    checkpoint: str | Path | None | Unset = UNSET,
-    checkpoint_every: int | Unset = UNSET,
-    resume: str | Path | None | Unset = UNSET,
-    process_group: Any = UNSET,
-    nan_policy: str | Unset = UNSET,
+    **overrides: Unpack[FitOptionKeywords],
 ) -> NormalFit:
     r"""Recover per-pixel normals (and :math:`k_d`) from ``K >= 3`` images under known directional lights.
 
@@ -152,9 +141,11 @@ def recover_normals(
             image ``k`` (shadows, as :func:`~torchphong.shade`'s ``visibility``): every render of the fit is
             shadowed by it, and the Lambertian start leaves out the observations it hides (as detected shadows)
             and reads the partly hidden ones against the light that reaches them. Default ``None``: all lit.
-        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. The keywords below are shorthand
-            for its fields of the same names (their defaults are those of this function); give either
-            ``options`` or these keywords, not both (a ``TypeError`` names the keywords).
+        options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. Default ``None``: the option
+            keywords given, the others at their defaults (below).
+        **overrides: the option keywords, ``optimizer`` to ``nan_policy`` below, as in
+            :func:`~torchphong.fit.fit_material`: the fields of :class:`~torchphong.fit.FitOptions`, shorthand for
+            ``options=FitOptions(...)``, not to be given together with ``options``.
         optimizer: the refinement: ``"lm"`` (default): batched Levenberg-Marquardt in float64, per pixel the
             normal (2 degrees of freedom, its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and
             ``log alpha``, the Jacobian by forward-mode AD through :func:`~torchphong.shading.shade_terms`, the
@@ -178,7 +169,8 @@ def recover_normals(
     Raises:
         ValueError: fewer than 3 lights, lights that are not directional, ``K`` images for another number of
             lights, NaN observations, ``visibility`` of another shape or outside [0, 1], unknown options.
-        TypeError: ``options`` together with option keywords.
+        TypeError: ``options`` not a :class:`~torchphong.fit.FitOptions` or together with option keywords, a
+            keyword that is no field of it.
 
     Example:
         >>> from torchphong.synthetic import sphere_gbuffer
@@ -196,10 +188,7 @@ def recover_normals(
     """
     t_start = time.perf_counter()
     check_options(model, squarings, lambda_form)
-    run = merge_options("recover_normals", options, {
-        "optimizer": optimizer, "steps": steps, "lr": lr, "tol": tol, "progress": progress, "callback": callback,
-        "checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume,
-        "process_group": process_group, "nan_policy": nan_policy}).resolve(_DEFAULTS)
+    run = merge_options("recover_normals", options, overrides).resolve(_DEFAULTS)
     obs = _observations(observed, lights, view_direction, mask, run)
     per_light = _check_visibility(visibility, observed)
 
@@ -252,20 +241,6 @@ _DEFAULTS = FitDefaults(optimizers=("lm", "lbfgs", "adam"), optimizer="lm",
                         steps={"lm": 100, "lbfgs": 150, "adam": 600}, lr={"adam": 0.01})
 
 
-class _Observations(NamedTuple):
-    """The images as ``B * K`` single-light observations, those fitted, and how the processes add up."""
-
-    target: Tensor  # (B * K, 3, H, W) the images, 0 outside ``valid``
-    weight: Tensor  # ``valid`` as 0/1 in the images' dtype
-    valid: Tensor  # (B * K, 1, H, W) bool, the observations fitted
-    pixels: Tensor  # (B, 1, H, W) bool, the pixels asked for (``mask``); after the start, those solved among them
-    k_images: int
-    count: float  # fitted values over all processes; known once the Lambertian solve has chosen the pixels
-    sync: Callable[[Tensor], Tensor]
-    world: int
-    rank: int
-
-
 class _Lambertian(NamedTuple):
     """The Lambertian least-squares start: ``(B, 3, H, W)`` unit normals and albedo."""
 
@@ -276,27 +251,8 @@ class _Lambertian(NamedTuple):
     plain_diffuse: Tensor
 
 
-class _Views(NamedTuple):
-    """The renders of the refinement: each observation lit by its own light, seen by an orthographic camera."""
-
-    per_image: Lights  # B * K sets of one directional light
-    position: Tensor  # (1, 3, H, W) zeros: directional lights and an orthographic view need no surface points
-    shade_kw: dict[str, Any]
-    pixel: Grouping  # k_d: one row per pixel of a view
-    per_view: Grouping  # k_s and alpha: one row per view
-
-    def images(self, per_view_map: Tensor) -> Tensor:
-        """A ``(B, C, H, W)`` map of the views -> ``(B * K, C, H, W)``, one per observation."""
-        return per_view_map.repeat_interleave(self.pixel.repeat, 0)
-
-    def material(self, theta: Mapping[str, Tensor]) -> Material:
-        """The material of the parameters: ``k_d`` per pixel, ``k_s`` and alpha per view, no ambient term."""
-        return Material(0.0, to_positive(theta["diffuse"]), self.per_view.gather(to_positive(theta["specular"])),
-                        self.per_view.gather(to_alpha(theta["shininess"])))
-
-
 def _observations(observed: Tensor, lights: Lights, view_direction: Tensor, mask: Tensor | None,
-                  run: FitOptions) -> _Observations:
+                  run: FitOptions) -> Observations:
     """Check the data (:func:`_check_lights_and_view`) and choose the observations to fit (``mask``, non-finite
     values); the Lambertian start then leaves out the pixels it cannot solve."""
     check_tensor(observed, "observed")
@@ -314,7 +270,7 @@ def _observations(observed: Tensor, lights: Lights, view_direction: Tensor, mask
         valid = valid & (mask != 0)
     valid_obs = finite_weight(flat, valid.repeat_interleave(k_images, 0), run.nan_policy)
     target = torch.where(valid_obs, flat, torch.zeros((), dtype=dtype, device=device))
-    return _Observations(target, valid_obs.to(dtype), valid_obs, valid, k_images, 0.0, sync, world, rank)
+    return Observations(target, valid_obs.to(dtype), valid_obs, valid, k_images, 0.0, sync, world, rank)
 
 
 def _check_lights_and_view(observed: Tensor, lights: Lights, view_direction: Tensor,
@@ -362,8 +318,8 @@ def _check_visibility(visibility: object, observed: Tensor) -> Tensor | None:
     return check_visibility(visibility, batch, k_images, height, width, like=observed)
 
 
-def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: float,
-                      visibility: Tensor | None) -> tuple[_Observations, _Lambertian, list[str]]:
+def _lambertian_start(obs: Observations, lights: Lights, shadow_threshold: float,
+                      visibility: Tensor | None) -> tuple[Observations, _Lambertian, list[str]]:
     """The Lambertian least squares (:func:`_lambertian`); the observations narrowed to the pixels it solved,
     which need 3 lit observations, and the notes on those left out. ``visibility`` ``(B, K, H, W)`` or ``None``:
     an observation the light does not reach is left out of the solve as a shadow is, and one it partly reaches
@@ -394,8 +350,8 @@ def _lambertian_start(obs: _Observations, lights: Lights, shadow_threshold: floa
     return narrowed, _Lambertian(normal, kd, candidates, *plain), notes
 
 
-def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
-           visibility: Tensor | None) -> _Views:
+def _views(obs: Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
+           visibility: Tensor | None) -> Views:
     """The lights split one per observation, the view of each, and the keywords of every render
     (``shading``: the model, squarings and lambda form; ``visibility`` ``(B, K, H, W)``, or ``None``, as each
     observation's ``(B * K, 1, H, W)``)."""
@@ -413,11 +369,11 @@ def _views(obs: _Observations, lights: Lights, view_direction: Tensor, shading: 
     if visibility is not None:
         shade_kw["visibility"] = visibility.to(obs.target.dtype).expand(batch, k_images, height, width).reshape(
             n_obs, 1, height, width)
-    return _Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
+    return Views(per_image, position, shade_kw, Grouping.make("pixel", batch, k_images, height, width),
                   Grouping.make("object", batch, k_images, height, width))
 
 
-def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
+def _specular_start(views: Views, obs: Observations, lamb: _Lambertian,
                     alpha_range: tuple[float, float], coarse: bool = False) -> dict[str, Tensor]:
     """The parameters the refinement starts from: the Lambertian normals and albedo, and k_s, alpha per view by
     the variable projection of fit_material with those normals held (``coarse``: a search of 15 renders instead
@@ -452,7 +408,7 @@ def _specular_start(views: _Views, obs: _Observations, lamb: _Lambertian,
     }
 
 
-def _restart_start(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+def _restart_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
                    start: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
     """The normal each pixel starts the refinement from: its polished ``start``, or for a pixel left far from its
     data, the best of many candidates (:func:`_restart_stuck`, each polished by ``iterations`` of
@@ -498,7 +454,7 @@ def _cap_directions(dtype: torch.dtype, device: torch.device) -> Tensor:
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
 
 
-def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+def _restart_stuck(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
                    iterations: int, stuck: Tensor, normal: Tensor, kd: Tensor) -> tuple[Tensor, Tensor]:
     """Restart the ``stuck`` ``(B, H, W)`` pixels from many candidates and keep each one's best.
 
@@ -567,7 +523,7 @@ def _restart_stuck(views: _Views, obs: _Observations, lamb: _Lambertian, theta: 
     return normal_flat.reshape(b, 3, h, w), kd_flat.reshape(b, 3, h, w)
 
 
-def _objective(views: _Views, obs: _Observations, theta: dict[str, Tensor]) -> Objective:
+def _objective(views: Views, obs: Observations, theta: dict[str, Tensor]) -> Objective:
     """The parameters to refine and the squared error of their render."""
 
     def loss_fn(th) -> tuple[Tensor, Tensor]:
@@ -586,7 +542,7 @@ def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
     return torch.where(solved, safe_normalize(normal, dim=1), 0.0)
 
 
-def _result(final: dict[str, Tensor], views: _Views, obs: _Observations, lamb: _Lambertian, outcome: Outcome,
+def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _Lambertian, outcome: Outcome,
             notes: list[str], init_seconds: float, start_normal: Tensor) -> NormalFit:
     """The refined parameters as a :class:`NormalFit` (``seconds`` up to the refinement's end)."""
     with torch.no_grad():
