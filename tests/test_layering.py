@@ -15,15 +15,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent / "torchphong"
 
-# Cycles tolerated for now, each as the set of modules it runs through (both through an import under
-# TYPE_CHECKING). These two are being removed from torchphong/fit/ on another branch; the allow-list is to be
-# emptied once that is merged.
-ALLOWED_CYCLES: set[frozenset[str]] = {
-    frozenset({"torchphong.fit.levenberg_marquardt", "torchphong.fit.normal_recovery"}),
-    frozenset({"torchphong.fit.optimization", "torchphong.fit.options"}),
-}
-
-
 def module_files(root: Path = ROOT) -> dict[str, Path]:
     """Module name -> source file, for every module and package of the package at ``root``."""
     modules = {}
@@ -164,5 +155,5 @@ def test_cycles_are_found():
 
 
 def test_no_import_cycle():
-    found = [sorted(c) for c in cycles(import_graph()) if c not in ALLOWED_CYCLES]
+    found = [sorted(c) for c in cycles(import_graph())]
     assert not found, f"import cycles between modules of torchphong: {found}"

@@ -33,13 +33,20 @@ class TestOptions:
         assert torch.equal(tp.PhongShading(options)(*scene), image)
         assert torch.equal(tp.PhongShading(**keywords)(*scene), image)
 
-    def test_keywords_override_options(self):
-        scene = _scene()
+    def test_options_and_keywords_together_refused(self):
+        # One place for each setting, as the fits have it: a keyword beside options= is a TypeError naming it.
         base = tp.ShadingOptions(model="phong-fast", squarings=2, lambda_form="cross")
-        assert torch.equal(tp.shade(*scene, options=base, model="blinn-phong"), tp.shade(*scene, model="blinn-phong"))
-        assert torch.equal(tp.shade(*scene, options=base, squarings=4),
-                           tp.shade(*scene, model="phong-fast", squarings=4, lambda_form="cross"))
+        for fn in (tp.shade, tp.shade_terms):
+            with pytest.raises(TypeError, match=r"got options= and the keyword\(s\) squarings, which are fields of "
+                                                r"ShadingOptions; give them in one place"):
+                fn(*_scene(), options=base, squarings=4)
+        with pytest.raises(TypeError, match="keyword\\(s\\) model, two_sided"):
+            tp.PhongShading(base, model="phong", two_sided=True)
+        assert torch.equal(tp.shade(*_scene(), options=base.replace(squarings=4)),
+                           tp.shade(*_scene(), model="phong-fast", squarings=4, lambda_form="cross"))
         assert base.replace(two_sided=True) == tp.ShadingOptions("phong-fast", 2, "cross", True)
+        with pytest.raises(TypeError, match="ShadingOptions.replace\\(\\) got an unexpected keyword argument 'x'"):
+            base.replace(x=1)
 
     def test_module_positional_options(self):
         layer = tp.PhongShading("phong-fast", 4, "difference", True)

@@ -79,24 +79,34 @@ class ShadingOptions:
 
     def replace(self, **changes: Any) -> ShadingOptions:
         """A copy with ``changes`` applied (checked as a new one); ``TypeError`` for a name that is no field."""
-        return resolve_options(self, changes, "ShadingOptions.replace")
+        _check_option_names(changes, "ShadingOptions.replace")
+        return dataclasses.replace(self, **changes)
 
 
 _OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(ShadingOptions))
 
 
-def resolve_options(options: ShadingOptions | None, overrides: dict[str, Any], caller: str) -> ShadingOptions:
-    """The options of one call: ``options`` (default ``ShadingOptions()``) with the keywords given beside it
-    (``model=``, ``squarings=``, ``lambda_form=``, ``two_sided=``) applied over it. ``TypeError``, as Python's own,
-    for a keyword that is no option, and for an ``options`` of another type."""
-    if options is None:
-        options = ShadingOptions()
-    elif not isinstance(options, ShadingOptions):
-        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
-    for name in overrides:
+def _check_option_names(names: dict[str, Any], caller: str) -> None:
+    for name in names:
         if name not in _OPTION_FIELDS:
             raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
-    return dataclasses.replace(options, **overrides) if overrides else options
+
+
+def resolve_options(options: ShadingOptions | None, overrides: dict[str, Any], caller: str) -> ShadingOptions:
+    """The options of one call: ``options``, or the keywords given in its place (``model=``, ``squarings=``,
+    ``lambda_form=``, ``two_sided=``), or the defaults. ``TypeError``, as Python's own, for a keyword that is no
+    option; for an ``options`` of another type; and for ``options`` and option keywords together (as
+    :func:`torchphong.fit.fit_material` refuses them: one place for each setting)."""
+    _check_option_names(overrides, caller)
+    if options is None:
+        return ShadingOptions(**overrides)
+    if not isinstance(options, ShadingOptions):
+        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
+    if overrides:
+        names = ", ".join(overrides)
+        raise TypeError(f"{caller}: got options= and the keyword(s) {names}, which are fields of ShadingOptions; "
+                        f"give them in one place (e.g. options.replace({next(iter(overrides))}=...))")
+    return options
 
 
 class _Call(NamedTuple):
@@ -258,7 +268,7 @@ def shade(
         options: :class:`ShadingOptions`, the model and its settings; default ``ShadingOptions()`` (Phong,
             one-sided).
         **option_overrides: the fields of :class:`ShadingOptions` by keyword (``model=``, ``squarings=``,
-            ``lambda_form=``, ``two_sided=``), applied over ``options``.
+            ``lambda_form=``, ``two_sided=``), in place of ``options`` (not together with it).
 
     Returns:
         ``(B, 3, H, W)`` linear radiance, not clamped, in the dtype of ``normal`` (float16 and bfloat16 are
@@ -291,7 +301,7 @@ class PhongShading(nn.Module):
     Args:
         options: :class:`ShadingOptions`; default ``ShadingOptions()``.
         **option_overrides: its fields by keyword (``model=``, ``squarings=``, ``lambda_form=``,
-            ``two_sided=``), applied over ``options``.
+            ``two_sided=``), in place of ``options``.
 
     Example:
         >>> layer = PhongShading(model="blinn-phong")
