@@ -84,8 +84,8 @@ class Lights:
         """A :class:`Lights` of fields that are already known to pass :func:`~torchphong._checks.check_lights`
         together (a checked set and defaults made to match it), built without running the checks again."""
         lights = cls.__new__(cls)
-        for f in dataclasses.fields(cls):
-            setattr(lights, f.name, fields.get(f.name))
+        for name in _FIELD_NAMES:  # a plain tuple: torch.compile traces it, where dataclasses.fields breaks the graph
+            setattr(lights, name, fields.get(name))
         return lights
 
     # ------------------------------------------------------------------ properties
@@ -244,6 +244,9 @@ class Lights:
             parts = [p.expand(batch, *p.shape[1:]) for p in parts]
             out[f.name] = torch.cat(parts, dim=1)
         return Lights(**out)
+
+
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Lights))
 
 
 def _homogeneous(xyz: Tensor, w: float) -> Tensor:
