@@ -93,3 +93,35 @@ class TestSpecularModels:
         cases = model_cases()
         assert {m for m, _, _ in cases} == set(tp.MODELS)
         assert {f for m, f, _ in cases if m == "phong-fast"} == set(tp.LAMBDA_FORMS)
+
+
+def jvp_partials(model, form, squarings, geometry, surf, shininess):
+    """The three partials of the specular factor by forward-mode autodiff (``torch.func.jvp``) over
+    :math:`\\hat L\\cdot\\hat N`, :math:`\\hat N\\cdot\\hat V` and :math:`\\alpha`, one tangent each."""
+
+    def factor(n_dot_l, n_dot_v, alpha):
+        return reflection.specular_factor(model, squarings, form, geometry._replace(n_dot_l=n_dot_l),
+                                          surf._replace(n_dot_v=n_dot_v), alpha)
+
+    primals = (geometry.n_dot_l, surf.n_dot_v, shininess)
+    out = []
+    for k in range(3):
+        tangents = tuple(torch.ones_like(p) if i == k else torch.zeros_like(p) for i, p in enumerate(primals))
+        out.append(torch.func.jvp(factor, primals, tangents)[1])
+    return out
+
+
+@pytest.mark.parametrize("model,form,squarings", CASES, ids=[f"{m}-{f}-{n}" for m, f, n in CASES])
+def test_partials_equal_forward_mode(model, form, squarings):
+    # The hand-written partials against forward-mode autodiff of the value function: an independent check of
+    # every model's derivatives, and the alternative that benchmarks/bench_partials.py times.
+    call = _call(model, form, squarings, seed=13, mask=False, visibility=False, light_fields=True)
+    surf = kernel._surface(call.pixels, call.scene, call.options)
+    geometry = reflection.light_geometry(call.scene.lights.position, surf)
+    shininess = call.pixels.shininess
+    parts = reflection.specular_partials(model, squarings, form, geometry, surf, shininess, normal=True, alpha=True)
+    for name, hand, auto in zip(("d_n_dot_l", "d_n_dot_v", "d_shininess"), parts[1:],
+                                jvp_partials(model, form, squarings, geometry, surf, shininess)):
+        auto = auto.expand_as(hand)
+        torch.testing.assert_close(hand, auto, rtol=1e-10, atol=1e-12, msg=name)
+        assert auto.abs().sum() > 0, name
