@@ -1,6 +1,6 @@
 """The one decision (``torchphong._execution.choose_plan``): which mode each kind of call gets, and that
 planning starts no thread. That each mode computes the same numbers is tested beside the modes' own tests
-(test_shading, test_carried_jacobians, test_func_transforms, test_compiled)."""
+(test_shading_gradients, test_carried_jacobians, test_func_transforms, test_compiled)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""Input checks at the front door: material constants and the compute dtype's range, light fields whose light
-count is 1 where the scene has more, mirror-image cameras. Each bad input is a ValueError naming the argument,
-raised before any work."""
+"""Input checks at the front door: every argument of tp.shade and every field of tp.Lights and tp.Material (shape,
+dtype, batch size, value range), material constants and the compute dtype's range, light fields whose light count
+is 1 where the scene has more, mirror-image cameras. Each bad input is a ValueError or TypeError naming the
+argument, raised before any work."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import torchphong as tp
 from torchphong.camera import check_camera, look_at
 from torchphong.gbuffer import from_depth, from_mesh
 from torchphong.onnx.interface import check_inputs
-from torchphong.testing import example_inputs
+from torchphong.testing import example_inputs, random_gbuffer, random_lights, random_material
 
 FIELDS = ("ambient", "diffuse", "specular", "shininess", "emission")
 FLOAT32_MAX = float(torch.finfo(torch.float32).max)
@@ -332,3 +333,199 @@ class TestLightsCheckedOnce:
         check_lights(full)
         given = tp.Lights(**{**fields, "spot_exponent": torch.full((2, 3), 2.0)})
         assert all(getattr(given.resolved(), n) is getattr(given, n) for n in fields)
+
+
+class TestException:
+    def _args(self):
+        n, p = random_gbuffer(2, 3, 4)
+        return n, p, torch.zeros(3, dtype=torch.float64), random_lights(2, 2), random_material(2, 3, 4)
+
+    @pytest.mark.parametrize(
+        "mutate,exc,match",
+        [
+            (lambda a: a.update(normal=a["normal"][0]), ValueError,
+             r"normal: expected shape \(B, 3, H, W\), got \(3, 3, 4\)"),
+            (lambda a: a.update(normal=a["normal"][:, :2]), ValueError, r"normal: .*got \(2, 2, 3, 4\)"),
+            (lambda a: a.update(position=a["position"][..., :3]), ValueError,
+             r"position: expected shape \(B, 3, 3, 4\)"),
+            (lambda a: a.update(camera_position=torch.zeros(2, 4, dtype=torch.float64)), ValueError, "camera_position"),
+            (lambda a: a.update(camera_position=torch.zeros(5, 3, dtype=torch.float64)), ValueError, "batch size 5"),
+            (lambda a: a.update(position=a["position"].float()), TypeError, r"position: expected dtype torch.float64"),
+            (lambda a: a.update(normal=a["normal"].long()), TypeError, "normal: expected a floating point"),
+            (lambda a: a.update(normal=a["normal"].tolist()), TypeError, "normal: expected a torch.Tensor"),
+            (lambda a: a.update(lights="sun"), TypeError, "lights: expected torchphong.Lights"),
+            (lambda a: a.update(material=0.5), TypeError, "material: expected torchphong.Material"),
+            (lambda a: a.update(model="gouraud"), ValueError, "model: expected one of"),
+            (lambda a: a.update(lambda_form="taylor"), ValueError, "lambda_form"),
+            (lambda a: a.update(squarings=17), ValueError, r"squarings: expected an int in 0..16, got 17"),
+            (lambda a: a.update(squarings=-1), ValueError, "squarings"),
+            (lambda a: a.update(camera_position=None), ValueError, "exactly one of them, got neither"),
+            (lambda a: a.update(view_direction=torch.zeros(2, 3, dtype=torch.float64)), ValueError, "got both"),
+            (lambda a: a.update(mask=torch.ones(2, 1, 4, 3)), ValueError, "mask: expected shape"),
+            (lambda a: a.update(ambient_light=torch.zeros(2, 4, dtype=torch.float64)), ValueError, "ambient_light"),
+            (lambda a: a.update(background=torch.zeros(4, dtype=torch.float64)), ValueError, "background"),
+            (lambda a: a.update(material=tp.Material(0.1, torch.zeros(2, 3, 5, 4, dtype=torch.float64), 0.1, 1.0)),
+             ValueError, r"material.diffuse: expected a 4-D tensor broadcastable to \(B, 3, H, W\) = \(2, 3, 3, 4\)"),
+            (lambda a: a.update(material=tp.Material(0.1, 0.1, 0.1, torch.ones(1, 1, 3, 4))), TypeError,
+             "material.shininess: expected dtype torch.float64"),
+        ],
+    )
+    def test_exception(self, mutate, exc, match):
+        n, p, cam, lights, mat = self._args()
+        args = dict(normal=n, position=p, camera_position=cam, lights=lights, material=mat)
+        mutate(args)
+        with pytest.raises(exc, match=match):
+            tp.shade(args.pop("normal"), args.pop("position"), args.pop("camera_position"), args.pop("lights"),
+                     args.pop("material"), **args)
+
+    def test_lights_exceptions(self):
+        one = torch.ones(1, 2, 3)
+        with pytest.raises(ValueError, match=r"lights.position: expected shape \(B, M, 4\), got \(1, 2, 3\)"):
+            tp.Lights(one, one, one)
+        with pytest.raises(ValueError, match=r"lights.diffuse: expected shape \(B, M, 3\) with M=2"):
+            tp.Lights(torch.ones(1, 2, 4), torch.ones(1, 3, 3), one)
+        with pytest.raises(ValueError, match=r"lights.specular: .*B=2 \(or 1\)"):
+            tp.Lights(torch.ones(2, 2, 4), one, torch.ones(3, 2, 3))
+        with pytest.raises(TypeError,
+                           match=r"lights.ambient: expected dtype torch.float32 \(the dtype of lights.position\)"):
+            tp.Lights(torch.ones(1, 2, 4), one, one, ambient=one.double())
+        with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected shape \(B, M\)"):
+            tp.Lights(torch.ones(1, 2, 4), one, one, spot_cos_cutoff=torch.ones(1, 3))
+        with pytest.raises(ValueError, match="exponent: expected >= 0"):
+            tp.Lights.spot(one, one, 30.0, -1.0, one, one)
+        with pytest.raises(ValueError, match="at least one"):
+            tp.Lights.cat([])
+
+    def test_material_exceptions(self):
+        with pytest.raises(ValueError, match="material.shininess: expected >= 0, got -1.0"):
+            tp.Material(0.1, 0.5, 0.5, -1.0)
+        with pytest.raises(ValueError, match=r"material.diffuse: .*got shape \(2, 3\)"):
+            tp.Material(0.1, torch.ones(2, 3), 0.5, 1.0)
+        with pytest.raises(ValueError, match=r"material.shininess: .*\(B, 1, H, W\)"):
+            tp.Material(0.1, 0.5, 0.5, torch.ones(1, 3, 1, 1))
+        with pytest.raises(TypeError, match="material.ambient: expected a float or a tensor, got str"):
+            tp.Material("red", 0.5, 0.5, 1.0)
+
+    NAN, INF = float("nan"), float("inf")
+
+    @pytest.mark.parametrize("w", [0.5, 2.0, -1.0, NAN, INF])
+    def test_light_w_other_than_0_and_1_is_rejected(self, w):
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [1.0, 1.0, 1.0, w]]])
+        with pytest.raises(ValueError, match=rf"lights.position: expected w = position\[..., 3\] to be 0 .*or 1 "
+                                             rf".*got {w} at index \(0, 1\)"):
+            tp.Lights(position, torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+
+    @pytest.mark.parametrize("att", [(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (1.0, -0.1, 0.0), (1.0, 0.0, -1e-9),
+                                     (NAN, 0.0, 0.0), (1.0, 0.0, NAN)])
+    def test_attenuation_negative_all_zero_or_nan_is_rejected(self, att):
+        one = torch.ones(1, 2, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0]]])
+        with pytest.raises(ValueError, match=r"lights.attenuation: expected coefficients \(c, l, q\) >= 0, not all "
+                                             r"zero .*at index \(0, 1\)"):
+            tp.Lights(position, one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+        with pytest.raises(ValueError, match="lights.attenuation"):
+            tp.Lights.point(position[..., :3], one, one, attenuation=torch.tensor([[[1.0, 0.0, 0.0], att]]))
+
+    def test_attenuation_accepted_neighbours(self):
+        one = torch.ones(1, 3, 3)
+        position = torch.tensor([[[0.0, 0.0, 3.0, 1.0], [0.0, 0.0, 2.0, 1.0], [0.0, 0.0, 1.0, 0.0]]])
+        # Any one positive coefficient keeps the denominator positive (q alone: the inverse square law); a
+        # directional light is never attenuated, so zero padding (w = 0, all fields zero) stays valid.
+        att = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 1e-30, 0.0], [0.0, 0.0, 0.0]]])
+        tp.Lights(position, one, one, attenuation=att)
+        tp.Lights(torch.zeros(1, 3, 4), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3),
+                  torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), torch.zeros(1, 3), torch.zeros(1, 3))
+
+    @pytest.mark.parametrize("cutoff", [1.0 + 1e-6, -1.5, 2.0, NAN, INF, -INF])
+    def test_spot_cos_cutoff_outside_minus_one_one_is_rejected(self, cutoff):
+        one = torch.ones(1, 2, 3)
+        with pytest.raises(ValueError, match=r"lights.spot_cos_cutoff: expected a cosine in \[-1, 1\], got .* at "
+                                             r"index \(0, 1\)"):
+            tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                      spot_cos_cutoff=torch.tensor([[0.5, cutoff]]))
+        # The boundaries are valid cones: a full sphere and a single ray.
+        tp.Lights(torch.tensor([[[0.0, 0.0, 3.0, 1.0]] * 2]), one, one, spot_direction=-one,
+                  spot_cos_cutoff=torch.tensor([[-1.0, 1.0]]))
+
+    @pytest.mark.parametrize("value", [NAN, INF])
+    def test_spot_degrees_and_exponent_must_be_finite(self, value):
+        one = torch.ones(1, 1, 3)
+        with pytest.raises(ValueError, match=f"cutoff_degrees: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, value, 1.0, one, one)
+        with pytest.raises(ValueError, match=f"exponent: expected a finite number, got {value}"):
+            tp.Lights.spot(one, -one, 30.0, value, one, one)
+        with pytest.raises(ValueError, match="lights.spot_cos_cutoff: .*got nan"):
+            tp.Lights.spot(one, -one, torch.full((1, 1), math.nan), 1.0, one, one)
+
+    def test_light_values_are_not_read_where_that_is_not_free(self, monkeypatch):
+        # Under tracing (and on accelerators) the values are symbolic or far away: nothing is checked there.
+        import torchphong._checks as checks
+
+        monkeypatch.setattr(checks, "_tracing", lambda: True)
+        one = torch.ones(1, 1, 3)
+        tp.Lights(torch.tensor([[[0.0, 0.0, 1.0, 0.5]]]), one, one, attenuation=torch.zeros(1, 1, 3),
+                  spot_cos_cutoff=torch.full((1, 1), 3.0))
+        assert not checks.values_readable(torch.zeros(1, device="meta"))
+
+    @pytest.mark.parametrize("sizes", [(1, 4, 2), (4, 1, 2), (1, 2, 4), (1, 1, 1, 3, 2)])
+    def test_lights_batch_sizes_must_broadcast(self, sizes):
+        names = ["position", "diffuse", "specular", "ambient", "attenuation"]
+        fields = {name: torch.ones(b, 2, 4 if name == "position" else 3) for name, b in zip(names, sizes)}
+        first = next(n for n, b in zip(names, sizes) if b != 1)
+        culprit = [(n, b) for n, b in zip(names, sizes) if b not in (1, fields[first].shape[0])][0]
+        size = fields[first].shape[0]
+        with pytest.raises(ValueError, match=rf"lights.{culprit[0]}: (batch size {culprit[1]} does not broadcast "
+                                             rf"with lights.{first} \(batch size {size}\)|expected shape)"):
+            tp.Lights(**fields)
+
+    @pytest.mark.parametrize("bad", ["no", 1, 0, None, torch.tensor(True)])
+    def test_two_sided_must_be_a_bool(self, bad):
+        n, p, cam, lights, mat = self._args()
+        with pytest.raises(TypeError, match=f"two_sided: expected a bool, got {type(bad).__name__}"):
+            tp.shade(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_terms(n, p, cam, lights, mat, two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.PhongShading(two_sided=bad)
+        with pytest.raises(TypeError, match="two_sided: expected a bool"):
+            tp.shade_compiled(n, p, cam, lights, mat, two_sided=bad)  # rejected before anything compiles
+
+    @pytest.mark.parametrize("value", [NAN, INF, -INF])
+    def test_material_numbers_must_be_finite(self, value):
+        with pytest.raises(ValueError, match=f"material.shininess: expected a finite float, got {value}"):
+            tp.Material(0.1, 0.5, 0.5, value)
+        for field in ("ambient", "diffuse", "specular", "emission"):
+            kw = {"ambient": 0.1, "diffuse": 0.5, "specular": 0.5, "shininess": 8.0, field: value}
+            with pytest.raises(ValueError, match=f"material.{field}: expected a finite float, got {value}"):
+                tp.Material(**kw)
+        tp.Material(0.1, 0.5, 0.5, 0.0)  # the neighbours that are valid: shininess 0 and large
+        tp.Material(0.1, 0.5, 0.5, 1e30)
+
+    @pytest.mark.parametrize("value", [0.5, 2.0, -1.0, NAN, INF])
+    def test_mask_values_other_than_0_and_1_are_rejected(self, value):
+        n, p, cam, lights, mat = self._args()
+        for dtype in (torch.float32, torch.float64):
+            mask = torch.ones(2, 1, 3, 4, dtype=dtype)
+            mask[1, 0, 2, 1] = value
+            with pytest.raises(ValueError, match=rf"mask: expected a bool mask or the values 0 and 1, got {value} at "
+                                                 rf"index \(1, 0, 2, 1\)"):
+                tp.shade(n, p, cam, lights, mat, mask=mask)
+            with pytest.raises(ValueError, match="mask: expected a bool mask"):
+                tp.shade_terms(n, p, cam, lights, mat, mask=mask)
+
+    def test_mask_0_1_of_any_dtype_equals_bool(self):
+        n, p, cam, lights, mat = self._args()
+        mask = torch.rand(2, 1, 3, 4, generator=torch.Generator().manual_seed(0)) > 0.4
+        ref = tp.shade(n, p, cam, lights, mat, mask=mask)
+        for dtype in (torch.float32, torch.float64, torch.uint8, torch.int64):
+            torch.testing.assert_close(tp.shade(n, p, cam, lights, mat, mask=mask.to(dtype)), ref, rtol=0, atol=0)
+
+    def test_nothing_computed_before_errors(self, monkeypatch):
+        import torchphong.shading as shading
+
+        called = []
+        monkeypatch.setattr(shading, "render_call", lambda *a, **k: called.append(1))
+        n, p, cam, lights, mat = self._args()
+        with pytest.raises(ValueError):
+            tp.shade(n, p, cam, lights, mat, mask=torch.ones(1, 1, 9, 9))
+        assert not called

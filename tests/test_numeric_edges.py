@@ -4,9 +4,15 @@ and onnxruntime, values against the float64 reference or a closed form, with fin
 
 The rule for short vectors: a normal, view vector or spot axis whose length is at most machine epsilon of the
 compute dtype counts as zero (no direct light, no specular), and every longer one is normalised to unit length.
+
+Degenerate geometry on finite inputs (zero normals, grazing and back-facing lights, a light or the camera on the
+surface, masked zeros) gives no NaN or Inf in the image or any gradient, and float32 coordinates up to the float
+range give the image of the unscaled scene.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -484,3 +490,177 @@ class TestOnnxruntime:
             for o in (out, eager):
                 assert torch.isnan(o[1]).all() and torch.isfinite(o[[0, 2]]).all(), key
                 np.testing.assert_allclose(o[[0, 2]].double().numpy(), ref[[0, 2]], **tol(torch.float32))
+
+
+class TestDegenerate:
+    """No NaN or Inf in the output or any gradient on finite inputs."""
+
+    @staticmethod
+    def _check_finite(model, form, normal, position, cam, lights, mat, **kw):
+        leaves = [normal, position, cam, lights.position, lights.diffuse, lights.specular]
+        mat_leaves = [t for t in (mat.ambient, mat.diffuse, mat.specular, mat.shininess) if torch.is_tensor(t)]
+        for t in leaves + mat_leaves:
+            t.requires_grad_()
+        out = tp.shade(normal, position, cam, lights, mat, model=model, lambda_form=form, **kw)
+        assert torch.isfinite(out).all()
+        out.sum().backward()
+        for t in leaves + mat_leaves:
+            assert t.grad is not None and torch.isfinite(t.grad).all()
+        return out
+
+    CASES = [("phong", "dot"), ("blinn-phong", "dot")] + [("phong-fast", f) for f in tp.LAMBDA_FORMS]
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0, 1e4])
+    def test_zero_normals_grazing_and_backfacing(self, model, form, alpha, device, dtype):
+        kw = dict(device=device, dtype=dtype)
+        # Columns: zero normal; grazing light (L.N = 0); light below the surface; R.V < 0; lit.
+        normal = torch.tensor([[0, 0, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1]], **kw).T.reshape(1, 3, 1, 5)
+        position = torch.zeros(1, 3, 1, 5, **kw)
+        directions = torch.tensor([[[0, 1, 1], [1, 0, 0], [0, 1, -1], [0, 1, 0.1], [0, 1, 1]]], **kw)
+        ones = torch.ones(1, 5, 3, **kw)
+        lights = tp.Lights.directional(directions, ones, ones)
+        shininess = torch.full((1, 1, 1, 1), alpha, **kw)
+        # The camera is far along +y+z: columns 3 see R.V < 0.
+        self._check_finite(model, form, normal.clone(), position, torch.tensor([0.0, 5.0, 5.0], **kw), lights,
+                           tp.Material(0.1, 0.5, 0.5, shininess))
+
+    @pytest.mark.parametrize("model,form", CASES)
+    def test_light_and_camera_on_the_surface(self, model, form, device, dtype):
+        kw = dict(device=device, dtype=dtype)
+        normal = torch.tensor([0.0, 0.0, 1.0], **kw).view(1, 3, 1, 1).expand(1, 3, 1, 2).clone()
+        position = torch.tensor([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]], **kw).view(1, 3, 1, 2)
+        ones = torch.ones(1, 1, 3, **kw)
+        # The light sits exactly on pixel 0, the camera exactly on pixel 1.
+        lights = tp.Lights.spot(torch.zeros(1, 1, 3, **kw), torch.tensor([[[0.0, 0.0, -1.0]]], **kw), 80.0, 0.0,
+                                ones, ones, attenuation=torch.tensor([[[1.0, 1.0, 1.0]]], **kw))
+        # A second light straight above lights pixel 1 (where the camera is) with its diffuse term.
+        lights = tp.Lights.cat([lights, tp.Lights.directional(torch.tensor([[[0.0, 0.0, 1.0]]], **kw), ones, ones)])
+        mat = tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.5, **kw))
+        cam = torch.tensor([1.0, 0.0, 0.0], **kw)
+        ia = torch.tensor([0.2, 0.3, 0.4], **kw)
+        out = self._check_finite(model, form, normal, position, cam, lights, mat, ambient_light=ia)
+        # Pixel 0 has the spot light on it (no direction to it: only the overhead light, ambient and diffuse
+        # hit it); pixel 1 has the camera on it (no view direction, so no Phong highlight), and both keep the
+        # ambient term. The reference says exactly what each model gives there.
+        ref = reference_shade(normal, position, cam, lights, mat, ambient_light=ia, model=model, lambda_form=form)
+        torch.testing.assert_close(out.detach().double().cpu(), torch.from_numpy(ref), **tol(dtype))
+        if model == "phong":
+            torch.testing.assert_close(out[0, :, 0, 1].detach(), 0.1 * ia + 0.5, **tol(dtype))
+
+    def test_masked_background_with_garbage_free_zeros(self, device, dtype):
+        # G-buffers usually hold zeros on the background; masking them must not produce NaN gradients.
+        kw = dict(device=device, dtype=dtype)
+        normal = torch.zeros(1, 3, 2, 2, **kw)
+        normal[0, 2, 0, 0] = 1
+        position = torch.zeros(1, 3, 2, 2, **kw)
+        mask = torch.zeros(1, 1, 2, 2, dtype=torch.bool, device=device)
+        mask[0, 0, 0, 0] = True
+        lights = tp.Lights.point(torch.tensor([[[0.0, 0.0, 0.0]]], **kw), torch.ones(1, 1, 3, **kw),
+                                 torch.ones(1, 1, 3, **kw))
+        for model, form in self.CASES:
+            self._check_finite(model, form, normal.clone(), position.clone(), torch.tensor([0.0, 0.0, 0.0], **kw),
+                               lights, tp.Material(0.1, 0.5, 0.5, torch.full((1, 1, 1, 1), 0.2, **kw)), mask=mask)
+
+
+class TestRange:
+    """Finite float32 inputs up to the float range give finite, correct values and gradients (no overflow of
+    squared lengths); below eps, lengths count as zero, as documented."""
+
+    CASES = [("phong", "dot"), ("blinn-phong", "dot")] + [("phong-fast", f) for f in tp.LAMBDA_FORMS]
+
+    @staticmethod
+    def _scene(scale):
+        n, p = random_gbuffer(2, 3, 4, dtype=torch.float32, seed=5)
+        lights = random_lights(2, 3, dtype=torch.float32, seed=6)  # point, directional and spot lights
+        cam = torch.tensor([[0.3, -0.2, 4.0], [0.1, 0.4, 3.0]])
+        xyz = lights.position[..., :3] * scale
+        lights = tp.Lights(torch.cat([xyz, lights.position[..., 3:]], -1), lights.diffuse, lights.specular,
+                           spot_direction=lights.spot_direction, spot_cos_cutoff=lights.spot_cos_cutoff,
+                           spot_exponent=lights.spot_exponent)
+        return n, (p * scale).requires_grad_(), (cam * scale).requires_grad_(), lights
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e18, 1e19, 2e19, 1e30, 1e36])
+    def test_large_coordinates_are_scale_invariant(self, model, form, scale):
+        # Without attenuation, scaling every point, the camera and the lights leaves every unit vector, hence the
+        # image, unchanged; the gradients with respect to positions scale as 1 / scale.
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        outs, grads = [], []
+        for s in (1.0, scale):
+            n, p, cam, lights = self._scene(s)
+            out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+            assert torch.isfinite(out).all()
+            gp, gc = torch.autograd.grad(out.sum(), [p, cam])
+            assert torch.isfinite(gp).all() and torch.isfinite(gc).all()
+            outs.append(out)
+            grads.append((gp.double() * s, gc.double() * s))
+        torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-5)
+        for g, ref in zip(grads[1], grads[0]):
+            torch.testing.assert_close(g, ref, rtol=1e-3, atol=1e-3)
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("scale", [1e9, 2e19])
+    def test_large_distances_match_the_reference(self, model, form, scale):
+        # With attenuation (c, l, q) the far lights' falloff is compared with the float64 reference itself.
+        n, p, cam, lights = self._scene(1.0)
+        p = (p.detach() + torch.tensor([scale, 0.0, 0.0]).view(1, 3, 1, 1)).requires_grad_()
+        cam = (cam.detach() + torch.tensor([scale, 0.0, 0.0])).requires_grad_()
+        att = torch.tensor([1.0, 1.0 / scale, 1.0 / scale ** 2]).expand(2, 3, 3)
+        lights = tp.Lights(lights.position, lights.diffuse, lights.specular, attenuation=att)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        out = tp.shade(n, p, cam, lights, mat, model=model, lambda_form=form)
+        ref = reference_shade(n.double(), p.detach().double(), cam.detach().double(), lights.to(torch.float64),
+                              mat.to(torch.float64), model=model, lambda_form=form)
+        torch.testing.assert_close(out.detach().double(), torch.from_numpy(ref), rtol=1e-4, atol=1e-4)
+        out.sum().backward()
+        assert torch.isfinite(p.grad).all() and torch.isfinite(cam.grad).all()
+
+    @pytest.mark.parametrize("model,form", CASES)
+    @pytest.mark.parametrize("length", [1e18, 1e19, 2e19, 1e30, 3e38])
+    def test_long_normals_and_view_directions_are_unit(self, model, form, length):
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        unit = n / n.norm(dim=1, keepdim=True)
+        long = (unit * length).requires_grad_()
+        short = unit.clone().requires_grad_()
+        view = torch.tensor([[0.2, 0.1, 1.0]]) * length / 2
+        for vd in (None, view):
+            kw = dict(model=model, lambda_form=form, view_direction=vd)
+            out = tp.shade(long, p.detach(), None if vd is not None else cam.detach(), lights, mat, **kw)
+            ref = tp.shade(short, p.detach(), None if vd is not None else cam.detach(), lights, mat,
+                           **{**kw, "view_direction": None if vd is None else view / length})
+            torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+            (g_long,) = torch.autograd.grad(out.sum(), long)
+            (g_unit,) = torch.autograd.grad(ref.sum(), short)
+            assert torch.isfinite(g_long).all()
+            torch.testing.assert_close(g_long.double() * length, g_unit.double(), rtol=1e-3, atol=1e-4)
+
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+    @pytest.mark.parametrize("key", ["position", "normal"])
+    def test_a_non_finite_pixel_stays_local(self, key, value):
+        # The coordinate scale is shared by a batch element: a NaN or Inf pixel must not set it for the others,
+        # beside a huge coordinate too.
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        p = p.detach().clone()
+        ref = tp.shade(n, p, cam.detach(), lights, mat)
+        x = {"position": p, "normal": n.clone()}
+        x[key][0, :, 1, 2] = value
+        out = tp.shade(x["normal"], x["position"], cam.detach(), lights, mat)
+        bad = ~torch.isfinite(out)
+        assert not bad[1].any() and not bad[0, :, [0, 2], :].any()
+        keep = torch.ones_like(out, dtype=torch.bool)
+        keep[0, :, 1, 2] = False
+        torch.testing.assert_close(out[keep], ref[keep])
+
+    def test_normals_below_eps_count_as_zero_length(self):
+        # The documented floor: lengths below machine epsilon are zero-length (ambient and emission only).
+        n, p, cam, lights = self._scene(1.0)
+        mat = random_material(2, 3, 4, dtype=torch.float32)
+        tiny = (n / n.norm(dim=1, keepdim=True) * 1e-20).requires_grad_()
+        out = tp.shade(tiny, p.detach(), cam.detach(), lights, mat)
+        torch.testing.assert_close(out, tp.shade(torch.zeros_like(n), p.detach(), cam.detach(), lights, mat),
+                                   rtol=1e-5, atol=1e-6)
+        out.sum().backward()
+        assert torch.isfinite(tiny.grad).all()

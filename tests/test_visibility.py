@@ -1,4 +1,6 @@
-"""tp.gbuffer.visibility: shadow rays against an independent closed-form shadow test, and its use in shading."""
+"""tp.gbuffer.visibility: shadow rays against an independent closed-form shadow test, and its use in shading: the
+``visibility`` input of tp.shade against the float64 reference, through tiles and light chunks, its gradients, its
+checks and the memory backward keeps for it."""
 
 from __future__ import annotations
 
@@ -8,10 +10,14 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from autograd_memory import saved_bytes
+from conftest import grad_tol, tol
+from reference import reference_shade
 
 import torchphong as tp
 from torchphong.camera import look_at
 from torchphong.gbuffer import available_backends, from_mesh, visibility
+from torchphong.testing import random_gbuffer, random_lights, random_material
 
 CENTRE, RADIUS = np.array([0.2, -0.1, 1.0]), 0.6
 
@@ -188,3 +194,138 @@ def test_scene_render_with_shadows():
     torch.testing.assert_close(shadowed, scene.render(visibility=vis))
     assert (vis == 0).any()
     assert (shadowed <= lit + 1e-6).all() and (shadowed < lit - 1e-3).any()
+
+
+def _visibility(b, m, h, w, seed, zeros=0.3):
+    """Soft visibility in [0, 1] with about ``zeros`` of the pixel-lights fully shadowed (exact zeros)."""
+    g = torch.Generator().manual_seed(seed)
+    vis = torch.rand(b, m, h, w, generator=g, dtype=torch.float64)
+    return torch.where(torch.rand(b, m, h, w, generator=g, dtype=torch.float64) < zeros, 0.0, vis)
+
+
+class TestVisibility:
+    @pytest.mark.parametrize("model", tp.MODELS)
+    @pytest.mark.parametrize("tiled", [False, True], ids=["one-pass", "tiles"])
+    def test_reference(self, model, tiled, small_tiles):
+        if tiled:
+            small_tiles(tile=5, chunk=2)  # 12 pixels in 3 tiles, 5 lights in 3 chunks
+        n, p = random_gbuffer(2, 3, 4, seed=70)
+        lights = random_lights(2, 5, seed=71)
+        mat = random_material(2, 3, 4, seed=72)
+        cam = torch.tensor([0.3, -0.2, 3.0], dtype=torch.float64)
+        ia = torch.tensor([0.05, 0.1, 0.02], dtype=torch.float64)
+        for vis in (_visibility(2, 5, 3, 4, seed=73), _visibility(1, 5, 3, 4, seed=74)):
+            out = tp.shade(n, p, cam, lights, mat, ambient_light=ia, model=model, visibility=vis)
+            ref = reference_shade(n, p, cam, lights, mat, ambient_light=ia, model=model, visibility=vis)
+            torch.testing.assert_close(out, torch.from_numpy(ref), **tol(torch.float64))
+            terms = tp.shade_terms(n, p, cam, lights, mat, ambient_light=ia, model=model, visibility=vis)
+            torch.testing.assert_close(sum(terms), out, **tol(torch.float64))
+
+    def test_ones_change_nothing(self):
+        n, p = random_gbuffer(2, 3, 4, seed=75)
+        lights, mat = random_lights(2, 3, seed=76), random_material(2, 3, 4, seed=77)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        plain = tp.shade(n, p, cam, lights, mat)
+        assert torch.equal(tp.shade(n, p, cam, lights, mat, visibility=torch.ones(1, 3, 3, 4, dtype=torch.float64)),
+                           plain)
+
+    @pytest.mark.parametrize("tiled", [False, True], ids=["one-pass", "tiles"])
+    def test_shadowed_from_every_light_is_ambient_plus_emission(self, tiled, small_tiles):
+        if tiled:
+            small_tiles(tile=3, chunk=2)
+        n, p = random_gbuffer(2, 3, 4, seed=78)
+        lights = random_lights(2, 5, seed=79)  # with ambient intensities and attenuation: those stay unshadowed
+        mat = random_material(2, 3, 4, seed=80)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        ia = torch.tensor([0.05, 0.1, 0.02], dtype=torch.float64)
+        vis = _visibility(2, 5, 3, 4, seed=81)
+        vis[:, :, 1] = 0.0  # row 1 hidden from every light
+        out = tp.shade(n, p, cam, lights, mat, ambient_light=ia, visibility=vis)
+        terms = tp.shade_terms(n, p, cam, lights, mat, ambient_light=ia)
+        expected = terms.emission + terms.ambient
+        assert torch.equal(out[:, :, 1], expected[:, :, 1])
+        assert not torch.equal(out[:, :, 0], expected[:, :, 0])
+        shadowed = tp.shade_terms(n, p, cam, lights, mat, ambient_light=ia, visibility=vis)
+        assert torch.equal(shadowed.ambient, terms.ambient)
+        assert torch.equal(shadowed.diffuse[:, :, 1], torch.zeros_like(shadowed.diffuse[:, :, 1]))
+        assert torch.equal(shadowed.specular[:, :, 1], torch.zeros_like(shadowed.specular[:, :, 1]))
+
+    @pytest.mark.parametrize("model", tp.MODELS)
+    def test_gradcheck_through_tiles_and_chunks(self, model, small_tiles):
+        # Visibility is cut by pixel tiles on its last axis and by light chunks on axis 1: 4 tiles, 3 chunks.
+        small_tiles(tile=4, chunk=2)
+        n, p = random_gbuffer(2, 3, 5, seed=82)
+        lights = random_lights(2, 5, seed=83)
+        mat = random_material(2, 3, 5, seed=84, max_shininess=8.0)
+        cam = torch.tensor([0.2, 0.1, 4.0], dtype=torch.float64)
+        vis = (0.1 + 0.8 * _visibility(2, 5, 3, 5, seed=85, zeros=0.0)).requires_grad_()
+        kd = mat.diffuse.clone().requires_grad_()
+        normal = n.clone().requires_grad_()
+        mask = torch.ones(1, 1, 3, 5, dtype=torch.bool)
+        mask[0, 0, 1, 2] = False
+
+        def run(v, k, nn):
+            return tp.shade(nn, p, cam, lights, tp.Material(mat.ambient, k, mat.specular, mat.shininess),
+                            model=model, mask=mask, visibility=v)
+
+        assert torch.autograd.gradcheck(run, (vis, kd, normal), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+        def terms(v):
+            return tuple(tp.shade_terms(n, p, cam, lights, mat, model=model, visibility=v))
+
+        assert torch.autograd.gradcheck(terms, (vis,), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
+
+    def test_batch_of_one_gradient_sums_over_batch(self):
+        import torchphong._execution as execution
+
+        n, p = random_gbuffer(3, 3, 5, seed=86)
+        lights, mat = random_lights(1, 3, seed=87), random_material(1, 3, 5, seed=88)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        vis = _visibility(1, 3, 3, 5, seed=89).requires_grad_()
+        with execution.overridden(light_chunk=2, min_tile_pixels=4, tile_elements=1):
+            out = tp.shade(n, p, cam, lights, mat, visibility=vis)
+            assert out.shape == (3, 3, 3, 5)
+            weight = torch.rand(out.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+            (g,) = torch.autograd.grad((out * weight).sum(), vis)
+        vis2 = vis.detach().clone().requires_grad_()
+        (g2,) = torch.autograd.grad((tp.shade(n, p, cam, lights, mat, visibility=vis2) * weight).sum(), vis2)
+        torch.testing.assert_close(g, g2, **grad_tol(torch.float64))
+        assert g.abs().sum() > 0
+
+    def test_module(self):
+        n, p = random_gbuffer(1, 2, 3, seed=90)
+        lights, mat = random_lights(1, 2, seed=91), random_material(1, 2, 3, seed=92)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        vis = _visibility(1, 2, 2, 3, seed=93)
+        torch.testing.assert_close(tp.PhongShading("blinn-phong")(n, p, cam, lights, mat, visibility=vis),
+                                   tp.shade(n, p, cam, lights, mat, model="blinn-phong", visibility=vis))
+
+    def test_errors(self):
+        n, p = random_gbuffer(2, 2, 3, seed=94)
+        lights, mat = random_lights(2, 2, seed=95), random_material(2, 2, 3, seed=96)
+        cam = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+        with pytest.raises(ValueError, match="visibility"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.ones(2, 3, 2, 3, dtype=torch.float64))
+        with pytest.raises(ValueError, match="visibility"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.ones(2, 2, 3, 2, dtype=torch.float64))
+        with pytest.raises(ValueError, match="visibility"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.ones(3, 2, 2, 3, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"visibility: expected values in \[0, 1\]"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.full((2, 2, 2, 3), 1.5, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"visibility: expected values in \[0, 1\]"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.full((1, 2, 2, 3), float("nan"), dtype=torch.float64))
+        with pytest.raises(TypeError, match="visibility"):
+            tp.shade(n, p, cam, lights, mat, visibility=torch.ones(2, 2, 2, 3))
+
+    def test_backward_memory_does_not_grow_with_lights(self):
+        # Apart from the visibility input itself, what autograd keeps must not scale with M: it is read per chunk.
+        def saved(m):
+            n, p = random_gbuffer(1, 64, 64, dtype=torch.float32)
+            vis = torch.rand(1, m, 64, 64, generator=torch.Generator().manual_seed(m)).requires_grad_()
+            lights = random_lights(1, m, dtype=torch.float32)
+            mat = random_material(1, 64, 64, dtype=torch.float32)
+            return saved_bytes(lambda: tp.shade(n, p, torch.tensor([0.0, 0.0, 3.0]), lights, mat, visibility=vis),
+                               not_counted=[vis])
+
+        one, sixteen = saved(1), saved(16)
+        assert sixteen <= 1.5 * one, (one, sixteen)
