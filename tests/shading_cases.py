@@ -1,7 +1,7 @@
 """The ``(model, lambda_form, squarings)`` cases that the tests of tp.shade's values and gradients run over.
 
-Beside ``conftest.model_cases()`` (each lambda form at one number of squarings), these hold every lambda form of the
-fast approximation at each of 0, 3 and 5 squarings, with a readable test id per case.
+Beside ``conftest.model_cases()`` (one case per model, then one per lambda form), these hold every lambda form of
+the fast approximation at each of 0, 3 and 5 squarings, with a readable test id per case.
 """
 
 from __future__ import annotations

@@ -58,6 +58,12 @@ def _gradients(scene, grad_names, *, recompute, terms=False, **options):
     return [o.detach() for o in outs], grads
 
 
+def _both_backwards(scene, grad_names, **options):
+    """``(outputs, gradients)`` of :func:`_gradients` by the recomputing backward, then by the carrying one."""
+    return (_gradients(scene, grad_names, recompute=True, **options),
+            _gradients(scene, grad_names, recompute=False, **options))
+
+
 GRAD_SETS = [("normal",), ("shininess",), ("diffuse", "specular"), ("normal", "diffuse", "shininess"),
              ("normal", "ambient", "emission", "ambient_light", "background")]
 
@@ -125,8 +131,7 @@ class TestEqualToRecomputed:
                 options["mask"] = torch.rand(b, 1, 5, 7, generator=g) > 0.3
             if visible:
                 options["visibility"] = torch.rand(b, m, 5, 7, generator=g, dtype=torch.float64).to(dtype)
-            outs_r, grads_r = _gradients(scene, names, recompute=True, **options)
-            outs_c, grads_c = _gradients(scene, names, recompute=False, **options)
+            (outs_r, grads_r), (outs_c, grads_c) = _both_backwards(scene, names, **options)
             for o_r, o_c in zip(outs_r, outs_c):
                 assert torch.equal(o_r, o_c)
             for name, a, c in zip(names, grads_r, grads_c):
@@ -142,8 +147,7 @@ class TestEqualToRecomputed:
         options = dict(model=model, lambda_form=form, squarings=squarings)
         for terms in (False, True):
             names = ("normal", "diffuse", "specular", "shininess", "ambient")
-            outs_r, grads_r = _gradients(scene, names, recompute=True, terms=terms, **options)
-            outs_c, grads_c = _gradients(scene, names, recompute=False, terms=terms, **options)
+            (outs_r, grads_r), (outs_c, grads_c) = _both_backwards(scene, names, terms=terms, **options)
             assert all(torch.equal(a, c) for a, c in zip(outs_r, outs_c))
             for a, c in zip(grads_r, grads_c):
                 assert a.shape == c.shape
@@ -205,8 +209,7 @@ class TestDegenerate:
         names = ("normal", "diffuse", "specular", "shininess")
         options = dict(model=model, lambda_form=form, squarings=squarings)
         for two_sided in (False, True):
-            outs_r, grads_r = _gradients(scene, names, recompute=True, two_sided=two_sided, **options)
-            outs_c, grads_c = _gradients(scene, names, recompute=False, two_sided=two_sided, **options)
+            (outs_r, grads_r), (outs_c, grads_c) = _both_backwards(scene, names, two_sided=two_sided, **options)
             assert all(torch.equal(a, c) for a, c in zip(outs_r, outs_c))
             for a, c in zip(grads_r, grads_c):
                 assert torch.isfinite(c).all()
@@ -225,8 +228,7 @@ class TestDegenerate:
             scene = (normal, position, None if view is not None else camera, lights, material)
             for two_sided in (False, True):
                 options = dict(view_direction=view, two_sided=two_sided, model="blinn-phong")
-                _, grads_r = _gradients(scene, ("normal", "shininess"), recompute=True, **options)
-                _, grads_c = _gradients(scene, ("normal", "shininess"), recompute=False, **options)
+                (_, grads_r), (_, grads_c) = _both_backwards(scene, ("normal", "shininess"), **options)
                 for a, c in zip(grads_r, grads_c):
                     assert torch.isfinite(c).all()
                     torch.testing.assert_close(c, a, rtol=1e-11, atol=0.0)
@@ -235,8 +237,8 @@ class TestDegenerate:
     def test_short_and_sub_epsilon_normals(self, dtype, small_tiles):
         # Normals from 1e-3 long down to 1e-10 (float64) or 1e-6 (float32), and at or below eps, where a normal
         # counts as zero: both backwards agree pixel by pixel (their gradients grow as 1 / length), and are exactly
-        # 0 below eps. A normal map scaled by 1e-17 in float64 is the case where the carried backward's
-        # normalisation, without its gate, passed g / eps (1.26e15) instead.
+        # 0 below eps. A normal map scaled by 1e-17 in float64 checks the gate in the carried backward's
+        # normalisation: without it, that backward would pass g / eps (1.26e15) instead of 0.
         small_tiles(tile=4, chunk=2)
         eps = torch.finfo(dtype).eps
         short = [1e-3, 1e-5, 1e-7, 1e-10] if dtype == torch.float64 else [1e-3, 1e-4, 1e-5, 1e-6]
@@ -248,8 +250,7 @@ class TestDegenerate:
         zero = (lengths <= eps).expand(2, 3, 2, 8)
         for two_sided in (False, True):
             options = dict(two_sided=two_sided, model="phong", mask=None)
-            _, grads_r = _gradients(scene, ("normal", "shininess"), recompute=True, **options)
-            _, grads_c = _gradients(scene, ("normal", "shininess"), recompute=False, **options)
+            (_, grads_r), (_, grads_c) = _both_backwards(scene, ("normal", "shininess"), **options)
             assert all(torch.isfinite(g).all() for g in (*grads_r, *grads_c))
             g_r, g_c = grads_r[0], grads_c[0]
             assert torch.equal(g_r[zero], torch.zeros_like(g_r[zero]))
@@ -286,8 +287,8 @@ class TestWorkers:
     @pytest.mark.parametrize("grad_names", [("normal", "diffuse"), ("normal", "shininess", "specular")])
     def test_pool_gradients_plain_and_equal_to_one_thread(self, grad_names, strategy):
         # Tiles run on the worker pool when torch has 2 threads; a worker's grad mode is on by default, so its
-        # backward arithmetic must not build graphs (gradients would carry one, and filling the shared
-        # gradient buffers from two workers raced).
+        # backward arithmetic must not build graphs: gradients would carry one, and two workers filling the
+        # shared gradient buffers would race.
         strategy(tile_elements=1 << 13)  # 12 tiles of 1024 pixels, 2 lights each
         threads = torch.get_num_threads()
         normal, position, camera, lights, material = _scene(12, dtype=torch.float32, b=4, h=96, w=128, m=2)
