@@ -79,7 +79,7 @@ class TestModes:
         assert plan.mode is Mode.FUSED and plan.kernel is execution._compiled_fused_tile
 
     def test_planning_starts_no_thread(self, monkeypatch):
-        n, p, cam, lights, mat = _scene(b=4, h=96, w=128)
+        n, p, cam, lights, mat = _scene(b=4, h=192, w=256)  # several tiles
         from torchphong.shading import CallArguments, ShadingOptions, prepare_call
 
         call = prepare_call(CallArguments(n, p, cam, lights, mat, None, None, None, None, ShadingOptions(), None))

@@ -64,17 +64,18 @@ __all__ = ["Mode", "Plan", "Limits", "choose_plan", "execute", "overridden", "re
 class Limits(NamedTuple):
     """The sizes that the plan cuts a call by.
 
-    ``tile_elements``: the most elements of one per-light intermediate on CPU (512 KiB in float32): small
-    intermediates stay in cache and are recycled by the allocator, where image-sized ones cost a fresh
-    page-faulting allocation per op. ``tile_elements_gpu``: the same on a GPU, where the cost is kernel
-    launches, not cache misses, so tiles only bound memory. ``tile_elements_compiled``: the same for the fused
+    ``tile_elements``: the most elements of one per-light intermediate on CPU (1 MiB in float32): small
+    intermediates stay in a core's cache and are recycled by the allocator, where image-sized ones cost a fresh
+    page-faulting allocation per op (``benchmarks/results/compare_revisions.md`` compares sizes).
+    ``tile_elements_gpu``: the same on a GPU, where the cost is kernel launches, not cache misses, so tiles only
+    bound memory. ``tile_elements_compiled``: the same for the fused
     kernel, which keeps every per-light value in registers. ``light_chunk``: lights per chunk in the eager
     kernel. ``min_tile_pixels``: the smallest tile. ``carry_bytes``: the most memory the forward pass may fill
     with carried derivatives (above it, backward recomputes the tiles; -1: never carry). ``max_pools``: CPU
     worker pools kept, one per thread count.
     """
 
-    tile_elements: int = 1 << 17
+    tile_elements: int = 1 << 18
     tile_elements_gpu: int = 1 << 24
     tile_elements_compiled: int = 1 << 24
     light_chunk: int = 8
