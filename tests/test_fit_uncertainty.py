@@ -114,6 +114,50 @@ class TestCalibration:
             assert low <= coverage <= high, (q, coverage, low, high)
 
 
+    def test_coverage_without_a_mask(self):
+        # The same 100 fits without a mask, the background exactly 0 and no ambient light: the background
+        # pixels' predictions depend on no parameter, so they must add no degree of freedom (counted, they
+        # made s^2, and sigma, too small: 2-sigma coverage fell to 0.80). k_a is unseen without ambient light.
+        g, lights, true, _ = sphere_scene(12)
+        side, n, size = 10, self.SEEDS, g.normal.shape[-1]
+        normal, position, mask = (t.repeat(1, 1, side, side) for t in (g.normal, g.position, g.mask))
+        clean = tp.shade(normal, position, CAMERA, lights, true, mask=mask)
+        noise = NOISE * torch.randn(clean.shape, generator=torch.Generator().manual_seed(1))
+        observed = clean + noise * mask  # the background exactly 0
+        copy = torch.arange(side).repeat_interleave(size)
+        ids = (copy[:, None] * side + copy[None, :])[None, None]
+        r = tp.fit.fit_material(observed, normal, position, CAMERA, lights, groups=ids, progress=False, steps=20)
+        assert r.status == "converged" and not bool(r.determined["ambient"].any())
+        foreground = float(mask.sum()) * 3
+        # s^2 estimates the noise variance over the foreground: within the chi-square band of its n - p values.
+        dof = foreground - 3 * n * 3 - n  # k_d and k_s per channel, alpha per copy (k_a unseen: no column)
+        low, high = chi2.ppf([5e-4, 1 - 5e-4], dof) / dof
+        assert low <= r.residual_variance / NOISE ** 2 <= high, (r.residual_variance / NOISE ** 2, low, high)
+        for q in ("diffuse", "shininess"):
+            truth = torch.as_tensor(getattr(true, q)).double().flatten()
+            z = (r.tables[q].double() - truth) / r.uncertainty[q].double()
+            coverage = float((z.abs() <= 2).double().mean())
+            low, high = _band(COVERAGE_2SIGMA, z.numel())
+            assert low <= coverage <= high, (q, coverage, low, high)
+
+
+class TestNotConverged:
+    def test_nothing_determined_after_a_fit_that_stopped_short(self):
+        # Adam from a constant start, stopped after 100 steps: the values are where it stopped, not an optimum
+        # (k_d's blue 0.22 for 0.2), so none is determined however small its sigma (counted by sigma alone, k_d's
+        # red and green, k_s and alpha were); the same problem fitted to convergence is.
+        g, lights, true, image = sphere_scene(24, noise=0.005, seed=3)
+        kw = dict(ambient_light=AMBIENT, mask=g.mask, progress=False)
+        short = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, init="constant", optimizer="adam",
+                                    steps=100, **kw)
+        assert short.status == "max_steps"
+        assert not any(bool(d.any()) for d in short.determined.values())
+        assert all(torch.isfinite(s).all() for q, s in short.uncertainty.items() if q != "emission")
+        assert "the fit did not converge (status 'max_steps')" in str(short)
+        done = tp.fit.fit_material(image, g.normal, g.position, CAMERA, lights, **kw)
+        assert done.status == "converged" and bool(done.determined["diffuse"].all())
+
+
 class TestNearSingular:
     def test_invert_nearly_collinear_pair(self):
         # Eigenvalues 2 and 5e-13: the weak one is 2.5e-13 of the largest, below CONDITION_LIMIT, so both

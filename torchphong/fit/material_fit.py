@@ -96,11 +96,13 @@ class MaterialFit:
             eigenvalue below 1e-9, e.g. k_s and alpha without a visible highlight), or its standard error exceeds
             2.5% of the value (so that 4 sigma stay within 10%). Noise-free data (``s ~ 0``) are judged at the
             noise of an 8-bit image, ``1 / 255 / sqrt(12)``, so that a weakly determined value is not reported
-            determined because the residual happens to vanish. ``status`` says nothing about this; it is about
-            the optimisation only.
-        residual_variance: ``s^2 = RSS / (n - p)`` of the linear (or sRGB, with ``srgb``) residuals: ``n`` the
-            fitted values (pixels x 3), ``p`` the fitted parameters that some fitted pixel depends on (a
-            per-pixel k_d of a background pixel is none).
+            determined because the residual happens to vanish. Nothing is determined when the fit did not
+            converge (``status`` other than ``"converged"``): its values are where the optimiser stopped, not an
+            optimum, so their standard errors (still reported) do not bound their error.
+        residual_variance: ``s^2 = RSS / (n - p)`` of the linear (or sRGB, with ``srgb``) residuals, over the
+            observations that carry information: ``n`` the fitted values (pixel and channel) whose prediction some
+            fitted parameter moves (a background or never-lit pixel adds none), ``p`` the fitted parameters that
+            some fitted pixel depends on (a per-pixel k_d of a background pixel is none).
     """
 
     material: Material
@@ -150,7 +152,9 @@ class MaterialFit:
                          for v, e, k in zip(table[row], sd[row], ok[row])]
                 label = "all" if table.shape[0] == 1 and len(names) > 1 else names[row]
                 lines.append(f"{label!s:>4} {q:<10} " + ", ".join(cells))
-        if not all(bool(d.all()) for d in self.determined.values()):
+        if self.status != "converged":
+            lines.append(f"?: not determined: the fit did not converge (status {self.status!r})")
+        elif not all(bool(d.all()) for d in self.determined.values()):
             lines.append("?: not determined by the images (see MaterialFit.determined)")
         return "\n".join(lines + [f"note: {n}" for n in self.notes])
 
@@ -637,7 +641,7 @@ def _add_uncertainty(fit: MaterialFit, scene: _Scene, px: _Pixels, seen: _Seen, 
     tables64 = {q: t.to(torch.float64) for q, t in fit.tables.items()}
     sigma, determined, s2 = gauss_newton_uncertainty(
         lambda material: scene.render(lights, material), tables64, seen.fitted, px.held, px.grouping, px.main,
-        px.target, px.weight, px.count, px.sync, srgb=request.srgb)
+        px.target, px.weight, px.sync, srgb=request.srgb)
     given = set(request.fixed or {})
     for q in QUANTITIES:
         if q in sigma:
@@ -647,7 +651,11 @@ def _add_uncertainty(fit: MaterialFit, scene: _Scene, px: _Pixels, seen: _Seen, 
         sigma[q] = torch.full(shape, 0.0 if known else math.inf, dtype=torch.float64, device=px.target.device)
         determined[q] = torch.full(shape, known, dtype=torch.bool, device=px.target.device)
     fit.uncertainty = {q: sigma[q].to(fit.tables[q].dtype) for q in QUANTITIES}
-    fit.determined = {q: determined[q] for q in QUANTITIES}
+    # Where the optimiser stopped short of an optimum the Gauss-Newton errors do not bound the error: nothing
+    # fitted is determined then (given values stay known).
+    converged = fit.status == "converged"
+    fit.determined = {q: determined[q] if converged or q in given else torch.zeros_like(determined[q])
+                      for q in QUANTITIES}
     fit.residual_variance = s2
 
 

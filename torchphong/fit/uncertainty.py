@@ -3,8 +3,11 @@ r"""Standard errors and identifiability of a material fit, from the Gauss-Newton
 With residuals :math:`r` (fitted values minus observations, linear radiance or sRGB as fitted) and their Jacobian
 :math:`J` with respect to the fitted constants in their natural units (:math:`k` and :math:`\alpha` themselves, not
 the softplus / log parameters the optimiser moves), the covariance is :math:`s^2 (J^T J)^{-1}` with the residual
-variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it (:math:`p`: the
-parameters whose column of :math:`J` is not all zero; a group without fitted pixels takes no degree of freedom).
+variance :math:`s^2 = \mathrm{RSS} / (n - p)`, as :func:`scipy.optimize.curve_fit` computes it, counted over the
+observations that carry information: :math:`n` is the observed values (pixel and channel) whose row of :math:`J`
+is not all zero, so that a background or never-lit pixel, whose prediction no parameter moves, adds no degree of
+freedom (and its residual, which only says how well the background was matched, no RSS); :math:`p` is the
+parameters whose column of :math:`J` is not all zero (a group without fitted pixels takes no degree of freedom).
 
 :func:`torchphong.shade` is pixel-wise: a pixel's colour depends on the material of that pixel only. So the
 Jacobian is computed with autograd over per-pixel material maps (three backward passes, one per colour channel),
@@ -70,7 +73,6 @@ def gauss_newton_uncertainty(
     main: Grouping,
     target: Tensor,
     weight: Tensor,
-    count: float,
     sync: Callable[[Tensor], Tensor],
     srgb: bool = False,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor], float]:
@@ -84,7 +86,6 @@ def gauss_newton_uncertainty(
         grouping: quantity -> its :class:`~.groups.Grouping` (global for shared ones).
         main: the main grouping (that of the quantities not shared).
         target, weight: ``(N, 3, H, W)`` observations and ``(N, 1, H, W)`` 0/1 fitted pixels.
-        count: fitted values, pixels x 3, over all processes.
         sync: sums a tensor over the processes of a DDP fit.
         srgb: the residuals are of sRGB-encoded values.
 
@@ -117,7 +118,10 @@ def gauss_newton_uncertainty(
                 if by_q[q] is not None:
                     deriv[:, j, colour] = by_q[q][:, c].to(dtype)
     deriv = deriv * weight[:, None].to(dtype)
-    rss = float(sync((residual ** 2).sum()))
+    # The observations that carry information: some parameter moves their prediction.
+    informative = (deriv != 0).any(1)  # (N, 3, H, W)
+    rss = float(sync((residual ** 2 * informative).sum()))
+    count = float(sync(informative.sum().to(dtype)))
     local = [j for j, (q, _) in enumerate(slots) if grouping[q] is main]
     shared = [j for j, (q, _) in enumerate(slots) if grouping[q] is not main]
     m, s, g = len(local), len(shared), main.size
