@@ -3,7 +3,7 @@
     git worktree add /tmp/before <commit>
     python benchmarks/compare_revisions.py /tmp/before            # this checkout against /tmp/before
     python benchmarks/compare_revisions.py /tmp/before --threads 1 --rounds 9
-    python benchmarks/compare_revisions.py /tmp/before --full     # every model, the compiled path, memory
+    python benchmarks/compare_revisions.py /tmp/before --full     # every model, and the compiled path
 
 Each checkout runs in its own long-lived worker process (``PYTHONPATH`` set to the checkout), so both import
 their own package and keep their warm caches. The two workers are asked in turn, case after case and round after
@@ -31,7 +31,7 @@ CASES = [
     ("forward, M=16", 2, 512, 512, 16, "", "phong", "shade"),
 ]
 FULL = [
-    *((f"{what}, {model}", 4, 512, 512, 4, grad, model, fn)
+    *((f"{what}, {model}" + ("" if fn == "shade" else f" ({fn})"), 4, 512, 512, 4, grad, model, fn)
       for fn in ("shade", "shade_compiled") for model in ("phong", "blinn-phong", "phong-fast")
       for what, grad in (("forward", ""), ("forward+backward, normals and k_d", "normal,diffuse"))),
     ("forward+backward, points (recomputing backward), phong", 4, 512, 512, 4, "position", "phong", "shade"),
@@ -58,31 +58,19 @@ def inputs(b, h, w, m, grad):
 
 print(json.dumps({"torchphong": tp.__file__, "torch": torch.__version__}), flush=True)
 
-def rss(key):
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key))
-
 import torch._functorch.config
 torch._functorch.config.donated_buffer = False  # the backward of a compiled graph may run again (warm-up rounds)
 for line in sys.stdin:
     b, h, w, m, grad, model, fn = json.loads(line)
     args, leaves = inputs(b, h, w, m, grad)
     shade = getattr(tp, fn)
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")  # resets the peak resident set (VmHWM)
-        base = rss("VmRSS")
-    except OSError:
-        base = None
     start = time.perf_counter()
     if leaves:
         shade(*args, model=model).sum().backward()
     else:
         with torch.no_grad():
             shade(*args, model=model)
-    seconds = time.perf_counter() - start
-    peak = None if base is None else rss("VmHWM") - base
-    print(json.dumps([seconds, peak]), flush=True)
+    print(json.dumps(time.perf_counter() - start), flush=True)
 """
 
 
@@ -93,11 +81,11 @@ class Worker:
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.info = json.loads(self.proc.stdout.readline())
 
-    def time(self, case: tuple) -> tuple[float, int | None]:
-        """Seconds and peak resident-set growth (bytes, ``None`` where it cannot be read) of one call."""
+    def time(self, case: tuple) -> float:
+        """Seconds of one call."""
         self.proc.stdin.write(json.dumps(list(case[1:])) + "\n")
         self.proc.stdin.flush()
-        return tuple(json.loads(self.proc.stdout.readline()))
+        return json.loads(self.proc.stdout.readline())
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -110,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--now", type=Path, default=Path(__file__).resolve().parents[1], help="default: this checkout")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
     p.add_argument("--rounds", type=int, default=7)
-    p.add_argument("--full", action="store_true", help="every model, shade_compiled, and peak memory")
+    p.add_argument("--full", action="store_true", help="every model, and shade_compiled")
     args = p.parse_args(argv)
     cases = FULL if args.full else CASES
     import torch
@@ -118,34 +106,23 @@ def main(argv: list[str] | None = None) -> int:
     threads = args.threads or torch.get_num_threads()
     workers = {"before": Worker(args.before.resolve(), threads), "now": Worker(args.now.resolve(), threads)}
     times: dict[tuple[str, str], list[float]] = {}
-    peaks: dict[tuple[str, str], list[int]] = {}
     for r in range(args.rounds + 1):
         for case in cases:
             for key, worker in (workers.items() if r % 2 else reversed(list(workers.items()))):
-                t, peak = worker.time(case)
+                t = worker.time(case)
                 if r:  # round 0 warms up (and compiles)
                     times.setdefault((case[0], key), []).append(t)
-                    if peak is not None:
-                        peaks.setdefault((case[0], key), []).append(peak)
     for w in workers.values():
         w.close()
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"torch {workers['now'].info['torch']}, {threads} thread(s), medians of {args.rounds} rounds")
     print(f"before: {workers['before'].info['torchphong']}\nnow:    {workers['now'].info['torchphong']}\n")
-    memory = args.full and bool(peaks)
-    head = "| case (float32) | before | now | before / now |"
-    rule = "| --- | ---: | ---: | ---: |"
-    if memory:
-        head += " peak before | peak now |"
-        rule += " ---: | ---: |"
-    print(f"{head}\n{rule}")
+    print("| case (float32) | before | now | before / now |\n| --- | ---: | ---: | ---: |")
     for case in cases:
         b, n = (statistics.median(times[(case[0], k)]) for k in ("before", "now"))
-        name = case[0] + ("" if case[7] == "shade" else f" ({case[7]})")
+        name = case[0]
         row = (f"| {name}, B={case[1]} {case[2]}x{case[3]} M={case[4]} | {1e3 * b:.1f} ms | {1e3 * n:.1f} ms "
                f"| {b / n:.2f}x |")
-        if memory:
-            row += "".join(f" {max(peaks[(case[0], k)]) / 2 ** 20:.0f} MiB |" for k in ("before", "now"))
         print(row)
     return 0
 
