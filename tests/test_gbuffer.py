@@ -144,7 +144,7 @@ class TestFromMesh:
 
     @pytest.mark.parametrize("backend", BACKENDS)
     def test_unit_sphere(self, backend):
-        """The issue's accuracy test: a unit icosphere (4 subdivisions) seen from (0, 0, 4)."""
+        """Accuracy against the exact sphere: a unit icosphere (4 subdivisions) seen from (0, 0, 4)."""
         h, w = 40, 48
         cam, f = sphere_camera(h, w)
         mesh = trimesh.creation.icosphere(subdivisions=4, radius=1.0)

@@ -160,7 +160,7 @@ class TestParity:
         assert all(c.finite for c in report.cases)
         assert report.max_abs_error <= 5e-6  # measured: 1.4e-6 at most over every model and opset
 
-    def test_cases_cover_the_issue(self, exported):
+    def test_cases_cover_sizes_and_materials(self, exported):
         report = tponnx.validate(exported(MODELS[0]), threads=1)
         shapes = {c.shape for c in report.cases}
         assert {"B=1 H=5 W=7 M=1", "B=3 H=6 W=4 M=8"} <= shapes
