@@ -126,10 +126,24 @@ class TestRecoverNormals:
         easy = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False, optimizer="lbfgs")
         assert easy.status == "converged" and easy.iterations < 150, (easy.iterations, easy.message)
 
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_cast_shadows_without_visibility_under_noise(self, seed):
+        # The same shadow under noise 0.01, without the map: the cast shadows the start finds stay out of the
+        # refinement's loss. Measured mean 0.83-1.16 degrees over these seeds (7.0-8.2 when they pulled the
+        # normals), where the fit given the map has 0.60-0.77.
+        size = 40
+        vis = torch.ones(1, 8, size, size)
+        vis[:, 0, :, : size // 2] = 0.0
+        g, lights, view, images = random_light_scene(size, seed, noise=0.01, visibility=vis)
+        blind = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
+        mean, p99, _ = error_stats(blind, g)
+        assert mean < 2.0 and p99 < 20.0, (mean, p99)
+
     def test_visibility(self):
         # Light 0 is hidden from the left half of the sphere (a visibility map, as tp.gbuffer.visibility casts):
-        # given the map, the fit renders it and the start leaves those observations out; without it, the dark
-        # observations are read as a normal turned away from light 0.
+        # given the map, the fit renders it and the start leaves those observations out. Without it, the start
+        # finds them dark where its solve lights them (cast shadows) and the refinement leaves them out of its
+        # loss too, rather than read them as a normal turned away from light 0 (40 degrees off when it did).
         size = 40
         vis = torch.ones(1, 8, size, size)
         vis[:, 0, :, : size // 2] = 0.0
@@ -138,7 +152,8 @@ class TestRecoverNormals:
         mean, p99, worst = error_stats(r, g)
         assert mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)  # measured 0.001 / 0.02 / 0.03
         blind = tp.fit.recover_normals(images, lights, view, mask=g.mask, progress=False)
-        assert error_stats(blind, g)[2] > 5  # measured 40 degrees
+        mean, p99, worst = error_stats(blind, g)
+        assert blind.status == "converged" and mean < 0.3 and p99 < 2 and worst < 5, (mean, p99, worst)
         with pytest.raises(ValueError, match=r"visibility: expected shape \(1, 8, 40, 40\)"):
             tp.fit.recover_normals(images, lights, view, visibility=vis[:, :7], progress=False)
         with pytest.raises(ValueError, match=r"visibility: expected values in \[0, 1\]"):

@@ -121,7 +121,8 @@ def recover_normals(
         model: the reflection model of the refinement (``"phong"``, ``"blinn-phong"``, ``"phong-fast"``).
         alpha_range: the range of the 1-D search over alpha of the specular start.
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
-            and left out of the Lambertian solve.
+            and left out of the Lambertian solve; without ``visibility``, those the solve lights at five times
+            this fraction (cast shadows) are left out of the refinement's loss too.
         polish: iterations of the joint Levenberg-Marquardt polish of the start (0: none, the refinement
             starts from the trimmed Lambertian solve). The start is made in this order:
 
@@ -335,10 +336,15 @@ def _lambertian_start(obs: Observations, lights: Lights, shadow_threshold: float
         intensity = intensity * reach
         valid = valid & (reach > 0)
     with torch.no_grad():
-        normal, kd, solved, candidates, plain = _lambertian(obs.target.reshape(batch, k_images, 3, height, width),
-                                                            valid, direction, intensity, shadow_threshold, obs.sync)
+        normal, kd, solved, candidates, plain, shadowed = _lambertian(
+            obs.target.reshape(batch, k_images, 3, height, width), valid, direction, intensity, shadow_threshold,
+            obs.sync)
     valid_px = obs.pixels & solved
     valid_obs = obs.valid & valid_px.repeat_interleave(k_images, 0)
+    if visibility is None:
+        # Without a visibility map, the cast shadows the start found stay out of the refinement (with one, the
+        # renders are shadowed by it and every observation it lets through is explained by the model).
+        valid_obs = valid_obs & ~shadowed.reshape(n_obs, 1, height, width)
     count = float(obs.sync(valid_obs.sum().to(torch.float64) * 3))
     if count == 0:
         raise ValueError("observed: no pixel has 3 or more lit observations; no normal can be recovered")
@@ -561,7 +567,7 @@ def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _La
 
 def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: Tensor, threshold: float,
                 sync, trim: int = 2,
-                trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
+                trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor], Tensor]:
     """Per-pixel least squares ``I_k / i_k = rho L_k . N`` on the lit observations.
 
     Args:
@@ -570,8 +576,9 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
 
     Returns:
         ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W), candidates (B, C, 3, H, W), (normal,
-        k_d))``: the highlight-trimmed solve, the pixels solved, the other starts to restart from (the solve of all
-        lit observations, then each leaving one out), and the classic solve of all lit observations with its albedo.
+        k_d), shadowed (B, K, H, W))``: the highlight-trimmed solve, the pixels solved, the other starts to restart
+        from (the solve of all lit observations, then each leaving one out), the classic solve of all lit
+        observations with its albedo, and the observations taken for cast shadows (dark, yet lit by the solve).
     """
     b, k, _, h, w = observed.shape
     y = observed.double()
@@ -605,6 +612,13 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
         den = sync((used[:, :, None] * shading[:, :, None] ** 2).sum(1))
         return torch.where(den > 0, num / den.clamp_min(1e-300), 0.0).clamp_min(0)
 
+    # Cast shadows: observations left out as dark although the solve lights them clearly (at five times the
+    # dark threshold). They stay out of the refinement's loss too, where they would pull the normal toward the
+    # shadow. The dark ones the solve finds dark or dim (attached shadows, grazing light whose noise put it
+    # under the threshold) stay in: the model explains them.
+    predicted = torch.einsum("bhwi,bki->bkhw", g, d)
+    clearly_lit = predicted > 5.0 * threshold * grey.amax(1, keepdim=True)
+    shadowed = valid[:, :, 0] & ~lit & clearly_lit & solved[:, None]
     solved = solved[:, None]
     normal = torch.where(solved, safe_normalize(g.permute(0, 3, 1, 2), dim=1), 0.0)
     plain = torch.where(solved, safe_normalize(others[0].permute(0, 3, 1, 2), dim=1), 0.0)
@@ -612,7 +626,7 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     dtype = observed.dtype
     return (normal.to(dtype), albedo(normal, use).to(dtype), solved,
             torch.where(solved[:, None], candidates, 0.0).to(dtype),
-            (plain.to(dtype), torch.where(solved, albedo(plain, lit), 0.0).to(dtype)))
+            (plain.to(dtype), torch.where(solved, albedo(plain, lit), 0.0).to(dtype)), shadowed)
 
 
 def _weighted_solve(use: Tensor, grey: Tensor, d: Tensor, sync) -> tuple[Tensor, Tensor]:
