@@ -15,7 +15,7 @@ This is the lowest layer of the package: :class:`~torchphong.Lights`, :class:`~t
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -47,6 +47,8 @@ __all__ = [
     "check_two_sided",
     "check_options",
     "check_shading_options",
+    "check_keyword_names",
+    "options_or_keywords",
     # lights
     "check_lights",
     "check_light_values",
@@ -314,6 +316,33 @@ def check_shading_options(options: Any) -> None:
     :func:`check_two_sided` on its fields."""
     check_options(options.model, options.squarings, options.lambda_form)
     check_two_sided(options.two_sided)
+
+
+def check_keyword_names(names: Iterable[str], fields: Sequence[str], caller: str) -> None:
+    """``TypeError``, worded as Python's own, for the first of ``names`` that is not one of ``fields``."""
+    for name in names:
+        if name not in fields:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
+
+
+def options_or_keywords(cls: type, fields: Sequence[str], options: Any, keywords: Mapping[str, Any], caller: str,
+                        qualname: str, replace_hint: str) -> Any:
+    """An options object (:class:`~torchphong.ShadingOptions`, :class:`~torchphong.fit.FitOptions`) of one call of
+    ``caller``: ``options``, or ``cls(**keywords)`` from the option keywords given in its place. ``TypeError`` for
+    a keyword that is none of ``fields`` (``cls``'s, passed in: ``dataclasses.fields`` breaks a ``torch.compile``
+    graph around ``tp.shade``), an ``options`` that is not a ``cls`` (named ``qualname``), and for
+    ``options`` and keywords together (one place for each setting; ``replace_hint``, formatted with the first
+    keyword, says how to change a field of ``options``)."""
+    check_keyword_names(keywords, fields, caller)
+    if options is None:
+        return cls(**keywords)
+    if not isinstance(options, cls):
+        raise TypeError(f"options: expected {qualname}, got {type(options).__name__}")
+    if keywords:
+        names = ", ".join(keywords)
+        raise TypeError(f"{caller}: got options= and the keyword(s) {names}, which are fields of {cls.__name__}; "
+                        f"give them in one place (e.g. {replace_hint.format(next(iter(keywords)))})")
+    return options
 
 
 # ---------------------------------------------------------------------------------------------------- lights

@@ -27,7 +27,15 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import LAMBDA_FORMS, MODELS, check_arguments, check_shading_options, compute_dtype
+from ._checks import (
+    LAMBDA_FORMS,
+    MODELS,
+    check_arguments,
+    check_keyword_names,
+    check_shading_options,
+    compute_dtype,
+    options_or_keywords,
+)
 from ._execution import choose_plan, execute
 from .kernel import KernelOptions, LightSet, PixelInputs, SceneInputs
 from .lights import Lights
@@ -79,34 +87,19 @@ class ShadingOptions:
 
     def replace(self, **changes: Any) -> ShadingOptions:
         """A copy with ``changes`` applied (checked as a new one); ``TypeError`` for a name that is no field."""
-        _check_option_names(changes, "ShadingOptions.replace")
+        check_keyword_names(changes, _OPTION_FIELDS, "ShadingOptions.replace")
         return dataclasses.replace(self, **changes)
 
 
 _OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(ShadingOptions))
 
 
-def _check_option_names(names: dict[str, Any], caller: str) -> None:
-    for name in names:
-        if name not in _OPTION_FIELDS:
-            raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
-
-
 def resolve_options(options: ShadingOptions | None, overrides: dict[str, Any], caller: str) -> ShadingOptions:
     """The options of one call: ``options``, or the keywords given in its place (``model=``, ``squarings=``,
-    ``lambda_form=``, ``two_sided=``), or the defaults. ``TypeError``, as Python's own, for a keyword that is no
-    option; for an ``options`` of another type; and for ``options`` and option keywords together (as
-    :func:`torchphong.fit.fit_material` refuses them: one place for each setting)."""
-    _check_option_names(overrides, caller)
-    if options is None:
-        return ShadingOptions(**overrides)
-    if not isinstance(options, ShadingOptions):
-        raise TypeError(f"options: expected torchphong.ShadingOptions, got {type(options).__name__}")
-    if overrides:
-        names = ", ".join(overrides)
-        raise TypeError(f"{caller}: got options= and the keyword(s) {names}, which are fields of ShadingOptions; "
-                        f"give them in one place (e.g. options.replace({next(iter(overrides))}=...))")
-    return options
+    ``lambda_form=``, ``two_sided=``), or the defaults; refused as :func:`torchphong.fit.fit_material` refuses
+    them (:func:`~torchphong._checks.options_or_keywords`): one place for each setting."""
+    return options_or_keywords(ShadingOptions, _OPTION_FIELDS, options, overrides, caller,
+                               "torchphong.ShadingOptions", "options.replace({}=...)")
 
 
 class _Call(NamedTuple):

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple, TypedDict, TypeVar
 
+from .._checks import check_keyword_names, options_or_keywords
 from .checkpoints import check_checkpoint_files
 from .inputs import NAN_POLICIES, check_choice, check_steps
 
@@ -172,19 +173,10 @@ def merge_options(fit: str, options: FitOptions | None, overrides: Mapping[str, 
         TypeError: a keyword that is no field of :class:`FitOptions` (Python's message for an unexpected
             keyword argument), ``options`` that is not a :class:`FitOptions`, or ``options`` with keywords.
     """
-    unknown = [name for name in overrides if name not in _FIELDS]
-    if unknown:
-        raise TypeError(f"{fit}() got an unexpected keyword argument {unknown[0]!r}")
+    check_keyword_names(overrides, _FIELDS, fit)
     given = {name: value for name, value in overrides.items() if value is not UNSET}
-    if options is None:
-        return FitOptions(**given)
-    if not isinstance(options, FitOptions):
-        raise TypeError(f"options: expected torchphong.fit.FitOptions, got {type(options).__name__}")
-    if given:
-        names = ", ".join(given)
-        raise TypeError(f"{fit}: got options= and the keyword(s) {names}, which are fields of FitOptions; "
-                        f"give them in one place (e.g. dataclasses.replace(options, {next(iter(given))}=...))")
-    return options
+    return options_or_keywords(FitOptions, _FIELDS, options, given, fit, "torchphong.fit.FitOptions",
+                               "dataclasses.replace(options, {}=...)")
 
 
 _Fit = TypeVar("_Fit", bound=Callable[..., Any])
