@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 import os
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -353,14 +354,14 @@ def _spans(pixels: int, tile: int | None) -> list[tuple[int, int]]:
 
 
 def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: KernelOptions, plan: Plan, kernel: Callable,
-               graph: bool) -> tuple[tuple[Tensor, ...], dict[int, Carried]]:
+               graph: bool, carrying: bool = False) -> tuple[tuple[Tensor, ...], dict[int, Carried]]:
     """Run ``kernel`` over the plan's tiles, writing each tile's outputs into preallocated full-size outputs (a
     single tile is returned as it is); with ``graph`` under the caller's grad mode on the calling thread, else
     without autograd on ``plan.threads`` workers.
 
-    ``kernel`` returns a tile's outputs, or (for :func:`~torchphong.kernel.shade_tile_carrying`) its outputs and
-    its :class:`~torchphong.kernel.Carried`, which are returned as they are, by tile start (copying them into
-    full-size buffers would cost a pass over memory that the backward reads once).
+    ``kernel`` returns a tile's outputs, or with ``carrying`` (:func:`~torchphong.kernel.shade_tile_carrying`) its
+    outputs and its :class:`~torchphong.kernel.Carried`, which are returned as they are, by tile start (copying
+    them into full-size buffers would cost a pass over memory that the backward reads once).
     """
     num_pixels = pixels.normal.shape[2]
     spans = _spans(num_pixels, plan.tile)
@@ -370,10 +371,10 @@ def _run_tiles(pixels: PixelInputs, scene: SceneInputs, opts: KernelOptions, pla
         # Grad mode is per thread: workers need no_grad set; the calling thread keeps the caller's mode.
         piece = pixels if len(spans) == 1 else _pixel_slice(pixels, start, stop)
         with contextlib.nullcontext() if graph else torch.no_grad():
-            part = list(kernel(piece, scene, opts, plan.spec))
-        if isinstance(part[-1], Carried):
-            carried[start] = part.pop()
-        return part
+            part = kernel(piece, scene, opts, plan.spec)
+        if carrying:
+            part, carried[start] = part
+        return list(part)
 
     if len(spans) == 1:  # (no lock: a traced call builds its graph here)
         return tuple(tile(*spans[0])), carried
@@ -407,12 +408,9 @@ class _TiledShading(torch.autograd.Function):
         ctx.num_pixel_leaves = len(pytree.tree_leaves(tree[0]))
         ctx.opts, ctx.plan = opts, plan
         ctx.save_for_backward(*leaves)
-        kernel = shade_tile
-        if plan.carry is not None:
-            def kernel(*args):
-                outs, carried = shade_tile_carrying(*args, plan.carry)
-                return (*outs, carried)
-        outs, ctx.carried = _run_tiles(*tree, opts, plan, kernel, graph=False)
+        carrying = plan.carry is not None
+        kernel = functools.partial(shade_tile_carrying, carry=plan.carry) if carrying else shade_tile
+        outs, ctx.carried = _run_tiles(*tree, opts, plan, kernel, graph=False, carrying=carrying)
         return outs
 
     @staticmethod
