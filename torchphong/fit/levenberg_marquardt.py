@@ -24,7 +24,8 @@ from ..shading import shade_terms
 from .parameterization import POSITIVE_FLOOR, from_positive, to_alpha, to_positive
 from .stereo_problem import Observations, Views
 
-__all__ = ["PixelModel", "tangents", "pixel_levenberg_marquardt", "joint_polish", "LevenbergMarquardtRefinement"]
+__all__ = ["PixelModel", "tangents", "pixel_levenberg_marquardt", "joint_polish", "LevenbergMarquardtRefinement",
+           "normal_covariance"]
 
 
 class PixelModel:
@@ -371,7 +372,7 @@ def joint_polish(views: Views, obs: Observations, theta: dict[str, Tensor], iter
     """``iterations`` of :class:`_JointSolver` from ``theta`` (fewer when it converges): the polish of the start."""
     with torch.no_grad():
         solver = _JointSolver(_JointModel(views, obs), _joint_params(theta), _log_alpha_bounds(alpha_range),
-                              tol=1e-12, floor=0.0)
+                              tol=1e-9, floor=0.0)
         state: dict[str, Tensor] = {}
         for _ in range(iterations):
             if solver.iterate(state)[1] is not None:
@@ -400,3 +401,17 @@ class LevenbergMarquardtRefinement:
             for name, value in _theta_of(self.solver.params, self.theta["normal"].dtype).items():
                 self.theta[name].copy_(value)
         return loss, message
+
+
+def normal_covariance(views: Views, obs: Observations, theta: Mapping[str, Tensor]) -> Tensor:
+    """``(B, H, W, 2, 2)`` float64: each pixel's :math:`(J^T J)^{-1}` block of its normal's two turns (radians),
+    its ``k_d`` eliminated and the views' ``k_s`` and alpha held; times the noise variance, the covariance.
+    Pixels not solved get 0."""
+    model = _JointModel(views, obs)
+    p = _joint_params(theta)
+    t1, t2 = tangents(p.normal)
+    a = model.normal_equations(p, t1, t2)[0]
+    diag = a.diagonal(dim1=-2, dim2=-1)
+    ridge = 1e-12 * diag.amax(-1, keepdim=True) + 1e-300
+    inverse = torch.linalg.inv(a + torch.diag_embed(ridge.expand_as(diag)))
+    return torch.where(model.pixels[..., None, None], inverse[..., :2, :2], 0.0)

@@ -35,12 +35,23 @@ from .levenberg_marquardt import (
     LevenbergMarquardtRefinement,
     PixelModel,
     joint_polish,
+    normal_covariance,
     pixel_levenberg_marquardt,
-    tangents,
+)
+from .normal_screen import candidate_terms, hemisphere, neighbours, pixel_data, screen, view_constants
+from .normal_trust import (
+    AMBIGUITY_CHI2,
+    SUSPECT_Z,
+    PixelTrust,
+    chi2_quantile,
+    noise_variance,
+    pixel_trust,
+    values_per_pixel,
 )
 from .optimization import Job, Objective, Outcome, make_sync, rounding_floor, run_optimizer
 from .options import FitDefaults, FitOptionKeywords, FitOptions, lists_option_keywords, merge_options
 from .parameterization import from_alpha, from_positive
+from .pixel_strip import Strip
 from .stereo_problem import Observations, Views
 
 if sys.version_info >= (3, 11):
@@ -66,8 +77,29 @@ class NormalFit:
         start_normal: ``(B, 3, H, W)`` the normals the refinement started from: the highlight-trimmed Lambertian
             solve after the per-pixel polish and restarts (or those of the checkpoint resumed from).
         solved: ``(B, 1, H, W)`` bool, pixels with at least 3 lit observations (the others are left at 0).
-        loss_history, final_loss, iterations, seconds, init_seconds, optimizer, status, message, notes,
+        loss_history, final_loss, iterations, seconds, init_seconds, optimizer, message, notes,
         resumed_from: as in :class:`~torchphong.fit.MaterialFit`.
+        status: as in :class:`~torchphong.fit.MaterialFit`, and ``"stuck"``: the refinement converged, but
+            pixels were still in a worse basin than the global screen's after two final checks (restarted).
+        trusted: ``(B, 1, H, W)`` bool, pixels whose normal can be relied on: the best of the global screen, not
+            ambiguous, not misfit, ``angle_sigma`` at most ``trust_degrees``, and at least 4 observations in the
+            loss that the normal lights clearly (``N . L > 0.05``): with 3, or a 4th at grazing light, noise can
+            slide the normal along an attached shadow's edge, where the linearised ``angle_sigma`` does not hold.
+        ambiguous: ``(B, 1, H, W)`` bool, another direction (more than 3 degrees away after its polish, from a
+            screened one more than 6 away) fits within 6 noise variances of the answer (the 95 % region of two
+            degrees of freedom): the data cannot tell them apart, as under 3 coplanar lights.
+        misfit: ``(B, 1, H, W)`` bool, the residual is far above the noise (beyond the chi-square quantile 4
+            standard deviations up): light the model does not send (cast shadows it was not told of,
+            interreflections, another material).
+        screen_best: ``(B, 1, H, W)`` bool, the answer is no worse than the best screened direction (within the
+            ambiguity tolerance).
+        residual: ``(B, 1, H, W)`` the root-mean-square residual per observed value (image units).
+        angle_sigma: ``(B, 1, H, W)`` degrees, the largest standard deviation of the normal's direction, from the
+            pixel's Gauss-Newton block (``k_d`` eliminated, ``k_s`` and alpha held) times the noise variance;
+            ``inf`` outside ``solved``.
+        observations: ``(B, 1, H, W)`` int64, the observations in the loss at each pixel.
+        noise: the standard deviation per value used (``noise`` given, or estimated; at least the rounding
+            level of the images' dtype).
     """
 
     normal: Tensor
@@ -86,6 +118,14 @@ class NormalFit:
     message: str
     notes: list[str] = field(default_factory=list)
     resumed_from: int | None = None
+    trusted: Tensor | None = None
+    ambiguous: Tensor | None = None
+    misfit: Tensor | None = None
+    screen_best: Tensor | None = None
+    residual: Tensor | None = None
+    angle_sigma: Tensor | None = None
+    observations: Tensor | None = None
+    noise: float = math.nan
 
     def __repr__(self) -> str:
         return (f"NormalFit(optimizer={self.optimizer!r}, iterations={self.iterations}, "
@@ -106,6 +146,8 @@ def recover_normals(
     shadow_threshold: float = 0.02,
     polish: int = 20,
     visibility: Tensor | None = None,
+    noise: float | None = None,
+    trust_degrees: float = 2.0,
     options: FitOptions | None = None,
     **overrides: Unpack[FitOptionKeywords],
 ) -> NormalFit:
@@ -121,27 +163,48 @@ def recover_normals(
         model: the reflection model of the refinement (``"phong"``, ``"blinn-phong"``, ``"phong-fast"``).
         alpha_range: the range of the 1-D search over alpha of the specular start.
         shadow_threshold: observations below this fraction of a pixel's brightest one are treated as shadowed
-            and left out of the Lambertian solve; without ``visibility``, those the solve lights at five times
-            this fraction (cast shadows) are left out of the refinement's loss too.
+            and left out of the Lambertian solve; without ``visibility`` they are left out of the global screen
+            and the refinement's loss too (shadows as missing data: attached or cast, they cannot be told apart
+            without a normal, and a cast one would pull the normal away from its light).
         polish: iterations of the joint Levenberg-Marquardt polish of the start (0: none, the refinement
-            starts from the trimmed Lambertian solve). The start is made in this order:
+            starts from the trimmed Lambertian solve, and only the final check below screens). The start is made
+            in this order:
 
             1. *Trimming*: per pixel, the Lambertian solve leaves out, as it does shadows, the observation
                brightest above its fit when it is more than 2% of the albedo above it, and solves again (twice
                at most, keeping 3 observations or more): a highlight is light a Lambertian surface cannot send.
                ``k_s`` and alpha of each view then come from the variable projection of
                :func:`~torchphong.fit.fit_material` on those normals (a coarse alpha search).
-            2. *Polish*: the batched Levenberg-Marquardt of ``optimizer="lm"`` (below), in float64: every pixel's
+            2. *Alpha screen*: the views' alpha is chosen from a log grid of 9 values over ``alpha_range`` (and
+               the one of step 1) on at most 512 pixels of each view: for each, every pixel's best direction of
+               a 5-degree hemisphere with its own ``k_d`` and ``k_s`` (exact bounded least squares), then the
+               view's ``k_s`` by variable projection on those normals and a second screen with it; the alpha of
+               the lowest total cost wins, with its ``k_s``.
+            3. *Global screen*: every pixel's normal is the best of about 2300 directions over the visible
+               hemisphere (3 degrees apart), ``k_d`` in closed form for each (variable projection; the screen is
+               exhaustive, so no pixel starts in a basin worse than the grid's best).
+            4. *Polish*: the batched Levenberg-Marquardt of ``optimizer="lm"`` (below), in float64: every pixel's
                normal and ``k_d`` and every view's ``k_s`` and alpha in one step.
-            3. *Restarts*: a pixel whose residual stays above 9 times the median one plus 1e-4 of its own signal
-               (a highlight's basin) is restarted from the other Lambertian solves (all lit observations, each
-               leaving one out) and from the best 6 of a dense cap of directions (within 32 degrees, 1.6 apart)
-               around its polished and trimmed normals, screened unpolished; those are polished with ``k_s`` and
-               alpha held, only those pixels rendered (packed into a strip), and it keeps the lowest residual.
+            5. *Restarts*: the screen again under the polished ``k_s`` and alpha; its best direction and the
+               bottoms of up to 4 other basins (directions more than 6 degrees from the pixel's normal and from
+               each other) are polished with ``k_s`` and alpha held, where their screened cost is close to the
+               pixel's own, and each pixel keeps the lowest. A pixel whose cost the noise does not explain is
+               also screened once without each of its observations in turn (a highlight too sharp for the grid
+               hides its basin behind one observation's miss), and those screens' best directions polished too.
+
+            After the refinement the same check runs once more (*final check*): pixels found in a worse basin
+            than a polished screen direction (by more than the ambiguity tolerance) are restarted from it and the
+            polish of step 4 is run again; pixels still stuck after a second check make the status ``"stuck"``.
+            Each pixel's trust is reported (``trusted``, ``ambiguous``, ``misfit``, ``angle_sigma``: see
+            :class:`NormalFit`).
         visibility: ``(B, K, H, W)`` (batch 1 or ``B``) in [0, 1], how much of light ``k`` reaches each pixel of
             image ``k`` (shadows, as :func:`~torchphong.shade`'s ``visibility``): every render of the fit is
             shadowed by it, and the Lambertian start leaves out the observations it hides (as detected shadows)
             and reads the partly hidden ones against the light that reaches them. Default ``None``: all lit.
+        noise: the standard deviation of the images' noise per value, when known; default ``None``: estimated
+            from the fit (robustly: the median of the pixels' costs, each over its chi-square median). It sets
+            the tolerances of ``ambiguous`` and ``misfit`` and scales ``angle_sigma``.
+        trust_degrees: the largest ``angle_sigma`` (degrees) of a pixel marked ``trusted``.
         options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. Default ``None``: the option
             keywords given, the others at their defaults (below).
         **overrides: the option keywords, ``optimizer`` to ``nan_policy`` below, as in
@@ -212,9 +275,11 @@ def recover_normals(
         # With a polish to follow, a coarse alpha search: the polish solves alpha jointly with the normals.
         theta = _specular_start(views, obs, lamb, alpha_range, coarse=bool(polish))
         if polish:
+            theta = _screen_start(views, obs, lamb, theta, alpha_range)
             theta = joint_polish(views, obs, theta, polish, alpha_range)
-            normal, diffuse = _restart_start(views, obs, lamb, theta, theta["normal"], polish)
-            theta = {**theta, "normal": normal, "diffuse": from_positive(diffuse.double()).to(diffuse.dtype)}
+            normal, diffuse, _, _, _ = _restart_from_screen(views, obs, theta, polish)
+            dtype = observed.dtype
+            theta = {**theta, "normal": normal.to(dtype), "diffuse": from_positive(diffuse).to(dtype)}
     else:
         theta = {k: v.to(observed.device) for k, v in resume_state["theta"].items()}
     init_seconds = time.perf_counter() - t_init
@@ -228,7 +293,9 @@ def recover_normals(
     job = Job("normals", "recover_normals", signature, {}, floor, obs.rank, resume_state,
               lambda th: _unit_normals(th["normal"], obs.pixels), problem, t_start)
     outcome = run_optimizer(objective, run, job)
-    fit = _result(objective.values(), views, obs, lamb, outcome, notes, init_seconds, start_normal)
+    final, trust = _report(views, obs, objective.values(), outcome, notes, noise, trust_degrees, max(polish, 10),
+                           alpha_range, restart=run.steps > 0)
+    fit = _result(final, views, obs, lamb, outcome, notes, init_seconds, start_normal, trust)
     fit.seconds = time.perf_counter() - t_start + (0.0 if resume_state is None else float(resume_state["seconds"]))
     return fit
 
@@ -247,7 +314,6 @@ class _Lambertian(NamedTuple):
 
     normal: Tensor
     diffuse: Tensor
-    candidates: Tensor  # (B, C, 3, H, W) other unit normals to restart a pixel from
     plain_normal: Tensor  # (B, 3, H, W) the classic solve of all lit observations (no highlight trimmed)
     plain_diffuse: Tensor
 
@@ -336,14 +402,14 @@ def _lambertian_start(obs: Observations, lights: Lights, shadow_threshold: float
         intensity = intensity * reach
         valid = valid & (reach > 0)
     with torch.no_grad():
-        normal, kd, solved, candidates, plain, shadowed = _lambertian(
+        normal, kd, solved, plain, shadowed = _lambertian(
             obs.target.reshape(batch, k_images, 3, height, width), valid, direction, intensity, shadow_threshold,
             obs.sync)
     valid_px = obs.pixels & solved
     valid_obs = obs.valid & valid_px.repeat_interleave(k_images, 0)
     if visibility is None:
-        # Without a visibility map, the cast shadows the start found stay out of the refinement (with one, the
-        # renders are shadowed by it and every observation it lets through is explained by the model).
+        # Without a visibility map, the observations the start found dark stay out of the refinement (with one,
+        # the renders are shadowed by it and every observation it lets through is explained by the model).
         valid_obs = valid_obs & ~shadowed.reshape(n_obs, 1, height, width)
     count = float(obs.sync(valid_obs.sum().to(torch.float64) * 3))
     if count == 0:
@@ -353,7 +419,7 @@ def _lambertian_start(obs: Observations, lights: Lights, shadow_threshold: float
     if unsolved:
         notes.append(f"{unsolved} pixel(s) have fewer than 3 lit observations and are left at 0")
     narrowed = obs._replace(weight=valid_obs.to(obs.target.dtype), valid=valid_obs, pixels=valid_px, count=count)
-    return narrowed, _Lambertian(normal, kd, candidates, *plain), notes
+    return narrowed, _Lambertian(normal, kd, *plain), notes
 
 
 def _views(obs: Observations, lights: Lights, view_direction: Tensor, shading: tuple[str, int, str],
@@ -414,119 +480,287 @@ def _specular_start(views: Views, obs: Observations, lamb: _Lambertian,
     }
 
 
-def _restart_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
-                   start: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
-    """The normal each pixel starts the refinement from: its polished ``start``, or for a pixel left far from its
-    data, the best of many candidates (:func:`_restart_stuck`, each polished by ``iterations`` of
-    :func:`pixel_levenberg_marquardt` with ``k_s`` and alpha of ``theta`` held); ``k_d`` in closed form.
+def _screen_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
+                  alpha_range: tuple[float, float]) -> dict[str, Tensor]:
+    """The start of the joint polish: the views' ``k_s`` and alpha from a 1-D screen over log alpha, every pixel's
+    normal from the global screen (:mod:`.normal_screen`) under them, ``k_d`` in closed form.
 
-    Returns ``(normal, diffuse)`` ``(B, 3, H, W)``, in the images' dtype.
+    The alpha screen runs on at most ``_ALPHA_PIXELS`` pixels of each view (alpha and ``k_s`` are shared, a sample
+    decides them) against a coarse hemisphere: for each alpha of a log grid over ``alpha_range`` (and the
+    specular start's), ``k_s`` by variable projection on the Lambertian normals, a screen, ``k_s`` again on the
+    screened normals and a second screen, whose total cost ranks that alpha.
+    """
+    pixels = obs.pixels[:, 0]
+    k = obs.k_images
+    view = views.shade_kw["view_direction"][::k]
+    with torch.no_grad():
+        sample = Strip.of(_spread(pixels, _ALPHA_PIXELS))
+        s_views, s_obs = sample.problem(views, obs)
+        data = pixel_data(views, obs, sample)
+        coarse = hemisphere(_ALPHA_SCREEN_DEGREES, view)
+        start_ks, start_alpha = view_constants(theta, views)
+        lo, hi = math.log(alpha_range[0]), math.log(alpha_range[1])
+        grid = [start_alpha] + [torch.full_like(start_alpha, math.exp(a))
+                                for a in torch.linspace(lo, hi, _ALPHA_GRID).tolist()]
+        best_total = torch.full_like(start_alpha, math.inf)
+        best_ks, best_alpha = start_ks, start_alpha
+        for alpha in grid:
+            terms = candidate_terms(views, coarse, alpha)
+            # k_s free per pixel: the screen needs no k_s of the view to find each pixel's basin at this alpha.
+            found = screen(data, terms, None, coarse, obs.sync, _SEPARATION_DEGREES)
+            screened = coarse.gather(1, found.best[..., None].expand(-1, -1, 3)).permute(0, 2, 1)[:, :, None]
+            ks = _specular_of(s_views, s_obs, screened, alpha)
+            found = screen(data, terms, ks, coarse, obs.sync, _SEPARATION_DEGREES)
+            total = torch.where(sample.real, found.best_cost, 0.0).sum(1)
+            better = total < best_total
+            best_total = torch.where(better, total, best_total)
+            best_ks = torch.where(better[:, None], ks, best_ks)
+            best_alpha = torch.where(better, alpha, best_alpha)
+        theta = {**theta, "specular": from_positive(best_ks).to(theta["specular"].dtype),
+                 "shininess": from_alpha(best_alpha[:, None]).to(theta["shininess"].dtype)}
+        everything = Strip.of(pixels)
+        fine = hemisphere(_SCREEN_DEGREES, view)
+        found = screen(pixel_data(views, obs, everything), candidate_terms(views, fine, best_alpha), best_ks, fine,
+                       obs.sync, _SEPARATION_DEGREES)
+        chosen = fine.gather(1, found.best[..., None].expand(-1, -1, 3)).permute(0, 2, 1)
+        normal = everything.unpack(chosen, lamb.normal.double())
+        normal = torch.where(obs.pixels, normal, 0.0)
+        _, _, kd = PixelModel(views, obs, theta, 1)(normal)
+    dtype = obs.target.dtype
+    return {**theta, "normal": normal.to(dtype), "diffuse": from_positive(kd).to(dtype)}
+
+
+def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tensor], iterations: int,
+                         noise: float | None = None,
+                         adopt_below: float = 0.0) -> tuple[Tensor, Tensor, Tensor, ScreenCheck, float]:
+    """Screen every pixel again under the views' ``k_s`` and alpha of ``theta``, polish the screen's directions
+    wherever they could hold a lower basin, and keep whichever is lowest (a polished one only when lower than the
+    pixel's own cost by more than ``adopt_below``).
+
+    Polished (``iterations`` of :func:`pixel_levenberg_marquardt`, all side by side): the screen's best direction
+    where its cost is below the pixel's own (the refinement stopped short, at a kink of the model, or another
+    basin is lower); and the best directions of up to ``_FAR_BASINS`` other basins (local minima of the screen
+    beyond ``_SEPARATION_DEGREES`` of the normal) where their screened cost is within the ambiguity tolerance
+    plus twice what the grid's spacing can cost a basin as curved as the pixel's own, or everywhere the pixel's
+    own cost is above what the noise explains (``noise``: its standard deviation, default estimated), since a
+    narrow basin's bottom can hide between screened directions: those pixels are also screened on a finer grid
+    (``_FINE_SCREEN_DEGREES``) and without each observation in turn.
+
+    Returns ``(normal (B, 3, H, W), k_d (B, 3, H, W), cost (B, H, W), check, variance)``, float64.
+    """
+    pixels = obs.pixels[:, 0]
+    k = obs.k_images
+    view = views.shade_kw["view_direction"][::k]
+    with torch.no_grad():
+        ks, alpha = view_constants(theta, views)
+        normal = safe_normalize(theta["normal"].double(), dim=1)
+        normal, cost, kd = pixel_levenberg_marquardt(PixelModel(views, obs, theta, 1), normal, 0)
+        variance = noise_variance(cost, obs, noise)
+        # Suspicious: a cost the noise does not explain, and a residual above 0.1 % of the pixel's signal (below
+        # that it is the views' k_s and alpha a little off, not a wrong basin); the worst _SUSPECTS of a view.
+        signal = obs.sync((obs.target.double() ** 2 * obs.weight).unflatten(0, (pixels.shape[0], k)).sum((1, 2)))
+        expected = variance * chi2_quantile((values_per_pixel(obs) - 5).clamp_min(1), SUSPECT_Z)
+        suspicious = pixels & (cost > expected) & (cost > 1e-6 * signal)
+        excess = torch.where(suspicious, cost / expected.clamp_min(1e-300), 0.0).flatten(1)
+        if excess.shape[1] > _SUSPECTS:
+            cut = excess.topk(_SUSPECTS, dim=1).values[:, -1:]
+            suspicious = suspicious & (excess >= cut).reshape(suspicious.shape)
+        everything = Strip.of(pixels)
+        fine = hemisphere(_SCREEN_DEGREES, view)
+        reference = everything.pack(normal)[:, :, 0].permute(0, 2, 1)  # (B, P, 3)
+        found = screen(pixel_data(views, obs, everything), candidate_terms(views, fine, alpha), ks, fine, obs.sync,
+                       _SEPARATION_DEGREES, reference, far_count=_FAR_BASINS,
+                       around=neighbours(_SCREEN_DEGREES, fine.device))
+        own = everything.pack(cost[:, None])[:, 0, 0]
+        # What the grid can cost a basin: one as curved as the pixel's own (its Gauss-Newton curvature along its
+        # stiffest turn, k_d eliminated) rises by at most curvature * r^2 at the screened direction nearest its
+        # bottom, r = 0.62 of the spacing the farthest any point lies from the grid. Twice that is the margin
+        # within which another basin's screened cost may hide a bottom as low as the pixel's own.
+        turn = normal_covariance(views, obs, {**theta, "normal": normal.to(theta["normal"].dtype)})
+        curvature = 1 / torch.linalg.eigvalsh(turn)[..., 0].clamp_min(1e-300)  # (B, H, W)
+        reach = 0.62 * math.radians(_SCREEN_DEGREES)
+        margin = AMBIGUITY_CHI2 * variance + 2 * everything.pack(curvature[:, None])[:, 0, 0] * reach ** 2
+        flagged = everything.pack(suspicious[:, None].double())[:, 0, 0] > 0
+        try_best = everything.real & (found.best_cost < own)
+        try_far = everything.real[..., None] & torch.isfinite(found.far_cost) & (
+            (found.far_cost < (own + margin)[..., None]) | flagged[..., None])  # (B, P, M)
+        m = found.far.shape[-1]
+        picks = [fine.gather(1, found.best[..., None].expand(-1, -1, 3))] + [
+            fine.gather(1, found.far[..., j, None].expand(-1, -1, 3)) for j in range(m)]
+        tries = [try_best] + [try_far[..., j] for j in range(m)]
+        # A pixel the noise does not explain may sit beside a basin too narrow for the grid (a sharp highlight:
+        # every screened direction near its bottom misses the highlight by a lot). Screened again without each
+        # of its observations in turn, that one observation's miss no longer hides the basin: the best direction
+        # of each such screen is polished too, on all observations.
+        if bool(obs.sync(flagged.any().to(torch.int64))):
+            few = Strip.of(everything.unpack(flagged[:, None].double(), torch.zeros_like(cost[:, None]))[:, 0] > 0)
+            few_data = pixel_data(views, obs, few)
+            terms = candidate_terms(views, fine, alpha)
+            few_reference = few.pack(normal)[:, :, 0].permute(0, 2, 1)
+            # And once on a finer grid, its best directions other than the pixel's own (beyond a small
+            # separation: a narrow basin can lie a few degrees from a wrong one).
+            finest = hemisphere(_FINE_SCREEN_DEGREES, view)
+            close = screen(few_data, candidate_terms(views, finest, alpha), ks, finest, obs.sync,
+                           _FINE_SEPARATION_DEGREES, few_reference, far_count=_FAR_BASINS,
+                           around=neighbours(_FINE_SCREEN_DEGREES, finest.device))
+            for index in [close.best] + [close.far[..., j] for j in range(_FAR_BASINS)]:
+                direction = finest.gather(1, index[..., None].expand(-1, -1, 3)).permute(0, 2, 1)
+                picks.append(everything.pack(few.unpack(direction, normal))[:, :, 0].permute(0, 2, 1))
+                tries.append(flagged)
+            for j in range(k):
+                without = _without_observation(few_data, j, obs.sync)
+                best_j = screen(without, terms, ks, fine, obs.sync, _SEPARATION_DEGREES, few_reference).best
+                direction = fine.gather(1, best_j[..., None].expand(-1, -1, 3)).permute(0, 2, 1)  # (B, 3, P')
+                as_image = few.unpack(direction, normal)
+                picks.append(everything.pack(as_image)[:, :, 0].permute(0, 2, 1))
+                tries.append(flagged)
+        picks = [x.permute(0, 2, 1) for x in picks]  # (B, 3, P) each
+        zero = torch.zeros_like(cost[:, None])
+        chosen = everything.unpack(torch.stack(tries, 1).any(1)[:, None].double(), zero)[:, 0] > 0
+        far_normal, far_cost = torch.zeros_like(normal), torch.full_like(cost, math.inf)
+        if bool(obs.sync(chosen.any().to(torch.int64))):
+            polish = Strip.of(chosen)
+            p_views, p_obs = polish.problem(views, obs)
+            c = len(picks)
+            model = PixelModel(p_views, p_obs, theta, c, polish.real[:, None].repeat(1, 1, c))
+            starts = torch.cat([polish.pack(everything.unpack(x, normal)) for x in picks], -1)
+            tried, tried_cost, tried_kd = pixel_levenberg_marquardt(model, starts, iterations)
+            q = polish.size
+            tried_cost = torch.where(polish.real.repeat(1, c), tried_cost[:, 0], math.inf)
+            start_normal = normal
+            for j in range(c):
+                part = slice(j * q, (j + 1) * q)
+                asked = everything.unpack(tries[j][:, None].double(), zero)[:, 0] > 0
+                n_j = polish.unpack(tried[..., part], normal)
+                kd_j = polish.unpack(tried_kd[..., part], kd)
+                c_j = polish.unpack(tried_cost[:, None, part], torch.full_like(zero, math.inf))[:, 0]
+                c_j = torch.where(asked, c_j, math.inf)
+                if j > 0:
+                    # Another basin's only if its polish stayed away from the pixel's normal.
+                    away = (n_j * start_normal).sum(1) < math.cos(math.radians(_SEPARATION_DEGREES / 2))
+                    better_far = away & (c_j < far_cost)
+                    far_normal = torch.where(better_far[:, None], n_j, far_normal)
+                    far_cost = torch.where(better_far, c_j, far_cost)
+                lower = c_j < cost - adopt_below
+                normal = torch.where(lower[:, None], n_j, normal)
+                kd = torch.where(lower[:, None], kd_j, kd)
+                cost = torch.where(lower, c_j, cost)
+            # Where a far basin became the answer, the pixel's first normal is the alternative now.
+            moved = (normal * start_normal).sum(1) < math.cos(math.radians(_SEPARATION_DEGREES / 2))
+            far_cost = torch.where(moved, torch.where(moved, own_cost_image(everything, own, cost), far_cost),
+                                   far_cost)
+            far_normal = torch.where(moved[:, None], start_normal, far_normal)
+        grid_best = everything.unpack(found.best_cost[:, None], torch.full_like(zero, math.inf))[:, 0]
+        normal = torch.where(obs.pixels, normal, 0.0)
+    polished = torch.isfinite(far_cost)
+    return normal, kd, cost, ScreenCheck(grid_best, far_normal, far_cost, polished), variance
+
+
+def _without_observation(data, j: int, sync):
+    """``data`` (:class:`~.normal_screen.PixelData`) with observation ``j`` of every view left out."""
+    keep = torch.ones(data.u1.shape[1], dtype=data.u1.dtype, device=data.u1.device)
+    keep[j] = 0
+    y = data.y * keep[None, :, None, None]
+    u1, u2 = data.u1 * keep[None, :, None], data.u2 * keep[None, :, None]
+    return data._replace(y=y, u1=u1, u2=u2, y2=data.y2 - sync(data.raw2[:, j]))
+
+
+def own_cost_image(strip: Strip, own: Tensor, like: Tensor) -> Tensor:
+    """The strip's ``own`` costs ``(B, P)`` as a ``(B, H, W)`` image (``inf`` elsewhere)."""
+    return strip.unpack(own[:, None], torch.full_like(like[:, None], math.inf))[:, 0]
+
+
+class ScreenCheck(NamedTuple):
+    """What :func:`_restart_from_screen` saw, per pixel ``(B, H, W)``: the screen's best cost, and the polished
+    direction farther than ``_SEPARATION_DEGREES`` from the pixel's normal (``(B, 3, H, W)``), its cost (``inf``
+    where none was polished) and where one was (``polished``)."""
+
+    grid_best: Tensor
+    far_normal: Tensor
+    far_cost: Tensor
+    polished: Tensor
+
+
+def _spread(pixels: Tensor, most: int) -> Tensor:
+    """At most ``most`` of the ``pixels`` ``(B, H, W)`` of each view, evenly spread in row-major order."""
+    b = pixels.shape[0]
+    flat = pixels.reshape(b, -1)
+    rank = flat.cumsum(1) - 1
+    count = flat.sum(1, keepdim=True)
+    stride = (count + most - 1) // most
+    return (flat & (rank % stride.clamp_min(1) == 0)).reshape(pixels.shape)
+
+
+def _specular_of(views: Views, obs: Observations, normal: Tensor, alpha: Tensor) -> Tensor:
+    """``k_s`` ``(B, 3)`` float64 of each view by variable projection, the normals ``(B, 3, 1, P)`` held (``k_d``
+    per pixel, non-negative least squares), at ``alpha`` ``(B,)``."""
+    k = obs.k_images
+    b, _, _, p = normal.shape
+    n_img = views.images(normal.to(obs.target.dtype))
+    kw = {**views.shade_kw, "mask": obs.valid}
+    terms = shade_terms(n_img, views.position, None, views.per_image,
+                        Material(0.0, 1.0, 1.0, alpha.to(obs.target.dtype).repeat_interleave(k, 0).view(-1, 1, 1, 1)),
+                        **kw)
+    groups = {"diffuse": Grouping.make("pixel", b, k, 1, p), "specular": Grouping.make("object", b, k, 1, p)}
+    tables = solve_constants(obs.target, obs.weight, {"diffuse": terms.diffuse, "specular": terms.specular}, groups,
+                             sync=obs.sync)
+    return tables["specular"]
+
+
+# The global screen: directions about _SCREEN_DEGREES apart over the hemisphere facing the view; the alpha screen
+# at _ALPHA_SCREEN_DEGREES on at most _ALPHA_PIXELS pixels per view, over _ALPHA_GRID values of log alpha. A
+# direction counts as another basin's beyond _SEPARATION_DEGREES from the pixel's normal.
+_SCREEN_DEGREES = 3.0
+_ALPHA_SCREEN_DEGREES = 5.0
+_ALPHA_PIXELS = 512
+_ALPHA_GRID = 9
+_SEPARATION_DEGREES = 6.0
+_FAR_BASINS = 3
+_FINE_SCREEN_DEGREES = 0.5
+_FINE_SEPARATION_DEGREES = 1.0
+_SUSPECTS = 1024
+
+
+def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: Outcome, notes: list[str],
+            noise: float | None, trust_degrees: float, iterations: int, alpha_range: tuple[float, float],
+            restart: bool = True) -> tuple[dict[str, Tensor], PixelTrust]:
+    """Check the refined pixels against the global screen and report each pixel's trust (:mod:`.normal_trust`).
+
+    A pixel whose polished screen direction is lower than its answer by more than the ambiguity tolerance was
+    stuck: it is restarted from that direction and the views' ``k_s`` and alpha polished with all pixels again
+    (:func:`joint_polish`), then checked once more. Pixels still stuck then are restarted, and the status is
+    ``"stuck"`` instead of ``"converged"``. ``restart=False`` (``steps=0``: the start is returned as it is)
+    reports without restarting.
     """
     dtype = obs.target.dtype
-    b = lamb.candidates.shape[0]
     with torch.no_grad():
-        normal, cost, kd = pixel_levenberg_marquardt(PixelModel(views, obs, theta, 1), start.double(), 0)
-        # A pixel left far from its data (its cost far above the typical one: a basin of the highlight) is
-        # restarted from every candidate, all of them polished side by side, and keeps the best. The costs are
-        # summed over processes, so every process restarts the same pixels.
-        inside = obs.pixels[:, 0]
-        typical = cost[inside].median() if bool(inside.any()) else cost.new_zeros(())
-        signal = obs.sync((obs.target.double() ** 2).unflatten(0, (b, -1)).sum((1, 2)))
-        stuck = inside & (cost > 9 * typical + 1e-4 * signal)
-        if bool(stuck.any()):
-            normal, kd = _restart_stuck(views, obs, lamb, theta, iterations, stuck, normal, kd)
-        normal = torch.where(obs.pixels, normal, 0.0)
-    return normal.to(dtype), kd.to(dtype)
-
-
-# The dense cap screened around a stuck pixel's normals: directions within _CAP_DEGREES of the centre, about
-# _CAP_SPACING degrees apart (a Fibonacci spiral, even in area); _SCREEN_KEEP of the best are polished. The
-# screen renders at most _SCREEN_PIXELS pixels at a time.
-# 60 degrees: with 4 lights a highlight can hold a pixel 34 degrees from its true normal (32 missed it).
-_CAP_DEGREES = 60.0
-_CAP_SPACING = 1.6
-_SCREEN_KEEP = 6
-_SCREEN_PIXELS = 1 << 16
-
-
-def _cap_directions(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``(D, 3)`` unit vectors within ``_CAP_DEGREES`` of ``+z``, evenly spread over the cap's area."""
-    top = 1 - math.cos(math.radians(_CAP_DEGREES))  # the cap's height: its area is 2 pi top
-    count = max(1, round(2 * math.pi * top / math.radians(_CAP_SPACING) ** 2))
-    i = torch.arange(count, dtype=dtype, device=device) + 0.5
-    z = 1 - top * i / count
-    phi = i * math.pi * (3 - math.sqrt(5))  # the golden angle
-    r = torch.sqrt((1 - z ** 2).clamp_min(0))
-    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
-
-
-def _restart_stuck(views: Views, obs: Observations, lamb: _Lambertian, theta: dict[str, Tensor],
-                   iterations: int, stuck: Tensor, normal: Tensor, kd: Tensor) -> tuple[Tensor, Tensor]:
-    """Restart the ``stuck`` ``(B, H, W)`` pixels from many candidates and keep each one's best.
-
-    Only the stuck pixels are rendered: they are packed into a ``(B, 3, 1, P)`` strip (``P`` the most stuck
-    pixels of a view, the shorter views padded with pixels left out), and their candidates laid side by side
-    along it: the Lambertian ones, the polished normal, and the best of a dense cap of directions around both
-    (screened unpolished), all polished.
-    """
-    b, c0, _, h, w = lamb.candidates.shape
-    k = obs.k_images
-    flat = stuck.reshape(b, h * w)
-    count = flat.sum(1)
-    p = int(count.max())
-    # The stuck pixels first in each view (a stable sort keeps their order), the rest padding.
-    order = torch.sort((~flat).to(torch.int8), dim=1, stable=True).indices[:, :p]  # (B, P)
-    real = torch.arange(p, device=stuck.device)[None] < count[:, None]  # (B, P)
-
-    def pack(x: Tensor, per: int) -> Tensor:  # (per * B, C, H, W) -> (per * B, C, 1, P)
-        index = order.repeat_interleave(per, 0)[:, None].expand(-1, x.shape[1], -1)
-        return x.flatten(2).gather(2, index)[:, :, None]
-
-    strip_valid = pack(obs.valid, k) & real.repeat_interleave(k, 0)[:, None, None]
-    strip = obs._replace(target=pack(obs.target, k), weight=strip_valid.to(obs.weight.dtype), valid=strip_valid,
-                         pixels=real[:, None, None])
-    strip_kw = views.shade_kw
-    if strip_kw["visibility"] is not None:
-        strip_kw = {**strip_kw, "visibility": pack(strip_kw["visibility"], k)}
-    strip_views = views._replace(position=views.position[..., :1, :1].expand(1, 3, 1, p), shade_kw=strip_kw)
-    own = pack(normal, 1)  # (B, 3, 1, P)
-    starts = [own] + [pack(lamb.candidates[:, j].double(), 1) for j in range(c0)]
-    # Screen a dense cap of directions around the pixel's own normal and its trimmed Lambertian one, unpolished
-    # (one render of every direction, in chunks); the best few join the starts. A highlight's basin can be a
-    # few degrees wide (alpha 50: the lobe falls off within ~4 degrees of turn), narrower than any sparse ring.
-    cap = _cap_directions(own.dtype, own.device)  # (D, 3) in the (t1, t2, n) frame
-    screened = []
-    for centre in (own, starts[1]):
-        t1, t2 = tangents(centre)
-        screened += [cap[j, 0] * t1 + cap[j, 1] * t2 + cap[j, 2] * centre for j in range(cap.shape[0])]
-    chunk = max(1, _SCREEN_PIXELS // max(p, 1))
-    costs = []
-    for i in range(0, len(screened), chunk):
-        part = screened[i:i + chunk]
-        model = PixelModel(strip_views, strip, theta, len(part), real[:, None].repeat(1, 1, len(part)))
-        costs.append(model(torch.cat(part, -1))[1].reshape(b, len(part), p))
-    costs = torch.where(real[:, None], torch.cat(costs, 1), math.inf)  # (B, D, P)
-    best_screened = costs.topk(_SCREEN_KEEP, dim=1, largest=False).indices  # (B, KEEP, P)
-    every = torch.stack(screened, 1)[:, :, :, 0]  # (B, D, 3, P)
-    for j in range(_SCREEN_KEEP):
-        pick = best_screened[:, j][:, None, None].expand(b, 1, 3, p)
-        starts.append(every.gather(1, pick)[:, 0, :, None])
-    c = len(starts)
-    side_by_side = torch.cat(starts, -1)  # (B, 3, 1, C * P)
-    model = PixelModel(strip_views, strip, theta, c, real[:, None].repeat(1, 1, c))
-    tried, tried_cost, tried_kd = pixel_levenberg_marquardt(model, side_by_side, iterations)
-    tried_cost = torch.where(real[:, None].repeat(1, 1, c), tried_cost, math.inf).reshape(b, c, p)
-    best = tried_cost.argmin(1)  # (B, P)
-    pick = best[:, None, None].expand(b, 3, 1, p)
-    new_normal = tried.reshape(b, 3, c, p).gather(2, pick)[:, :, 0]  # (B, 3, P)
-    new_kd = tried_kd.reshape(b, 3, c, p).gather(2, pick)[:, :, 0]
-    # Back into the image: padding writes the pixel it points at again (its first stuck pixel), with its own value.
-    index = order[:, None].expand(b, 3, p)
-    keep = real[:, None].expand(b, 3, p)
-    normal_flat, kd_flat = normal.flatten(2).clone(), kd.flatten(2).clone()
-    normal_flat.scatter_(2, index, torch.where(keep, new_normal, normal_flat.gather(2, index)))
-    kd_flat.scatter_(2, index, torch.where(keep, new_kd, kd_flat.gather(2, index)))
-    return normal_flat.reshape(b, 3, h, w), kd_flat.reshape(b, 3, h, w)
+        for check_round in range(2):
+            own = safe_normalize(final["normal"].double(), dim=1)
+            _, cost, _ = PixelModel(views, obs, final, 1)(own)
+            tau = AMBIGUITY_CHI2 * noise_variance(cost, obs, noise)
+            normal, kd, new_cost, check, variance = _restart_from_screen(views, obs, final, iterations, noise,
+                                                                         adopt_below=tau if restart else math.inf)
+            stuck = obs.pixels[:, 0] & (new_cost < cost - tau)
+            count = int(obs.sync(stuck.sum()))
+            if count:
+                final = {**final,
+                         "normal": torch.where(stuck[:, None], normal, final["normal"].double()).to(dtype),
+                         "diffuse": torch.where(stuck[:, None], from_positive(kd), final["diffuse"].double()).to(dtype)}
+                cost = torch.where(stuck, new_cost, cost)
+            if not count or check_round == 1:
+                break
+            notes.append(f"{count} pixel(s) the refinement left in a worse basin than the global screen's were "
+                         "restarted from it, and the views' k_s and alpha polished again")
+            final = joint_polish(views, obs, final, iterations, alpha_range)
+        if count:
+            notes.append(f"{count} pixel(s) were still stuck after that and were restarted again")
+            if outcome.status == "converged":
+                outcome.status = "stuck"
+                outcome.message = (f"{count} pixel(s) stayed in a worse basin than the global screen's after the "
+                                   f"refinement: {outcome.message}")
+        trust = pixel_trust(obs, views, final, cost, check.grid_best, check.far_cost, check.polished, variance,
+                            trust_degrees)
+    return final, trust
 
 
 def _objective(views: Views, obs: Observations, theta: dict[str, Tensor]) -> Objective:
@@ -549,7 +783,7 @@ def _unit_normals(normal: Tensor, solved: Tensor) -> Tensor:
 
 
 def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _Lambertian, outcome: Outcome,
-            notes: list[str], init_seconds: float, start_normal: Tensor) -> NormalFit:
+            notes: list[str], init_seconds: float, start_normal: Tensor, trust: PixelTrust) -> NormalFit:
     """The refined parameters as a :class:`NormalFit` (``seconds`` up to the refinement's end)."""
     with torch.no_grad():
         normal = _unit_normals(final["normal"], obs.pixels)
@@ -562,12 +796,14 @@ def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _La
         start_normal=start_normal, loss_history=outcome.loss_history, final_loss=outcome.final_loss,
         iterations=outcome.iterations, seconds=outcome.seconds, init_seconds=init_seconds,
         optimizer=outcome.optimizer, status=outcome.status, message=outcome.message, notes=notes,
-        resumed_from=outcome.resumed_from)
+        resumed_from=outcome.resumed_from, trusted=trust.trusted, ambiguous=trust.ambiguous, misfit=trust.misfit,
+        screen_best=trust.screen_best, residual=trust.residual, angle_sigma=trust.angle_sigma,
+        observations=trust.observations, noise=trust.noise)
 
 
 def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: Tensor, threshold: float,
                 sync, trim: int = 2,
-                trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor], Tensor]:
+                trim_threshold: float = 0.02) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor], Tensor]:
     """Per-pixel least squares ``I_k / i_k = rho L_k . N`` on the lit observations.
 
     Args:
@@ -575,10 +811,9 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
         intensity: ``(B, K, 3, 1, 1)`` or ``(B, K, 3, H, W)`` the diffuse intensities reaching each pixel.
 
     Returns:
-        ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W), candidates (B, C, 3, H, W), (normal,
-        k_d), shadowed (B, K, H, W))``: the highlight-trimmed solve, the pixels solved, the other starts to restart
-        from (the solve of all lit observations, then each leaving one out), the classic solve of all lit
-        observations with its albedo, and the observations taken for cast shadows (dark, yet lit by the solve).
+        ``(normal (B, 3, H, W), k_d (B, 3, H, W), solved (B, 1, H, W), (normal, k_d), shadowed (B, K, H, W))``:
+        the highlight-trimmed solve, the pixels solved, the classic solve of all lit observations with its albedo,
+        and the observations taken for shadows (dark: below the threshold).
     """
     b, k, _, h, w = observed.shape
     y = observed.double()
@@ -589,11 +824,7 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
     use = valid[:, :, 0] & (grey > threshold * grey.amax(1, keepdim=True)) & (grey > 0)
     d = direction.double()  # (B, K, 3)
     g, solved = _weighted_solve(use, grey, d, sync)
-    lit = use
-    # Other starts for the refinement to choose from where the trimmed one is far from the data: the solve of
-    # all lit observations, and each solve that leaves one of them out (a highlight the trimming missed).
-    others = [g] + [_weighted_solve(use & (torch.arange(k, device=use.device) != j)[None, :, None, None], grey, d,
-                                    sync)[0] for j in range(k)]
+    lit, plain_g = use, g
     for _ in range(trim):
         # A highlight adds light a Lambertian surface cannot send: the observation brightest above the fit, when
         # it is more than ``trim_threshold`` of the albedo above it, is left out as shadows are, and the rest
@@ -612,20 +843,16 @@ def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: T
         den = sync((used[:, :, None] * shading[:, :, None] ** 2).sum(1))
         return torch.where(den > 0, num / den.clamp_min(1e-300), 0.0).clamp_min(0)
 
-    # Cast shadows: observations left out as dark although the solve lights them clearly (at five times the
-    # dark threshold). They stay out of the refinement's loss too, where they would pull the normal toward the
-    # shadow. The dark ones the solve finds dark or dim (attached shadows, grazing light whose noise put it
-    # under the threshold) stay in: the model explains them.
-    predicted = torch.einsum("bhwi,bki->bkhw", g, d)
-    clearly_lit = predicted > 5.0 * threshold * grey.amax(1, keepdim=True)
-    shadowed = valid[:, :, 0] & ~lit & clearly_lit & solved[:, None]
+    # Shadows as missing data: every observation left out of the solve as dark stays out of the refinement's
+    # loss and the global screen too. Whether it is an attached shadow (the model explains it) or a cast one
+    # (it does not, and would pull the normal away from the light) cannot be told from a start that the cast
+    # shadows themselves may have turned; the lit observations, 3 or more, determine the normal.
+    shadowed = valid[:, :, 0] & ~lit & solved[:, None]
     solved = solved[:, None]
     normal = torch.where(solved, safe_normalize(g.permute(0, 3, 1, 2), dim=1), 0.0)
-    plain = torch.where(solved, safe_normalize(others[0].permute(0, 3, 1, 2), dim=1), 0.0)
-    candidates = torch.stack([normal] + [safe_normalize(c.permute(0, 3, 1, 2), dim=1) for c in others], 1)
+    plain = torch.where(solved, safe_normalize(plain_g.permute(0, 3, 1, 2), dim=1), 0.0)
     dtype = observed.dtype
     return (normal.to(dtype), albedo(normal, use).to(dtype), solved,
-            torch.where(solved[:, None], candidates, 0.0).to(dtype),
             (plain.to(dtype), torch.where(solved, albedo(plain, lit), 0.0).to(dtype)), shadowed)
 
 
