@@ -2,12 +2,15 @@
 
 Eight images of two overlapping spheres (shininess 50, k_s 0.5), each lit by one directional light, are turned
 back into normals: first the Lambertian least-squares solve, then the Phong refinement through the shading
-layer. The mean angular errors of both are printed; by default ``--out`` writes the normal maps side by side
-(true, Lambertian, Phong) and ``--error-out`` the angular-error maps (Lambertian, Phong) as PNGs, each panel
-titled, the error maps with a colour bar in degrees (matplotlib, the ``[fit]`` extra).
+layer. The mean angular errors of both are printed, and how many pixels the fit marks trusted; by default
+``--out`` writes the normal maps side by side (true, Lambertian, Phong), ``--error-out`` the angular-error maps
+(Lambertian, Phong) and ``--trust-out`` the fit's per-pixel report (trusted, ambiguous, misfit, not trusted,
+unsolved; and the angular uncertainty) as PNGs, each panel titled, the maps with a colour bar or legend
+(matplotlib, the ``[fit]`` extra).
 
     python examples/photometric_stereo.py [--size 128] [--noise 0.01] [--optimizer lm|lbfgs|adam]
                                           [--out normals.png] [--error-out err.png] [--error-max 5]
+                                          [--trust-out trust.png]
 """
 
 from __future__ import annotations
@@ -39,13 +42,16 @@ def main() -> None:
                         help="PNG of the normal maps (true, Lambertian, Phong); '' to skip")
     parser.add_argument("--error-out", default="photometric_stereo_error.png",
                         help="PNG of the angular error maps (Lambertian, Phong); '' to skip")
+    parser.add_argument("--trust-out", default="photometric_stereo_trust.png",
+                        help="PNG of the fit's per-pixel report (trusted, ambiguous, misfit, unsolved) and its "
+                             "angular uncertainty; '' to skip")
     parser.add_argument("--error-max", type=float, default=5.0,
                         help="degrees at the top of the error colour bar; larger errors show its top colour")
     args = parser.parse_args()
     if not args.error_max > 0:
         parser.error(f"--error-max: expected a positive number of degrees, got {args.error_max}")
     plt = None
-    if args.out or args.error_out:
+    if args.out or args.error_out or args.trust_out:
         try:  # before the fit, so that a missing extra costs no work
             import matplotlib
 
@@ -53,7 +59,7 @@ def main() -> None:
             import matplotlib.pyplot as plt
         except ImportError:
             sys.exit("photometric_stereo.py: the figures need matplotlib, the [fit] extra: "
-                     "pip install 'torchphong[fit]' (or --out '' --error-out '')")
+                     "pip install 'torchphong[fit]' (or --out '' --error-out '' --trust-out '')")
 
     g = sphere_gbuffer(args.size, args.size, centers=((-0.45, 0.1, -3.2), (0.5, -0.2, -3.6)), radii=(0.75, 0.8))
     k = args.lights
@@ -79,6 +85,10 @@ def main() -> None:
     print(f"{fit}; {int(fit.solved.sum())} pixels solved; notes: {fit.notes or 'none'}; {fit.message}")
     print(f"mean angular error: Lambertian {lam:.3f} deg, Phong refinement {pho:.3f} deg "
           f"(k_s {fit.material.specular.flatten().tolist()}, alpha {float(fit.material.shininess):.2f})")
+    trusted = fit.trusted & fit.solved
+    trusted_error = angular_error(fit.normal, g.normal, trusted) if bool(trusted.any()) else float("nan")
+    print(f"trusted: {int(trusted.sum())} of {int(fit.solved.sum())} solved pixels (mean error {trusted_error:.3f} "
+          f"deg); ambiguous {int(fit.ambiguous.sum())}, misfit {int(fit.misfit.sum())}; noise {fit.noise:.2g}")
     mask = g.mask[0, 0].numpy()
     optimizer = {"lm": "Levenberg-Marquardt", "lbfgs": "L-BFGS", "adam": "Adam"}[args.optimizer]
     if args.out:
@@ -108,6 +118,44 @@ def main() -> None:
         fig.suptitle(f"angle to the true normal: 0 (black) to {args.error_max:g} degrees, "
                      f"{args.error_max:g} or more the top colour; grey: background", fontsize=9)
         _save(fig, plt, args.error_out)
+    if args.trust_out:
+        _trust_figure(plt, fit, mask, args.size, args.trust_out)
+
+
+# The classes of the report's picture, in the order a pixel is sorted into them, with their colours.
+_CLASSES = (("unsolved (< 3 lit)", (0.55, 0.55, 0.55)), ("misfit", (0.85, 0.2, 0.15)),
+            ("ambiguous", (0.95, 0.7, 0.1)), ("not trusted", (0.35, 0.45, 0.85)), ("trusted", (0.2, 0.7, 0.3)))
+
+
+def _trust_figure(plt, fit, mask, size: int, path: str) -> None:
+    """The per-pixel report: each pixel's class, and its angular standard deviation."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    solved = fit.solved[0, 0].numpy()
+    classes = np.full(mask.shape, -1)
+    classes[mask & ~solved] = 0
+    classes[solved] = 3
+    classes[solved & fit.ambiguous[0, 0].numpy()] = 2
+    classes[solved & fit.misfit[0, 0].numpy()] = 1
+    classes[fit.trusted[0, 0].numpy()] = 4
+    fig, axes = _figure(plt, 2, size, bar=True)
+    cmap = ListedColormap([c for _, c in _CLASSES]).with_extremes(bad=(1.0, 1.0, 1.0))
+    axes[0].imshow(np.ma.masked_where(classes < 0, classes), cmap=cmap, vmin=-0.5, vmax=len(_CLASSES) - 0.5,
+                   interpolation="nearest")
+    axes[0].set_title(f"per-pixel report: {int(fit.trusted.sum())} trusted of {int(solved.sum())} solved", fontsize=9)
+    axes[0].legend(handles=[Patch(color=c, label=n) for n, c in _CLASSES], loc="lower left", fontsize=7,
+                   framealpha=0.85)
+    sigma = fit.angle_sigma[0, 0].numpy()
+    shown = axes[1].imshow(np.ma.masked_where(~solved, sigma), cmap=plt.get_cmap("viridis").with_extremes(
+        bad=(1.0, 1.0, 1.0)), vmin=0.0, vmax=max(2.0, float(np.nanpercentile(sigma[solved], 95)) if solved.any()
+                                                else 2.0), interpolation="nearest")
+    axes[1].set_title("angular standard deviation (angle_sigma)", fontsize=9)
+    bar = fig.colorbar(shown, ax=list(axes), fraction=0.04, pad=0.02, extend="max")
+    bar.set_label("degrees", fontsize=9)
+    bar.ax.tick_params(labelsize=7)
+    fig.suptitle(f"which normals to rely on (noise {fit.noise:.2g} per value); white: background", fontsize=9)
+    _save(fig, plt, path)
 
 
 def _figure(plt, panels: int, size: int, bar: bool = False):
