@@ -6,17 +6,30 @@ callback that checks the errors every iteration; iteration 0 is the closed-form 
 wall-clock seconds of the whole fit over ``--repeats`` runs without callback, after one warm-up run.
 
     python benchmarks/bench_fit.py [--size 128] [--repeats 3] [--out benchmarks/results] [--only normals]
+    python benchmarks/bench_fit.py --only surfaces [--size 96] [--threads 2]
+    python benchmarks/bench_fit.py --only stereo-time --before WORKTREE [--repeats 3]
 
 Writes ``fit.md`` and ``fit.json`` to ``--out``. The section "Normals: optimizers" (issue 12: random lights,
 each optimizer of ``recover_normals`` timed on 1 thread and on the default threads, accuracy beside the starts,
 noise-free and sigma 0.01, 2 light seeds; and the seconds of ``torchphong fit`` on its default scene) is
 appended; ``--only normals`` runs that section alone and replaces it in an existing ``fit.md``.
+
+``--only surfaces``: ``recover_normals`` (defaults) on the surfaces of tests/stereo_surfaces.py (a tilted torus,
+the bumpy field ``z = 0.1 sin(5x) cos(4y)``, a sphere with a ``k_d`` texture) under K = 4, 6, 8 and 12 random
+directional lights (3 light seeds, alpha 10, 50 and 200), noise 0 and 0.01: mean, p99, max and the fraction over 5
+degrees beside the Lambertian least squares given the true lit set, the trusted pixels' share and errors, and the
+seconds. Writes ``fit_surfaces.md`` and ``fit_surfaces.json``.
+
+``--only stereo-time``: the seconds of ``recover_normals`` at 128x128, K = 8 (the textured sphere, noise 0 and
+0.01), one thread, for this checkout and for ``--before`` (a git worktree of an earlier revision), each run in
+its own process, the two interleaved, medians of ``--repeats``. Appends to ``fit_surfaces.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -43,6 +56,7 @@ from fitting_cases import (  # noqa: E402  (the tests' scene builders: one defin
     stereo_scene,
     three_spheres,
 )
+from stereo_surfaces import SURFACES, lambertian_baseline, lit_count, stereo_case  # noqa: E402
 
 
 def k_errors(material, truth) -> tuple[float, float]:
@@ -228,6 +242,107 @@ def normal_optimizer_section(size: int, seeds=(0, 1), optimizers=("lm", "lbfgs",
     return lines
 
 
+SURFACE_ALPHAS = ((0, 10.0), (1, 50.0), (2, 200.0))  # (light seed, alpha)
+
+
+def surface_section(size: int, threads: int) -> tuple[list[str], list[dict]]:
+    """The table of ``--only surfaces`` and its rows."""
+    torch.set_num_threads(threads)
+    rows = []
+    for name in SURFACES:
+        for k in (4, 6, 8, 12):
+            for noise in (0.0, 0.01):
+                for seed, alpha in SURFACE_ALPHAS:
+                    case = stereo_case(name, size, k, seed, noise, alpha)
+                    start = time.perf_counter()
+                    r = tp.fit.recover_normals(case.images, case.lights, case.view, mask=case.mask, progress=False)
+                    seconds = time.perf_counter() - start
+                    err = torch.rad2deg(torch.acos((r.normal * case.normal).sum(1).clamp(-1, 1)))
+                    base = torch.rad2deg(torch.acos((lambertian_baseline(case) * case.normal).sum(1).clamp(-1, 1)))
+                    lit3 = (lit_count(case) >= 3)[:, 0] & r.solved[:, 0]
+                    lit4 = (lit_count(case) >= 4)[:, 0] & r.solved[:, 0]
+                    trusted = r.trusted[:, 0] & lit3
+                    e, b, t = err[lit3].double(), base[lit3].double(), err[trusted].double()
+                    rows.append({
+                        "surface": name, "k": k, "noise": noise, "light_seed": seed, "alpha": alpha,
+                        "status": r.status, "seconds": seconds, "pixels": int(lit3.sum()),
+                        "mean": float(e.mean()), "p99": float(torch.quantile(e, 0.99)), "max": float(e.max()),
+                        "over5": float((e > 5).double().mean()),
+                        "max_not_ambiguous": float(err[lit3 & ~r.ambiguous[:, 0]].max()),
+                        "base_mean": float(b.mean()), "base_p99": float(torch.quantile(b, 0.99)),
+                        "base_max": float(b.max()), "base_over5": float((b > 5).double().mean()),
+                        "trusted_of_lit4": float((r.trusted[:, 0] & lit4).sum() / lit4.sum().clamp_min(1)),
+                        "ambiguous_of_lit4": float((r.ambiguous[:, 0] & lit4).sum() / lit4.sum().clamp_min(1)),
+                        "trusted_p99": float(torch.quantile(t, 0.99)) if t.numel() else math.nan,
+                        "trusted_max": float(t.max()) if t.numel() else math.nan,
+                        "alpha_fit": float(r.material.shininess.flatten()[0]),
+                    })
+                    print(rows[-1], flush=True)
+    lines = [SURFACES_HEADER, "",
+             f"{size}x{size}, `recover_normals` defaults, {threads} threads. Angular errors in degrees over the "
+             "pixels lit by 3 lights or more (true normals); 'Lambertian' is the least squares given the true lit "
+             "set (highlights read as diffuse light). 'trusted' is the share of the pixels lit by 4 or more that "
+             "the fit marks trusted, then the p99 and max error over the trusted pixels; 'amb.' the share marked "
+             "ambiguous. Targets: noise-free, max under 1 degree except ambiguous pixels; noise 0.01 at K = 8, "
+             "trusted p99 under 5, none over 10, trusted at least 95 %.", "",
+             "| surface | K | noise | alpha | status | s | mean / p99 / max | > 5 deg | Lambertian mean / p99 / max "
+             "| trusted | trusted p99 / max | amb. | max not amb. |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['surface']} | {r['k']} | {r['noise']:g} | {r['alpha']:g} | {r['status']} | "
+                     f"{r['seconds']:.1f} | {r['mean']:.3f} / {r['p99']:.2f} / {r['max']:.2f} | "
+                     f"{100 * r['over5']:.2f} % | {r['base_mean']:.2f} / {r['base_p99']:.1f} / {r['base_max']:.1f} | "
+                     f"{100 * r['trusted_of_lit4']:.1f} % | {r['trusted_p99']:.2f} / {r['trusted_max']:.2f} | "
+                     f"{100 * r['ambiguous_of_lit4']:.2f} % | {r['max_not_ambiguous']:.2f} |")
+    return lines, rows
+
+
+_TIMING_SNIPPET = """
+import sys, time, torch
+sys.path.insert(0, {tests!r})
+import torchphong as tp
+from stereo_surfaces import stereo_case
+torch.set_num_threads(1)
+case = stereo_case("textured-sphere", 128, 8, 5, {noise}, 50.0)
+start = time.perf_counter()
+r = tp.fit.recover_normals(case.images, case.lights, case.view, mask=case.mask, progress=False)
+print(time.perf_counter() - start)
+"""
+
+
+def stereo_time_section(before: Path, repeats: int) -> list[str]:
+    """Seconds of recover_normals, this checkout against ``before``, side by side (``--only stereo-time``)."""
+    here = Path(__file__).resolve().parents[1]
+    tests = str(here / "tests")
+    revisions = {"before": before.resolve(), "now": here}
+    lines = [STEREO_TIME_HEADER, "", machine_line(), "",
+             f"`recover_normals` defaults at 128x128 (the textured sphere, 12 900 pixels), K = 8, alpha 50, one "
+             f"thread; each run its own process, the two revisions interleaved, median of {repeats} (`before`: "
+             f"{_revision(revisions['before'])}, `now`: {_revision(here)}).", "",
+             "| noise | before, s | now, s | now / before |", "|---|---|---|---|"]
+    for noise in (0.0, 0.01):
+        times: dict[str, list[float]] = {"before": [], "now": []}
+        for _ in range(repeats):
+            for label, root in revisions.items():
+                env = {**os.environ, "PYTHONPATH": str(root)}
+                out = subprocess.run([sys.executable, "-c", _TIMING_SNIPPET.format(tests=tests, noise=noise)],
+                                     env=env, capture_output=True, text=True, check=True).stdout
+                times[label].append(float(out.strip().splitlines()[-1]))
+        b, n = statistics.median(times["before"]), statistics.median(times["now"])
+        lines.append(f"| {noise:g} | {b:.2f} | {n:.2f} | {n / b:.2f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def _revision(root: Path) -> str:
+    out = subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%h"], capture_output=True, text=True)
+    return out.stdout.strip() or str(root)
+
+
+SURFACES_HEADER = "# recover_normals on new surfaces (bench_fit.py --only surfaces)"
+STEREO_TIME_HEADER = "## Time against the revision before (bench_fit.py --only stereo-time)"
+
+
 def machine_line() -> str:
     load = os.getloadavg()
     return (f"Machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__} (default "
@@ -241,9 +356,29 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
-    parser.add_argument("--only", choices=("normals",), default=None)
+    parser.add_argument("--only", choices=("normals", "surfaces", "stereo-time"), default=None)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--before", type=Path, default=None, help="a worktree of the revision to time against")
     args = parser.parse_args()
     out = Path(args.out)
+    if args.only == "surfaces":
+        lines, rows = surface_section(args.size, args.threads)
+        path = out / "fit_surfaces.md"
+        old = path.read_text() if path.exists() else ""
+        timing = old[old.index(STEREO_TIME_HEADER):] if STEREO_TIME_HEADER in old else ""
+        text = "\n".join([lines[0], "", machine_line()] + lines[1:]) + "\n"
+        path.write_text(text + ("\n" + timing if timing else ""))
+        (out / "fit_surfaces.json").write_text(json.dumps({"machine": machine_line(), "rows": rows}, indent=2))
+        return
+    if args.only == "stereo-time":
+        if args.before is None:
+            parser.error("--only stereo-time needs --before WORKTREE")
+        lines = stereo_time_section(args.before, args.repeats)
+        path = out / "fit_surfaces.md"
+        old = path.read_text() if path.exists() else ""
+        old = old.split(STEREO_TIME_HEADER)[0].rstrip()
+        path.write_text((old + "\n\n" if old else "") + "\n".join(lines) + "\n")
+        return
     if args.only == "normals":
         header = machine_line()
         section = normal_optimizer_section(args.size)
