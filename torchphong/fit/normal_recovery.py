@@ -2,12 +2,14 @@ r"""Normal recovery: photometric stereo with the Phong model.
 
 ``K >= 3`` images of one view, image ``k`` lit by directional light ``k`` alone. First the classic Lambertian
 least-squares solve per pixel (Woodham 1980): :math:`I_k / i_k = \rho\, \hat L_k \cdot \hat N` on the lit
-observations; then the full Phong model is fitted through :func:`torchphong.shade` (per-pixel normal and
-:math:`k_d`, one :math:`k_s` and :math:`\alpha` per view), so that specular highlights, which the
-Lambertian solve reads as extra diffuse light and turns the normals toward, are explained instead. The
-refinement starts from a highlight-trimmed Lambertian solve, polished jointly, with the pixels left far from
-their data restarted from other candidates (see :func:`recover_normals`, ``polish``); by default it is a
-batched Levenberg-Marquardt (the pixels' normals and k_d with the views' k_s and alpha, one step for all).
+observations; then the full Phong model is fitted through :func:`torchphong.shade_terms` (per-pixel normal and
+:math:`k_d`, one :math:`k_s` and :math:`\alpha` per view), so that specular highlights, which the Lambertian
+solve reads as extra diffuse light and turns the normals toward, are explained instead. The refinement starts
+from a global screen of every pixel's normal over the visible hemisphere (:mod:`.normal_screen`), under the
+views' alpha and ``k_s`` from a 1-D screen over log alpha, and ends with the same screen as a check: a pixel
+left in a worse basin than a screened direction is restarted from it. Each pixel's trust is reported
+(:mod:`.normal_trust`). By default the refinement is a batched Levenberg-Marquardt (the pixels' normals and k_d
+with the views' k_s and alpha, one step for all).
 """
 
 from __future__ import annotations
