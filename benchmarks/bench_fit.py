@@ -316,7 +316,7 @@ def stereo_time_section(before: Path, repeats: int) -> list[str]:
     tests = str(here / "tests")
     revisions = {"before": before.resolve(), "now": here}
     lines = [STEREO_TIME_HEADER, "", machine_line(), "",
-             f"`recover_normals` defaults at 128x128 (the textured sphere, 12 900 pixels), K = 8, alpha 50, one "
+             f"`recover_normals` defaults at 128x128 (the textured sphere, 9388 pixels), K = 8, alpha 50, one "
              f"thread; each run its own process, the two revisions interleaved, median of {repeats} (`before`: "
              f"{_revision(revisions['before'])}, `now`: {_revision(here)}).", "",
              "| noise | before, s | now, s | now / before |", "|---|---|---|---|"]
