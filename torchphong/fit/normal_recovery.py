@@ -500,7 +500,7 @@ def _screen_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dic
         s_views, s_obs = sample.problem(views, obs)
         data = pixel_data(views, obs, sample)
         coarse = hemisphere(_ALPHA_SCREEN_DEGREES, view)
-        start_ks, start_alpha = view_constants(theta, views)
+        start_ks, start_alpha = view_constants(theta)
         lo, hi = math.log(alpha_range[0]), math.log(alpha_range[1])
         grid = [start_alpha] + [torch.full_like(start_alpha, math.exp(a))
                                 for a in torch.linspace(lo, hi, _ALPHA_GRID).tolist()]
@@ -534,10 +534,10 @@ def _screen_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dic
 
 def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tensor], iterations: int,
                          noise: float | None = None,
-                         adopt_below: float = 0.0) -> tuple[Tensor, Tensor, Tensor, ScreenCheck, float]:
+                         adopt_below_variances: float = 0.0) -> tuple[Tensor, Tensor, Tensor, ScreenCheck, float]:
     """Screen every pixel again under the views' ``k_s`` and alpha of ``theta``, polish the screen's directions
     wherever they could hold a lower basin, and keep whichever is lowest (a polished one only when lower than the
-    pixel's own cost by more than ``adopt_below``).
+    pixel's own cost by more than ``adopt_below_variances`` noise variances).
 
     Polished (``iterations`` of :func:`pixel_levenberg_marquardt`, all side by side): the screen's best direction
     where its cost is below the pixel's own (the refinement stopped short, at a kink of the model, or another
@@ -554,10 +554,11 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
     k = obs.k_images
     view = views.shade_kw["view_direction"][::k]
     with torch.no_grad():
-        ks, alpha = view_constants(theta, views)
+        ks, alpha = view_constants(theta)
         normal = safe_normalize(theta["normal"].double(), dim=1)
         normal, cost, kd = pixel_levenberg_marquardt(PixelModel(views, obs, theta, 1), normal, 0)
         variance = noise_variance(cost, obs, noise)
+        start_cost, adopt_below = cost, adopt_below_variances * variance
         # Suspicious: a cost the noise does not explain, and a residual above 0.1 % of the pixel's signal (below
         # that it is the views' k_s and alpha a little off, not a wrong basin); the worst _SUSPECTS of a view.
         signal = obs.sync((obs.target.double() ** 2 * obs.weight).unflatten(0, (pixels.shape[0], k)).sum((1, 2)))
@@ -570,7 +571,8 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
         everything = Strip.of(pixels)
         fine = hemisphere(_SCREEN_DEGREES, view)
         reference = everything.pack(normal)[:, :, 0].permute(0, 2, 1)  # (B, P, 3)
-        found = screen(pixel_data(views, obs, everything), candidate_terms(views, fine, alpha), ks, fine, obs.sync,
+        terms = candidate_terms(views, fine, alpha)
+        found = screen(pixel_data(views, obs, everything), terms, ks, fine, obs.sync,
                        _SEPARATION_DEGREES, reference, far_count=_FAR_BASINS,
                        around=neighbours(_SCREEN_DEGREES, fine.device))
         own = everything.pack(cost[:, None])[:, 0, 0]
@@ -595,9 +597,8 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
         # of its observations in turn, that one observation's miss no longer hides the basin: the best direction
         # of each such screen is polished too, on all observations.
         if bool(obs.sync(flagged.any().to(torch.int64))):
-            few = Strip.of(everything.unpack(flagged[:, None].double(), torch.zeros_like(cost[:, None]))[:, 0] > 0)
+            few = Strip.of(suspicious)
             few_data = pixel_data(views, obs, few)
-            terms = candidate_terms(views, fine, alpha)
             few_reference = few.pack(normal)[:, :, 0].permute(0, 2, 1)
             # And once on a finer grid, its best directions other than the pixel's own (beyond a small
             # separation: a narrow basin can lie a few degrees from a wrong one).
@@ -649,13 +650,12 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
                 cost = torch.where(lower, c_j, cost)
             # Where a far basin became the answer, the pixel's first normal is the alternative now.
             moved = (normal * start_normal).sum(1) < math.cos(math.radians(_SEPARATION_DEGREES / 2))
-            far_cost = torch.where(moved, torch.where(moved, own_cost_image(everything, own, cost), far_cost),
-                                   far_cost)
+            far_cost = torch.where(moved, start_cost, far_cost)
             far_normal = torch.where(moved[:, None], start_normal, far_normal)
         grid_best = everything.unpack(found.best_cost[:, None], torch.full_like(zero, math.inf))[:, 0]
         normal = torch.where(obs.pixels, normal, 0.0)
     polished = torch.isfinite(far_cost)
-    return normal, kd, cost, ScreenCheck(grid_best, far_normal, far_cost, polished), variance
+    return normal, kd, cost, ScreenCheck(grid_best, far_normal, far_cost, polished, start_cost), variance
 
 
 def _without_observation(data, j: int, sync):
@@ -667,11 +667,6 @@ def _without_observation(data, j: int, sync):
     return data._replace(y=y, u1=u1, u2=u2, y2=data.y2 - sync(data.raw2[:, j]))
 
 
-def own_cost_image(strip: Strip, own: Tensor, like: Tensor) -> Tensor:
-    """The strip's ``own`` costs ``(B, P)`` as a ``(B, H, W)`` image (``inf`` elsewhere)."""
-    return strip.unpack(own[:, None], torch.full_like(like[:, None], math.inf))[:, 0]
-
-
 class ScreenCheck(NamedTuple):
     """What :func:`_restart_from_screen` saw, per pixel ``(B, H, W)``: the screen's best cost, and the polished
     direction farther than ``_SEPARATION_DEGREES`` from the pixel's normal (``(B, 3, H, W)``), its cost (``inf``
@@ -681,6 +676,7 @@ class ScreenCheck(NamedTuple):
     far_normal: Tensor
     far_cost: Tensor
     polished: Tensor
+    start_cost: Tensor  # each pixel's own cost before the restart
 
 
 def _spread(pixels: Tensor, most: int) -> Tensor:
@@ -737,12 +733,10 @@ def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: 
     dtype = obs.target.dtype
     with torch.no_grad():
         for check_round in range(2):
-            own = safe_normalize(final["normal"].double(), dim=1)
-            _, cost, _ = PixelModel(views, obs, final, 1)(own)
-            tau = AMBIGUITY_CHI2 * noise_variance(cost, obs, noise)
-            normal, kd, new_cost, check, variance = _restart_from_screen(views, obs, final, iterations, noise,
-                                                                         adopt_below=tau if restart else math.inf)
-            stuck = obs.pixels[:, 0] & (new_cost < cost - tau)
+            normal, kd, new_cost, check, variance = _restart_from_screen(
+                views, obs, final, iterations, noise, adopt_below_variances=AMBIGUITY_CHI2 if restart else math.inf)
+            cost = check.start_cost
+            stuck = obs.pixels[:, 0] & (new_cost < cost - AMBIGUITY_CHI2 * variance)
             count = int(obs.sync(stuck.sum()))
             if count:
                 final = {**final,

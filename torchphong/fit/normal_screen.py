@@ -228,7 +228,6 @@ def _products(left: Tensor, right: Tensor, sync) -> Tensor:
 def _cost_held_specular(data: PixelData, diffuse: Tensor, spec: Tensor, specular: Tensor, sl: slice,
                         sync) -> Tensor:
     """``(B, P, D)`` the cost of pixels ``sl`` at their best ``k_d``, ``k_s`` ``(B, 3)`` held."""
-    b, k = diffuse.shape[:2]
     ks = specular.double()[:, None, :, None]  # (B, 1, 3, 1)
     y, u2 = data.y[..., sl], data.u2[..., sl]
     # Per channel q_c = sum_k w v (y - v k_s S) D and b_c = sum_k w v^2 D^2 (k_d's normal equation), and the part
@@ -277,6 +276,6 @@ def _cost_free_specular(data: PixelData, diffuse: Tensor, spec: Tensor, sl: slic
     return cost
 
 
-def view_constants(theta: dict[str, Tensor], views: Views) -> tuple[Tensor, Tensor]:
+def view_constants(theta: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
     """``(k_s (B, 3), alpha (B,))`` float64 of the parameters, one row per view."""
     return to_positive(theta["specular"]).double(), to_alpha(theta["shininess"]).double()[:, 0]
