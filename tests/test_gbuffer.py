@@ -348,6 +348,23 @@ class TestFromMesh:
             ref = torch.tensor(blocks[by, bx] / 255.0, dtype=torch.float64)  # 0 and 1 are sRGB fixed points
             torch.testing.assert_close(kd[:, row, col], ref, rtol=0, atol=1e-12)
 
+    @pytest.mark.parametrize("factor", [(0.5, 0.25, 1.0), (0.2, 0.6, 0.9)])
+    def test_gltf_base_colour_factor_is_linear(self, factor, tmp_path):
+        """glTF's ``baseColorFactor`` is linear (its textures are sRGB): k_d = the material's k_d x the factor, as
+        trimesh stores it (8 bits), with no sRGB decoding; the same survives a .glb file."""
+        from trimesh.visual.material import PBRMaterial
+
+        box = trimesh.creation.box()
+        box.visual = trimesh.visual.TextureVisuals(material=PBRMaterial(baseColorFactor=[*factor, 1.0]))
+        cam = look_at((0.0, 0.0, 5.0), height=16, width=16, dtype=torch.float64)
+        ref = torch.tensor([round(255 * c) / 255 for c in factor], dtype=torch.float64) * 0.8
+        g = from_mesh(box, cam, materials=tp.Material(0.1, 0.8, 0.0, 1.0), dtype=torch.float64)
+        torch.testing.assert_close(g.material.diffuse[0, :, 8, 8], ref, rtol=0, atol=1e-12)
+        box.export(tmp_path / "box.glb")
+        g = from_mesh(load_meshes([tmp_path / "box.glb"]), cam, materials=tp.Material(0.1, 0.8, 0.0, 1.0),
+                      dtype=torch.float64)
+        torch.testing.assert_close(g.material.diffuse[0, :, 8, 8], ref, rtol=0, atol=1e-12)
+
     def test_scenes_per_camera(self):
         cam = look_at(torch.tensor([[0.0, 0.0, 4.0], [0.0, 0.0, 4.0]]), height=12, width=12)
         g = from_mesh([[trimesh.creation.icosphere(1)], [trimesh.creation.box(extents=(0.6, 0.6, 0.6))]], cam)

@@ -179,7 +179,11 @@ class _Colour:
                 self.faces = np.asarray(mesh.faces)
             elif mat is not None:
                 self.kind = "constant"
-                self.value = _srgb_to_linear(np.asarray(mat.main_color[:3], dtype=np.float64)[None] / 255.0)
+                factor = getattr(mat, "baseColorFactor", None)
+                colour = np.asarray((mat.main_color if factor is None else factor)[:3], dtype=np.float64)[None] / 255.0
+                # glTF defines baseColorFactor as linear (only its textures are sRGB); other materials' colours, like
+                # vertex colours, are 8-bit sRGB
+                self.value = colour if factor is not None else _srgb_to_linear(colour)
         elif kind == "vertex":
             self.kind = "vertex"
             self.value = _srgb_to_linear(np.asarray(vis.vertex_colors[:, :3], dtype=np.float64) / 255.0)
