@@ -6,7 +6,12 @@ lights. Each stage's time is printed, and a stage that runs over a second shows 
 shows Phong, Blinn-Phong and the fast approximation side by side with a difference image (labelled columns, a
 colour-mapped difference and a colour bar with its scale; ``--plain`` for the bare panels). ``--save-gbuffer
 FILE.npz`` writes the scene as the ONNX graph's inputs for ``export/run_numpy.py``; with ``--shadows`` also the
-visibility, as ``light_visibility``, the input of a graph exported with ``--visibility``.
+visibility, as ``light_visibility``, the input of a graph exported with ``--visibility``; and the material id of
+each pixel, as ``material_id`` (an extra array that the graph does not read).
+
+``--scene FILE`` renders a scene file (JSON: lights, cameras, materials, ambient light, model and meshes; see
+docs/scene-file.md); ``--save-scene FILE`` writes the scene rendered as one, so that ``--scene`` renders the
+same picture again.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import warnings
 from collections.abc import Sequence
@@ -22,13 +28,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..camera import camera_position, look_at
+from ..camera import camera_position, camera_size, look_at
 from ..color import annotate_grid, colormap, difference_image, image_grid, save_png, to_srgb
-from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, GBuffer, available_backends, from_mesh, load_meshes, visibility
+from ..gbuffer import BACKENDS, DEFAULT_MATERIAL, GBuffer, available_backends, from_mesh, visibility
 from ..lights import Lights
 from ..material import Material
 from ..onnx.feed import inputs, save_inputs
-from ..scene import DEFAULT_EYE, DEFAULT_FOV, DEFAULT_TARGET, default_lights, default_materials, default_meshes
+from ..scene import (
+    DEFAULT_EYE,
+    DEFAULT_FOV,
+    DEFAULT_TARGET,
+    SceneDescription,
+    default_lights,
+    default_materials,
+    default_meshes,
+)
+from ..scene import load as load_scene
+from ..scene import save as save_scene
 from ..shading import MODELS
 from ._output import (
     cast_bytes_per_pixel,
@@ -40,8 +56,10 @@ from ._output import (
     stage,
 )
 
-# The image size when --size is not given, (H, W).
+# The image size when --size is not given (and no --scene camera gives one), (H, W).
 DEFAULT_SIZE = (256, 384)
+DEFAULT_UP = (0.0, 1.0, 0.0)
+DEFAULT_AMBIENT_LIGHT = "0.1,0.1,0.12"
 
 _EPILOG = """\
 light SPEC is KIND:X,Y,Z[:R,G,B]: a point or spot light at X,Y,Z (a spot aims at the camera target) or a
@@ -52,6 +70,14 @@ examples:
   torchphong render bunny.obj --out bunny.png --size 512 512 --model blinn-phong
   torchphong render a.glb b.ply --light point:2,3,4:1,0.8,0.6 --light directional:-1,1,1:0.2,0.3,0.5
   torchphong render --compare --views 4               an orbit, three models and |phong - phong-fast|
+  torchphong render --save-scene s.json               the scene rendered, as a scene file
+  torchphong render --scene s.json --model blinn-phong  the file's scene, another model
+
+with --scene, an option given on the command line wins over the file: MESH arguments over "meshes"; any of
+--eye, --target, --up, --fov, --focal, --views over the file's camera(s) (the camera then comes from these
+options alone, as without --scene); --size rescales the file's camera to that size; --light or --lights over
+"lights"; --ambient-light over "ambient_light"; --model over "model"; --diffuse, --specular, --ambient and
+--shininess replace that field of every material of the file.
 """
 
 
@@ -61,24 +87,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("meshes", nargs="*", metavar="MESH", help="mesh files trimesh reads (OBJ, PLY, GLB, STL, ...); "
                    "none: the default scene")
     p.add_argument("--out", default="torchphong-render.png", help="PNG file to write (default: %(default)s)")
-    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
-                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
+                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]}); with "
+                        "--scene, the size of the file's camera, which a --size given rescales")
+    sc = p.add_argument_group("scene file (JSON; options given on the command line win over it, see below)")
+    sc.add_argument("--scene", metavar="FILE", help="take lights, camera(s), materials, ambient light, model and "
+                    "meshes from a scene file (torchphong.scene.load)")
+    sc.add_argument("--save-scene", metavar="FILE", help="also write the scene rendered (lights, the cameras used, "
+                    "materials, ambient light, model, meshes) as a scene file, which --scene renders the same")
     cam = p.add_argument_group("camera (default: framing the meshes from the front, slightly above)")
     cam.add_argument("--eye", type=float, nargs=3, metavar=("X", "Y", "Z"), help="camera centre, world frame")
     cam.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="point looked at")
-    cam.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),
+    cam.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"),
                      help="world direction that is up in the picture, not parallel to the view (default: 0 1 0)")
-    cam.add_argument("--fov", type=float, default=DEFAULT_FOV, help="vertical field of view, degrees")
+    cam.add_argument("--fov", type=float, help=f"vertical field of view, degrees (default: {DEFAULT_FOV:g})")
     cam.add_argument("--focal", type=float, help="focal length in pixels (instead of --fov)")
-    cam.add_argument("--views", type=int, default=1, help="N cameras orbiting the target, one batch")
+    cam.add_argument("--views", type=int, help="N cameras orbiting the target, one batch (default: 1)")
     lit = p.add_argument_group("lights (default: a warm point, a cool directional and a green spot light)")
     lit.add_argument("--light", action="append", default=[], metavar="SPEC", help="KIND:X,Y,Z[:R,G,B]; repeatable")
     lit.add_argument("--lights", type=int, metavar="N", help="N lights of --light-kind on a ring above the scene")
     lit.add_argument("--light-kind", choices=("point", "directional", "spot"), default="point",
                      help="kind of the --lights ring (default: %(default)s)")
     lit.add_argument("--light-color", default="1,1,1", metavar="R,G,B", help="colour of the --lights ring")
-    lit.add_argument("--ambient-light", default="0.1,0.1,0.12", metavar="R,G,B",
-                     help="global ambient intensity, linear (default: %(default)s)")
+    lit.add_argument("--ambient-light", metavar="R,G,B",
+                     help=f"global ambient intensity, linear (default: {DEFAULT_AMBIENT_LIGHT})")
     mat = p.add_argument_group("material (applies to every mesh; default: the mesh colours, or the scene's)")
     mat.add_argument("--diffuse", metavar="R,G,B", help="k_d, one value or three")
     mat.add_argument("--specular", metavar="R,G,B", help="k_s")
@@ -89,8 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          help="flat face normals (default: smooth, sharp at edges over 30 degrees)")
     normals.add_argument("--smooth", action="store_const", const="smooth", dest="normals",
                          help="smooth vertex normals everywhere, as stored in the mesh")
-    p.add_argument("--model", choices=MODELS, default="phong",
-                   help="reflection model; phong-fast is the squaring approximation (default: %(default)s)")
+    p.add_argument("--model", choices=MODELS,
+                   help="reflection model; phong-fast is the squaring approximation (default: phong)")
     p.add_argument("--compare", action="store_true", help="phong, blinn-phong, phong-fast and |phong - phong-fast|")
     p.add_argument("--diff-gain", default="auto", metavar="GAIN",
                    help="the --compare difference image shows GAIN x |phong - phong-fast| in sRGB, clamped to 1; "
@@ -112,7 +144,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also write the G-buffer, materials, camera and lights as the ONNX graph's 18 inputs "
                         "(one array each), for export/run_numpy.py; background and two-sided shading are not "
                         "inputs: the graph writes 0 outside the mask. With --shadows also light_visibility "
-                        "(B, M, H, W), the 19th input of a graph exported with --visibility")
+                        "(B, M, H, W), the 19th input of a graph exported with --visibility; and material_id "
+                        "(B, 1, H, W) int64, the index of each pixel's mesh (-1 on background), which the graph "
+                        "does not read")
     p.add_argument("--quiet", action="store_true", help="no progress bars or timings")
     p.set_defaults(run=run)
 
@@ -232,18 +266,55 @@ _BYTES_PER_PIXEL = 400
 _COMPARE_BYTES_PER_PIXEL = 3 * 4 * 4  # --compare: three more images and a grid
 
 
-def _scene(args: argparse.Namespace, h: int, w: int, overrides: dict):
-    """The meshes to render, how to name them, their materials, the bounding sphere (centre, radius) and the
-    default camera (eye, target): the mesh files given, framed from the front, or the default scene."""
-    if not args.meshes:
-        materials = [Material(**{**{f: getattr(m, f) for f in ("ambient", "diffuse", "specular", "shininess")},
-                                 **overrides}) for m in default_materials()]
-        return (default_meshes(), "the default scene", materials, np.array(DEFAULT_TARGET), 1.6,
-                np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET))
-    meshes = _quietly(load_meshes, args.meshes)
-    base = DEFAULT_MATERIAL
-    materials = Material(**{**{f: getattr(base, f) for f in ("ambient", "diffuse", "specular", "shininess")},
-                            **overrides})
+@dataclasses.dataclass
+class _Meshes:
+    """What ``render`` casts rays at: the meshes (one per geometry), the index of the mesh source (a MESH file, or
+    a default-scene object: the material id) each geometry comes from, one material per geometry, and what a
+    scene file names them by (``"default"``, or the files)."""
+
+    meshes: list
+    source: list[int]
+    materials: list[Material]
+    source_materials: list[Material]
+    described: list[Path] | str
+    what: str
+
+
+def _with(material: Material, overrides: dict) -> Material:
+    return Material(**{**{f.name: getattr(material, f.name) for f in dataclasses.fields(material)}, **overrides})
+
+
+def _scene_meshes(args: argparse.Namespace, overrides: dict, scene: SceneDescription | None) -> _Meshes:
+    """The MESH files, else the --scene file's meshes, else the default scene; with the file's materials (when it
+    has them) or the defaults, ``overrides`` (--diffuse, ...) replacing their fields."""
+    from ..gbuffer.mesh import _load_groups
+
+    paths: list | str = list(args.meshes) if args.meshes else ("default" if scene is None else scene.meshes)
+    if not paths:
+        raise ValueError(f"--scene: {args.scene} has no meshes (\"meshes\": []): give MESH files, or write "
+                         "\"meshes\": \"default\" in the file for the built-in scene")
+    if paths == "default":
+        groups, what, base = [[m] for m in default_meshes()], "the default scene", default_materials()
+    else:
+        groups = _quietly(_load_groups, [str(p) for p in paths])
+        what, base = ", ".join(map(str, args.meshes or [Path(p).name for p in paths])), [DEFAULT_MATERIAL] * len(paths)
+    if scene is not None and scene.materials:
+        if len(scene.materials) not in (1, len(groups)):
+            raise ValueError(f"--scene: {args.scene}: materials: expected 1 (for every mesh) or {len(groups)} (one "
+                             f"per mesh), got {len(scene.materials)}")
+        base = scene.materials * (len(groups) if len(scene.materials) == 1 else 1)
+    per_source = [_with(m, overrides) for m in base]
+    source = [i for i, g in enumerate(groups) for _ in g]
+    described = "default" if paths == "default" else [Path(os.path.abspath(p)) for p in paths]
+    return _Meshes([m for g in groups for m in g], source, [per_source[i] for i in source], per_source, described,
+                   what)
+
+
+def _framing(args: argparse.Namespace, meshes: list, default_scene: bool, h: int, w: int):
+    """The bounding sphere (centre, radius) and the default camera (eye, target): the default scene's, or the
+    meshes framed from the front."""
+    if default_scene:
+        return np.array(DEFAULT_TARGET), 1.6, np.array(DEFAULT_EYE), np.array(DEFAULT_TARGET)
     # Framed by the faces from_mesh keeps: a dropped NaN or huge vertex must not move the camera.
     lo, hi = _usable_bounds(meshes)
     center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2) or 1.0
@@ -251,8 +322,32 @@ def _scene(args: argparse.Namespace, h: int, w: int, overrides: dict):
     focal = args.focal or 0.5 * h / math.tan(math.radians(args.fov) / 2)
     half_fov = math.atan(0.5 * min(h, w) / focal)
     direction = np.array([0.0, 0.35, 1.0]) / np.linalg.norm([0.0, 0.35, 1.0])
-    return (meshes, ", ".join(args.meshes), materials, center, radius,
-            center + direction * radius / math.tan(half_fov), center)
+    return center, radius, center + direction * radius / math.tan(half_fov), center
+
+
+def _read_scene(text: str) -> SceneDescription:
+    try:
+        return load_scene(text)
+    except (ValueError, OSError) as exc:  # the message names the file and the field already
+        raise ValueError(f"--scene: {exc}") from None
+
+
+def _resized(camera, h: int, w: int):
+    """``camera`` for an image of ``h x w`` pixels: the same view, its intrinsics scaled (pixel centres are
+    integers in kornia, so a principal point at ``c`` moves to ``(c + 0.5) * s - 0.5``)."""
+    from kornia.geometry.camera import PinholeCamera
+
+    old_h, old_w = camera_size(camera)
+    if (old_h, old_w) == (h, w):
+        return camera
+    k = camera.intrinsics.clone()
+    sx, sy = w / old_w, h / old_h
+    k[:, 0, :2] *= sx
+    k[:, 1, 1] *= sy
+    k[:, 0, 2] = (k[:, 0, 2] + 0.5) * sx - 0.5
+    k[:, 1, 2] = (k[:, 1, 2] + 0.5) * sy - 0.5
+    size = torch.full_like(camera.height, float(h)), torch.full_like(camera.width, float(w))
+    return PinholeCamera(k, camera.extrinsics, *size)
 
 
 def _gbuffer(meshes: list, camera, done, **kwargs) -> list[GBuffer]:
@@ -299,13 +394,30 @@ def _shadows(g: GBuffer, lights: Lights, meshes: list, done, backend: str) -> to
 
 
 def run(args: argparse.Namespace) -> int:
-    h, w = args.size
-    if h <= 0 or w <= 0:
-        raise ValueError(f"--size: expected a positive H W, got {h} {w}")
-    if args.views <= 0:
+    if args.size is not None and (args.size[0] <= 0 or args.size[1] <= 0):
+        raise ValueError(f"--size: expected a positive H W, got {args.size[0]} {args.size[1]}")
+    if args.views is not None and args.views <= 0:
         raise ValueError(f"--views: expected a positive count, got {args.views}")
     # Before any work: where the picture goes, the extra that casts rays, the device and the memory.
     out = check_output_file(args.out, "--out")
+    scene_out = check_output_file(args.save_scene, "--save-scene") if args.save_scene else None
+    if scene_out is not None and scene_out.suffix.lower() in (".gltf", ".glb"):
+        raise ValueError(f"--save-scene: scene files are written as torchphong-scene JSON, not glTF, got "
+                         f"{str(scene_out)!r}")
+    scene = _read_scene(args.scene) if args.scene else None
+    # The file's camera unless a camera option is given: those options make the camera together, as without --scene.
+    camera_options = (args.eye, args.target, args.up, args.fov, args.focal, args.views)
+    file_camera = scene.camera if scene is not None and all(o is None for o in camera_options) else None
+    if file_camera is not None:
+        h, w = args.size if args.size is not None else camera_size(file_camera)
+        file_camera = _resized(file_camera, h, w)
+        args.views = file_camera.batch_size
+    else:
+        h, w = args.size if args.size is not None else DEFAULT_SIZE
+        args.views = 1 if args.views is None else args.views
+    args.fov = DEFAULT_FOV if args.fov is None else args.fov
+    args.up = DEFAULT_UP if args.up is None else args.up
+    args.model = args.model if args.model is not None else (scene.model if scene is not None else "phong")
     require_mesh_extra("render")
     device = check_device(args.device)
     eye_arg, target_arg = _point(args.eye, "--eye"), _point(args.target, "--target")
@@ -323,22 +435,34 @@ def run(args: argparse.Namespace) -> int:
     args.diff_gain = _gain(args.diff_gain)
     save_gbuffer = check_output_file(args.save_gbuffer, "--save-gbuffer") if args.save_gbuffer else None
     background = _colour(args.background, "--background")
-    ambient_light = _colour(args.ambient_light, "--ambient-light")
+    if args.ambient_light is None and scene is not None:
+        ambient_light = scene.ambient_light.detach().to(torch.float32)
+    else:
+        ambient_light = _colour(args.ambient_light or DEFAULT_AMBIENT_LIGHT, "--ambient-light")
     overrides = _material_overrides(args)
     timings: list[tuple[str, float, str]] = []
     show = not args.quiet
 
     # Stage 1: the meshes, their materials, the cameras and the lights.
     with stage("load meshes", show=show) as done:
-        meshes, what, materials, center, radius, default_eye, default_target = _scene(args, h, w, overrides)
+        scene_meshes = _scene_meshes(args, overrides, scene)
+        meshes, what, materials = scene_meshes.meshes, scene_meshes.what, scene_meshes.materials
+        center, radius, default_eye, default_target = _framing(args, meshes, scene_meshes.described == "default",
+                                                               h, w)
         eye = eye_arg if eye_arg is not None else default_eye
         target = target_arg if target_arg is not None else default_target
-        _check_view(eye, target, up)
-        camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
-                         torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
-                         dtype=torch.float64)
-        lights = _lights(args, torch.tensor(center, dtype=torch.float32), radius,
-                         torch.tensor(target, dtype=torch.float32))
+        if file_camera is not None:
+            camera = file_camera
+        else:
+            _check_view(eye, target, up)
+            camera = look_at(torch.from_numpy(_orbit(eye, target, up, args.views)), torch.from_numpy(target),
+                             torch.from_numpy(up), height=h, width=w, fov_degrees=args.fov, focal=args.focal,
+                             dtype=torch.float64)
+        if scene is not None and not args.light and args.lights is None:
+            lights = scene.lights.detach().to(torch.float32)
+        else:
+            lights = _lights(args, torch.tensor(center, dtype=torch.float32), radius,
+                             torch.tensor(target, dtype=torch.float32))
         done.step()
     faces = sum(len(m.faces) for m in meshes)
     timings.append(("load meshes", done.seconds, f"{len(meshes)} meshes, {faces} faces"))
@@ -375,7 +499,8 @@ def run(args: argparse.Namespace) -> int:
             # With --shadows the visibility the picture was shaded with, under the graph's input name.
             graph_inputs = inputs(g, camera_position=eye_t, lights=lights, ambient_light=ambient_light.to(device),
                                   visibility=vis)
-            written = save_inputs(save_gbuffer, graph_inputs)
+            source = torch.tensor([*scene_meshes.source, -1], device=g.material_id.device)
+            written = save_inputs(save_gbuffer, graph_inputs, material_id=source[g.material_id])  # -1 stays -1
             done.step()
         timings.append(("G-buffer npz", done.seconds, str(written)))
 
@@ -387,6 +512,17 @@ def run(args: argparse.Namespace) -> int:
             raise OSError(f"--out: cannot write {str(out)!r}: {exc.strerror or exc}") from None
         done.step()
     timings.append(("write PNG", done.seconds, str(path)))
+    if scene_out is not None:
+        with stage("scene file", show=show) as done:
+            description = SceneDescription(lights=lights, materials=scene_meshes.source_materials,
+                                           ambient_light=ambient_light, camera=camera,
+                                           meshes=scene_meshes.described, model=args.model)
+            try:
+                written_scene = save_scene(scene_out, description)
+            except OSError as exc:  # checked before the work, but a disk can fill or a path be refused late
+                raise OSError(f"--save-scene: cannot write {str(scene_out)!r}: {exc.strerror or exc}") from None
+            done.step()
+        timings.append(("scene file", done.seconds, str(written_scene)))
 
     if show:
         print(f"torchphong render: {what}, {size_text(h, w)}, {args.views} view{'s' if args.views > 1 else ''}")

@@ -88,7 +88,7 @@ def inputs(
     spot); float and ``(3,)`` material values become ``(1, C, 1, 1)`` tensors (4-D ones are kept);
     ``emission=None`` becomes 0; a missing ``ambient_light`` 0 and a missing ``mask`` all foreground. Batch sizes
     of 1 (a ``(3,)`` camera, a light batch of 1) are expanded to ``B``, as the graph's shared axes require.
-    The result is checked against the interface (:mod:`torchphong.onnx.interface`).
+    The result is checked against the interface (``torchphong.onnx.interface``).
 
     Args:
         normal: ``(B, 3, H, W)``; or a :class:`~torchphong.gbuffer.GBuffer`, which supplies ``position``,
@@ -178,15 +178,18 @@ def inputs(
     return out
 
 
-def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.ndarray]) -> str:
+def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.ndarray], *,
+                material_id: Tensor | np.ndarray | None = None) -> str:
     """Write graph inputs to a ``.npz`` file: one C-contiguous array per name of :data:`~torchphong.onnx.INPUT_NAMES`.
 
-    This is the file ``export/run_numpy.py`` reads (with numpy alone) and ``torchphong render --save-gbuffer``
-    writes.
+    This is the file ``export/run_numpy.py`` reads (with numpy alone), ``torchphong render --save-gbuffer``
+    writes and ``torchphong fit --gbuffer`` / ``torchphong normals --gbuffer`` read as the geometry of photographs.
 
     Args:
         path: the file, written as named (``.npz`` by convention).
         graph_inputs: from :func:`inputs`.
+        material_id: ``(B, 1, H, W)`` integer material id of each pixel (-1 on background), stored as an extra
+            int64 array ``material_id`` that the graph does not read: ``torchphong fit`` fits one material per id.
 
     Returns:
         The path written.
@@ -204,6 +207,13 @@ def save_inputs(path: str | os.PathLike, graph_inputs: Mapping[str, Tensor | np.
     names = (*INPUT_NAMES, VISIBILITY.name)  # light_visibility kept when given (a graph with visibility)
     arrays = {n: np.ascontiguousarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v))
               for n, v in graph_inputs.items() if n in names}
+    if material_id is not None:
+        ids = material_id.detach().cpu().numpy() if isinstance(material_id, Tensor) else np.asarray(material_id)
+        normal = arrays["normal"]
+        if ids.dtype.kind not in "iu" or ids.shape != (normal.shape[0], 1, *normal.shape[2:]):
+            raise ValueError(f"material_id: expected a ({normal.shape[0]}, 1, {normal.shape[2]}, {normal.shape[3]}) "
+                             f"integer array, got {ids.dtype} {tuple(ids.shape)}")
+        arrays["material_id"] = np.ascontiguousarray(ids.astype(np.int64))
     path = os.fspath(path)
     with open(path, "wb") as f:  # a file object: numpy would append ".npz" to a name without it
         np.savez(f, **arrays)

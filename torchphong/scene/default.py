@@ -17,13 +17,15 @@ import torch
 from kornia.geometry.camera import PinholeCamera
 from torch import Tensor
 
-from .camera import camera_position, look_at
-from .gbuffer import GBuffer, from_mesh, visibility
-from .gbuffer.mesh import _trimesh
-from .lights import Lights
-from .material import Material
+from ..camera import camera_position, look_at
+from ..gbuffer import GBuffer, from_mesh, visibility
+from ..gbuffer.mesh import _trimesh
+from ..lights import Lights
+from ..material import Material
+from .file import SceneDescription
 
-__all__ = ["Scene", "default_scene", "default_meshes", "default_materials", "default_lights"]
+__all__ = ["Scene", "default_scene", "default_meshes", "default_materials", "default_lights", "DEFAULT_EYE",
+           "DEFAULT_TARGET", "DEFAULT_FOV"]
 
 # Where the default camera sits and looks (world frame).
 DEFAULT_EYE = (0.0, 2.3, 7.0)
@@ -78,6 +80,24 @@ class Scene:
             kwargs["visibility"] = visibility(g, lights, self.meshes)
         return g.shade(self.camera_position, lights, material, ambient_light=self.ambient_light, model=model,
                        background=background, **kwargs)
+
+    def description(self) -> SceneDescription:
+        """What :func:`torchphong.scene.save` writes for this scene: its lights, camera, materials and ambient light.
+
+        The meshes are described as ``"default"`` (the built-in scene's, :func:`default_meshes`): a scene file
+        names mesh files, and this scene holds ``trimesh`` objects, not files.
+
+        Returns:
+            A :class:`~torchphong.scene.SceneDescription` with the model ``"phong"`` (the model is not part of a
+            :class:`Scene`; set ``model`` on the result for another).
+
+        Example:
+            >>> d = default_scene(24, 32).description()
+            >>> d.lights.num_lights, len(d.materials), d.camera.batch_size, d.meshes
+            (3, 4, 1, 'default')
+        """
+        return SceneDescription(lights=self.lights, materials=list(self.materials), ambient_light=self.ambient_light,
+                                camera=self.camera, meshes="default")
 
 
 def default_meshes() -> list[Any]:
