@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 import torchphong as tp
+from torchphong.fit.trust_picture import panel_row, trust_figure
 from torchphong.synthetic import sphere_gbuffer
 
 
@@ -94,7 +95,7 @@ def main() -> None:
     if args.out:
         panels = [("true normals", g.normal), ("Lambertian least squares", fit.lambertian_normal),
                   (f"Phong refinement\n({optimizer})", fit.normal)]
-        fig, axes = _figure(plt, len(panels), args.size)
+        fig, axes = panel_row(plt, len(panels), args.size)
         for ax, (title, n) in zip(axes, panels):
             rgb = (n[0].permute(1, 2, 0).clamp(-1, 1).numpy() * 0.5 + 0.5)
             ax.imshow(np.where(mask[..., None], rgb, 1.0), interpolation="nearest")
@@ -106,7 +107,7 @@ def main() -> None:
         cmap = plt.get_cmap("magma").with_extremes(bad=(0.85, 0.85, 0.85))
         panels = [("Lambertian least squares", fit.lambertian_normal, lam),
                   (f"Phong refinement ({optimizer})", fit.normal, pho)]
-        fig, axes = _figure(plt, len(panels), args.size, bar=True)
+        fig, axes = panel_row(plt, len(panels), args.size, bar=True)
         for ax, (title, n, mean) in zip(axes, panels):
             deg = torch.rad2deg(torch.acos((n * g.normal).sum(1).clamp(-1, 1)))[0].numpy()
             shown = ax.imshow(np.ma.masked_where(~mask, deg), cmap=cmap, vmin=0.0, vmax=args.error_max,
@@ -119,54 +120,7 @@ def main() -> None:
                      f"{args.error_max:g} or more the top colour; grey: background", fontsize=9)
         _save(fig, plt, args.error_out)
     if args.trust_out:
-        _trust_figure(plt, fit, mask, args.size, args.trust_out)
-
-
-# The classes of the report's picture, in the order a pixel is sorted into them, with their colours.
-_CLASSES = (("unsolved (< 3 lit)", (0.55, 0.55, 0.55)), ("misfit", (0.85, 0.2, 0.15)),
-            ("ambiguous", (0.95, 0.7, 0.1)), ("not trusted", (0.35, 0.45, 0.85)), ("trusted", (0.2, 0.7, 0.3)))
-
-
-def _trust_figure(plt, fit, mask, size: int, path: str) -> None:
-    """The per-pixel report: each pixel's class, and its angular standard deviation."""
-    from matplotlib.colors import ListedColormap
-    from matplotlib.patches import Patch
-
-    solved = fit.solved[0, 0].numpy()
-    classes = np.full(mask.shape, -1)
-    classes[mask & ~solved] = 0
-    classes[solved] = 3
-    classes[solved & fit.ambiguous[0, 0].numpy()] = 2
-    classes[solved & fit.misfit[0, 0].numpy()] = 1
-    classes[fit.trusted[0, 0].numpy()] = 4
-    fig, axes = _figure(plt, 2, size, bar=True)
-    cmap = ListedColormap([c for _, c in _CLASSES]).with_extremes(bad=(1.0, 1.0, 1.0))
-    axes[0].imshow(np.ma.masked_where(classes < 0, classes), cmap=cmap, vmin=-0.5, vmax=len(_CLASSES) - 0.5,
-                   interpolation="nearest")
-    axes[0].set_title(f"per-pixel report: {int(fit.trusted.sum())} trusted of {int(solved.sum())} solved", fontsize=9)
-    axes[0].legend(handles=[Patch(color=c, label=n) for n, c in _CLASSES], loc="lower left", fontsize=7,
-                   framealpha=0.85)
-    sigma = fit.angle_sigma[0, 0].numpy()
-    shown = axes[1].imshow(np.ma.masked_where(~solved, sigma), cmap=plt.get_cmap("viridis").with_extremes(
-        bad=(1.0, 1.0, 1.0)), vmin=0.0, vmax=max(2.0, float(np.nanpercentile(sigma[solved], 95)) if solved.any()
-                                                else 2.0), interpolation="nearest")
-    axes[1].set_title("angular standard deviation (angle_sigma)", fontsize=9)
-    bar = fig.colorbar(shown, ax=list(axes), fraction=0.04, pad=0.02, extend="max")
-    bar.set_label("degrees", fontsize=9)
-    bar.ax.tick_params(labelsize=7)
-    fig.suptitle(f"which normals to rely on (noise {fit.noise:.2g} per value); white: background", fontsize=9)
-    _save(fig, plt, path)
-
-
-def _figure(plt, panels: int, size: int, bar: bool = False):
-    """A row of ``panels`` square panels of at least 256 pixels, no ticks."""
-    side = max(size, 256) / 100
-    fig, axes = plt.subplots(1, panels, figsize=(panels * side + (1.2 if bar else 0.2), side + 0.9), dpi=100,
-                             squeeze=False, layout="constrained")
-    for ax in axes[0]:
-        ax.set_xticks([])
-        ax.set_yticks([])
-    return fig, axes[0]
+        _save(trust_figure(fit, g.mask, plt=plt), plt, args.trust_out)
 
 
 def _save(fig, plt, path: str) -> None:

@@ -20,7 +20,7 @@ import torch
 __all__ = ["main", "build_parser"]
 
 # Sub-command modules, in the order ``torchphong --help`` lists them.
-_COMMANDS = ("render", "fit", "export", "check", "demo", "serve_web")
+_COMMANDS = ("render", "fit", "normals", "export", "check", "demo", "serve_web")
 
 
 class _Parser(argparse.ArgumentParser):

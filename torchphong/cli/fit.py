@@ -1,5 +1,15 @@
-"""``torchphong fit``: render the default scene with known materials, fit them back, and report the errors.
+"""``torchphong fit``: fit Phong materials to your own images, or to a render of the default scene.
 
+Your data (``--images``): the photographs, one per view, with the geometry they show (a G-buffer file of
+``torchphong render --save-gbuffer``, or MESH files ray cast with the camera of the scene file, or the scene
+file's own meshes) and the scene file (``--scene``) of the lights, ambient light and model they were taken under.
+8-bit images are decoded from sRGB, 16-bit PNG and EXR read as linear (:mod:`torchphong.image_files`); pixels
+clipped at the file's largest value are left out. ``--out`` gets ``fitted-scene.json`` (the scene with its
+materials replaced by the fit), ``materials.csv`` (value, standard error and whether the images determine it, per
+field, channel and material id; also printed), ``images.png`` and ``loss.png``; ``--groups pixel`` writes
+``material_maps.npz`` and ``diffuse.png`` (a k_d texture) instead of the scene file.
+
+The default scene (no data given): render it with known materials, fit them back, and report the errors.
 Prints a table of true and fitted values per material id with their standard errors and whether the images
 determine them, and writes ``loss.png`` (the loss curve, log scale) and ``images.png`` (observed, fitted and the
 absolute error on the fitted pixels, per view) to ``--out``. ``--views N`` renders the scene from N cameras around
@@ -36,26 +46,53 @@ _BYTES_PER_PIXEL = 4000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fit", help="fit the default scene's materials back from its render", description=__doc__)
-    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
-                   help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
-    p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma added to the render (linear)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise")
-    p.add_argument("--model", choices=MODELS, default="phong")
-    p.add_argument("--groups", choices=("ids", "global"), default="ids",
-                   help="one material per material id (default) or one for the whole image")
+    p = sub.add_parser("fit", help="fit materials to your images (or the default scene's render)", description=__doc__,
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("meshes", nargs="*", metavar="MESH",
+                   help="with --images: mesh files (one per material id, in order) ray cast with the --scene camera; "
+                        "give them before --images, which takes every file name after it")
+    data = p.add_argument_group("your data (see docs/command-line.md)")
+    data.add_argument("--images", nargs="+", metavar="IMAGE",
+                      help="the photographs to fit, one per view in the order of the views: 8-bit PNG/JPEG "
+                           "(sRGB), 16-bit PNG or EXR (linear)")
+    data.add_argument("--gbuffer", metavar="G.npz",
+                      help="the geometry: a G-buffer file of torchphong render --save-gbuffer (instead of MESH)")
+    data.add_argument("--scene", metavar="FILE",
+                      help="scene file with the lights, ambient light and model the images were taken under "
+                           "(and the camera, for MESH)")
+    synthetic = p.add_argument_group("the default scene (without --images)")
+    synthetic.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                           help=f"image height and width in pixels (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
+    synthetic.add_argument("--noise", type=float, default=None,
+                           help="Gaussian noise sigma added to the render (linear; default 0)")
+    synthetic.add_argument("--seed", type=int, default=None, help="seed of the noise (default 0)")
+    synthetic.add_argument("--views", type=int, default=None, metavar="N",
+                           help="fit from N views of the scene at once (cameras orbiting it, 30 degrees apart)")
+    p.add_argument("--model", choices=MODELS, default=None,
+                   help="shading model (default: the scene file's, or phong)")
+    p.add_argument("--groups", choices=("ids", "global", "pixel"), default=None,
+                   help="one material per material id (default where the geometry has ids), one for the whole "
+                        "image, or (pixel, with --images) a diffuse colour per pixel, k_a, k_s and alpha held at the "
+                        "scene file's materials")
     p.add_argument("--loss", choices=("l2", "l1", "huber"), default="l2")
     p.add_argument("--optimizer", choices=("auto", "lbfgs", "adam"), default="auto")
     p.add_argument("--steps", type=int, default=None, help="refinement iterations (default: the optimizer's)")
-    p.add_argument("--views", type=int, default=1, metavar="N",
-                   help="fit from N views of the scene at once (cameras orbiting it, 30 degrees apart)")
     p.add_argument("--shadows", nargs="?", const="fit", choices=("fit", "ignore"), default=None,
                    help="render the observed images with cast shadows and fit with their visibility (fit, the "
-                        "default), or without it (ignore: shows the bias of not modelling them)")
+                        "default), or without it (ignore: shows the bias of not modelling them); with --images: "
+                        "fit with the shadows of the meshes (or the G-buffer file's light_visibility)")
     p.add_argument("--out", default="torchphong-fit",
-                   help="folder for loss.png and images.png (created if missing; its parent must exist)")
+                   help="folder for the results (created if missing; its parent must exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
+
+
+_EPILOG = """\
+examples:
+  torchphong fit                                        the default scene: render, fit back, compare
+  torchphong fit --gbuffer g.npz --images photo.png --scene scene.json --out fitted
+  torchphong fit bunny.obj --images front.png side.png --scene scene.json --groups global
+"""
 
 
 def _load_scene(height: int, width: int):
@@ -267,8 +304,25 @@ def _save_loss(path: Path, history: list[float], final: float, title: str, ylabe
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.images or args.gbuffer or args.scene or args.meshes:
+        from .fit_data import run_user_data
+
+        return run_user_data(args)
+    return _run_default_scene(args)
+
+
+def _run_default_scene(args: argparse.Namespace) -> int:
     from ..fit import FitOptions, fit_material
 
+    if args.groups == "pixel":
+        raise ValueError("--groups pixel: needs --images (one render of the default scene per view determines no "
+                         "per-pixel material)")
+    args.size = DEFAULT_SIZE if args.size is None else args.size
+    args.noise = 0.0 if args.noise is None else args.noise
+    args.seed = 0 if args.seed is None else args.seed
+    args.views = 1 if args.views is None else args.views
+    args.model = args.model or "phong"
+    args.groups = args.groups or "ids"
     h, w = args.size
     if h <= 0 or w <= 0:
         raise ValueError(f"--size: expected positive H W, got {h} {w}")
