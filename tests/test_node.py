@@ -86,7 +86,7 @@ def test_dynamic_shapes(parity_files, node):
 def test_no_lights_in_a_batch_is_reported(parity_files, node):
     """onnxruntime 1.31.1 (node, web, and Python alike; Python's 1.32.0 is right) returns garbage for M = 0 with
     B >= 2 once its "extended" optimizations run: the check must say so, not pass. If this starts passing, the
-    pinned onnxruntime fixed it: update the README's "Deploying" section."""
+    pinned onnxruntime fixed it: update the "Deploying" section of docs/onnx.md."""
     report = tponnx.validate(parity_files["blinn-phong-18"], shapes=[(2, 3, 4, 0), (3, 3, 4, 0)],
                              optimize=("disabled", "basic", "all"), runtime=node)
     failed = {(c.optimization, c.shape) for c in report.cases if not c.passed}

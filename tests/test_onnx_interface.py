@@ -1,6 +1,6 @@
 """The ONNX graph interface is specified once (torchphong.onnx.interface); what is derived from it must agree.
 
-No onnx or onnxruntime needed: these look at the spec, the README and ShadingGraph only."""
+No onnx or onnxruntime needed: these look at the spec, the ONNX docs page and ShadingGraph only."""
 
 from __future__ import annotations
 
@@ -13,17 +13,17 @@ import torch
 import torchphong as tp
 from torchphong.onnx import interface
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "onnx.md"  # the page with the interface table
 
 
-def test_readme_table_is_the_spec():
-    # The README's table is interface_table()'s output, verbatim; regenerate it from the spec when this fails.
-    assert interface.interface_table() in README.read_text()
+def test_docs_table_is_the_spec():
+    # The docs page's table is interface_table()'s output, verbatim; regenerate it from the spec when this fails.
+    assert interface.interface_table() in PAGE.read_text()
 
 
-def test_readme_table_rows():
-    # Parsed back from the README: one row per port, in order, with the spec's shape and dtype.
-    text = README.read_text()
+def test_docs_table_rows():
+    # Parsed back from the docs page: one row per port, in order, with the spec's shape and dtype.
+    text = PAGE.read_text()
     rows = re.findall(r"^\| (?:output )?`(\w+)` \| `(\([^`]*\))` \| `(\w+)` \|", text, flags=re.MULTILINE)
     ports = [*interface.INPUTS, *interface.OUTPUTS]
     assert [r[0] for r in rows] == [p.name for p in ports]

@@ -1,5 +1,5 @@
-"""Every Python block of README.md and docs/*.md runs as pasted, and what the blocks and the text say they print
-is what they print.
+"""Every Python block of README.md and of every page of docs/ (subfolders included) runs as pasted, and what the
+blocks and the text say they print is what they print.
 
 Each block runs in its own subprocess, in an empty temporary working folder (so a block must make every file it
 reads, as it would in a reader's fresh folder), with the worktree's package first on the path. A block that
@@ -10,8 +10,9 @@ required. Cheap shell blocks are covered by the CLI tests (``tests/test_cli.py``
 Printed figures: a comment on a line of a block that says ``prints "TEXT"`` states what the block prints. Some
 stretch of its output must read TEXT, with each number within a factor of 2 of the one printed in its place
 (0 only as 0), every other character the same. The factor lets float32 rounding errors differ between CPUs
-and libraries and still catches a figure of the wrong order. The parity figures of the table in "Deploying"
-are checked the same way against what ``torchphong check`` prints for the files ``torchphong export`` writes.
+and libraries and still catches a figure of the wrong order. The parity figures of the "Deploying" table of
+``docs/onnx.md`` are checked the same way against what ``torchphong check`` prints for the files
+``torchphong export`` writes.
 """
 
 from __future__ import annotations
@@ -25,14 +26,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted(p for p in (ROOT / "docs").rglob("*.md") if "_build" not in p.parts)]
+DEPLOYING = ROOT / "docs" / "onnx.md"  # the page with the "Deploying" table
 NUMBER = r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 NOT_RUN = re.compile(r"<!--\s*not run:(.*?)-->")
 PRINTS = re.compile(r'#.*?\bprints\s+"([^"]+)"')
 
 
 def python_blocks() -> list[tuple[str, str, str | None]]:
-    """``(id, code, not-run reason or None)`` of every ```python block in README.md and docs/*.md."""
+    """``(id, code, not-run reason or None)`` of every ```python block in :data:`DOCS`."""
     blocks = []
     for doc in DOCS:
         text = doc.read_text()
@@ -61,7 +63,10 @@ BLOCKS = python_blocks()
 
 
 def test_blocks_found():
-    assert len([b for b in BLOCKS if b[0].startswith("README.md")]) >= 6
+    assert any(b[0].startswith("README.md") for b in BLOCKS), "the README's quickstart block was not found"
+    pages = {b[0].rsplit(":", 1)[0] for b in BLOCKS}
+    for page in ("getting-started", "training", "onnx", "fitting", "shadows", "meshes"):
+        assert f"docs/{page}.md" in pages, f"docs/{page}.md has no python block"
 
 
 def test_not_run_markers_give_a_reason():
@@ -110,9 +115,9 @@ def test_block_runs(block, reason, tmp_path):
 
 
 def _deploying_row(runtime: str) -> tuple[str, str]:
-    """The float32 and float16 parity figures of a row of the "Deploying" table."""
+    """The float32 and float16 parity figures of a row of the "Deploying" table (``docs/onnx.md``)."""
     row = re.search(rf"^\| {runtime}[^|]*\| `torchphong check phong\.onnx[^|]*` \| ({NUMBER}) float32, "
-                    rf"({NUMBER}) float16 \|", (ROOT / "README.md").read_text(), flags=re.M)
+                    rf"({NUMBER}) float16 \|", DEPLOYING.read_text(), flags=re.M)
     assert row, f"the Deploying table's {runtime} row was not found"
     return row.group(1), row.group(2)
 
@@ -142,4 +147,5 @@ def test_deploying_parity_figures(tmp_path, capsys):
         capsys.readouterr()
         assert main(["check", str(path)]) == 0
         out = capsys.readouterr().out
-        assert printed(f"max abs err {stated}", out), f"README: {stated} {extra}; torchphong check printed:\n{out}"
+        assert printed(f"max abs err {stated}", out), (
+            f"docs/onnx.md: {stated} {extra}; torchphong check printed:\n{out}")

@@ -4,8 +4,8 @@ sources and fits, and the one answer to "is a trace running?".
 The checks of the shading forward look only at tensor metadata (shape, dtype, device), never at values, so they
 cost no host sync and do not break a ``torch.compile`` graph. Tensor *values* are checked only where
 :func:`values_readable` says that reading them is free: on CPU, outside any trace (the policy is written down
-in the README, "Layouts and broadcasting"). Messages always name the argument, the expected layout and what was
-given, in the style of kornia's ``KORNIA_CHECK_SHAPE``.
+in ``docs/tensors.md``, "What is checked, and where"). Messages always name the argument, the expected layout
+and what was given, in the style of kornia's ``KORNIA_CHECK_SHAPE``.
 
 This is the lowest layer of the package: :class:`~torchphong.Lights`, :class:`~torchphong.Material` and
 :class:`~torchphong.ShadingOptions` import it to check themselves, so the checks of those types take the object
@@ -394,7 +394,7 @@ def check_lights(lights: Any) -> None:
 
 
 def check_light_values(lights: Any) -> None:
-    """Reject light values that can only be wrong, where reading them is free (README, "Layouts and broadcasting").
+    """Reject light values that can only be wrong, where reading them is free (``docs/tensors.md``).
 
     ``w`` must be 0 or 1; the attenuation of a point light must be ``>= 0`` and not all zero (else its
     denominator ``c + l d + q d^2`` reaches 0 and the light is scaled by ``1 / eps``); the cone's cosine must
@@ -560,8 +560,7 @@ def check_mask_values(mask: Tensor) -> None:
     """A mask that is not bool must hold only 0 and 1, where its values can be read for free.
 
     A soft mask (coverage 0.5) or NaN would otherwise be taken as foreground in full; on accelerators and
-    under tracing the values are not read and every non-zero value counts as foreground (README, "Layouts and
-    broadcasting").
+    under tracing the values are not read and every non-zero value counts as foreground (``docs/tensors.md``).
 
     Example:
         >>> check_mask_values(torch.tensor([0.0, 0.5]))
@@ -739,8 +738,8 @@ def check_camera(camera: object, name: str = "camera") -> tuple[int, int]:
     """Check a kornia ``PinholeCamera`` for use as a G-buffer source and return its image size ``(H, W)``.
 
     Raises ``TypeError`` for another type and ``ValueError`` for intrinsics or extrinsics that are not
-    ``(B, 4, 4)`` and, where the camera's values can be read for free (:func:`camera_values_readable`), for
-    what :func:`check_camera_values` refuses. The image size is read in any case: it is the size of what the
+    ``(B, 4, 4)`` and, where the camera's values can be read for free (``camera_values_readable``), for
+    what ``check_camera_values`` refuses. The image size is read in any case: it is the size of what the
     caller builds.
 
     Example:

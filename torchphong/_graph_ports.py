@@ -33,7 +33,7 @@ class Port:
         name: the ONNX name, also the keyword of :class:`~torchphong.onnx.ShadingGraph`.
         shape: ints are fixed sizes; ``"B"``, ``"H"``, ``"W"``, ``"M"`` shared axes; ``"b"``, ``"c"``, ``"h"``,
             ``"w"`` the port's own axes, 1 or ``B`` / 3 / ``H`` / ``W``.
-        meaning: what the tensor holds (Markdown, one line: a cell of the README's table).
+        meaning: what the tensor holds (Markdown, one line: a cell of the table in ``docs/onnx.md``).
         dtype: ``"T"``, the graph's one float dtype.
 
     Example:
@@ -48,7 +48,7 @@ class Port:
 
     @property
     def dims(self) -> tuple[int | str, ...]:
-        """The shape as the ONNX file records it: fixed sizes and dynamic axis names."""
+        """The shape as the ONNX file records it, with fixed sizes and dynamic axis names."""
         return tuple(f"{self.name}_{OWN_AXES[s][0]}" if isinstance(s, str) and s in OWN_AXES else s
                      for s in self.shape)
 

@@ -6,7 +6,7 @@ torchphong does not define a camera type of its own: :func:`torchphong.gbuffer.f
 (OpenCV axes: camera ``x`` right, ``y`` down, ``z`` forward; ``(B, 4, 4)`` intrinsics; ``(B, 4, 4)``
 world-to-camera extrinsics; integer pixel centres, so a centred principal point is ``((W - 1) / 2, (H - 1) / 2)``).
 The helpers here only build such cameras from the two descriptions users usually have; their checks, and
-:func:`check_camera` (named here too), are in :mod:`torchphong._checks`.
+:func:`check_camera` (named here too), are in ``torchphong._checks``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The compiled path: :func:`shade` with its arithmetic fused by ``torch.compile`` (inductor).
+"""The compiled path: :func:`~torchphong.shade` with its arithmetic fused by ``torch.compile`` (inductor).
 
 Validation and flattening run eagerly, exactly as in :func:`torchphong.shade`; the arithmetic, all lights at
 once, is compiled into one loop over pixels that keeps every per-light value in registers (the image is split

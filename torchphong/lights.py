@@ -57,7 +57,7 @@ class Lights:
         TypeError, ValueError: bad shapes, dtypes or devices, or batch sizes that do not broadcast (always);
             ``w`` other than 0 and 1, attenuation coefficients that are negative or NaN or (for ``w = 1``) all
             zero, or a ``spot_cos_cutoff`` outside ``[-1, 1]`` or NaN, where the values can be read for free
-            (CPU tensors outside a trace: see the README, "Layouts and broadcasting"). Elsewhere such values
+            (CPU tensors outside a trace: see ``docs/tensors.md``). Elsewhere such values
             are not checked and their result is unspecified.
 
     Example:

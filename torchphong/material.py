@@ -35,9 +35,9 @@ class Material:
     Python numbers are checked: NaN and infinite constants, and a negative shininess, raise ``ValueError``; so
     does, when the material is shaded, a constant beyond the range of the dtype the shading computes in (the
     largest finite value of float32 for float32, float16 and bfloat16 inputs, about 3.4e38; see
-    :func:`torchphong._checks.check_constant_range`).
+    ``torchphong._checks.check_constant_range``).
     Tensor values are data (a network's prediction, a fit's parameters) and are not checked: NaN in them gives
-    NaN in the pixels they reach, on every path (README, "Layouts and broadcasting").
+    NaN in the pixels they reach, on every path (``docs/tensors.md``).
 
     Example:
         >>> m = Material(0.1, torch.tensor([0.8, 0.2, 0.2]), 0.5, 32.0)

@@ -158,7 +158,7 @@ def coordinate_scale(position: Tensor, camera: Tensor | None, light_position: Te
     coordinate, costs per-pixel work only, where a scale per light and pixel would cost a pass over
     ``(B, M, 3, P)``. It is 1 (the same bits as without it) up to coordinates of ``2^60``; above, a difference
     divided by it is at most ``2^61`` and squares finitely, and a light or the camera counts as on the point
-    only when it is closer than about ``1e-25`` times the largest coordinate (README, "Numerics and memory").
+    only when it is closer than about ``1e-25`` times the largest coordinate (``docs/tensors.md``, "Numerics").
     NaN and Inf coordinates are left out: they make the pixels they reach NaN, and the others keep the scale
     of the finite coordinates.
 

@@ -237,8 +237,8 @@ def shade(
 ) -> Tensor:
     r"""Shade a batched G-buffer with the Phong reflection model.
 
-    All positions and directions are in one world frame (lights, camera and G-buffer alike). See the README's
-    "Layouts and broadcasting" for the rules every argument follows; in short, any batch size may be 1.
+    All positions and directions are in one world frame (lights, camera and G-buffer alike). See
+    ``docs/tensors.md`` for the rules every argument follows; in short, any batch size may be 1.
 
     Args:
         normal: ``(B, 3, H, W)`` surface normals, any length (normalised inside; zero-length normals get only
@@ -250,8 +250,7 @@ def shade(
         view_direction: ``(B, 3)`` or ``(B, 3, H, W)`` toward the viewer (orthographic / infinite viewer).
         ambient_light: ``(B, 3)`` or ``(3,)`` global ambient intensity :math:`i_a`; default 0.
         mask: ``(B, 1, H, W)`` bool or 0/1; 0 marks background pixels, which get ``background`` and exactly zero
-            gradient. Other values are rejected where they can be read for free (README, "Layouts and
-            broadcasting").
+            gradient. Other values are rejected where they can be read for free (``docs/tensors.md``).
         background: ``(3,)`` or ``(B, 3)`` colour of background pixels; default 0.
         visibility: ``(B, M, H, W)`` in [0, 1], how much of light ``m`` reaches each pixel (shadows, from
             :func:`torchphong.gbuffer.visibility` or predicted, soft or hard). It multiplies light ``m``'s

@@ -175,7 +175,7 @@ def example_inputs(
 
     Scenes mix point, directional and spot lights (with attenuation and ambient), place the camera in front
     of the surface and mask about a fifth of the pixels. All draws come from one generator: the G-buffer as
-    :func:`random_gbuffer` draws it, the camera, the light geometry as :func:`random_lights` draws it, then
+    :func:`.random_gbuffer` draws it, the camera, the light geometry as :func:`.random_lights` draws it, then
     the rest.
 
     Args:

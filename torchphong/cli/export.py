@@ -1,4 +1,4 @@
-"""``torchphong export``: write the shading layer as an ONNX graph with the fixed interface (README, "ONNX export")."""
+"""``torchphong export``: write the shading layer as an ONNX graph with the fixed interface (``docs/onnx.md``)."""
 
 from __future__ import annotations
 

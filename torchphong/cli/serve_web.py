@@ -43,7 +43,7 @@ def page_folder() -> Path:
 def demo_inputs(height: int = 512, width: int = 512) -> dict[str, torch.Tensor]:
     """The graph's inputs for an analytic sphere lit by 4 lights (2 point, 1 directional, 1 spot).
 
-    This is the scene of the README's deployment speeds and of ``serve-web`` without ``--gbuffer``.
+    This is the scene of the deployment speeds of ``docs/onnx.md`` and of ``serve-web`` without ``--gbuffer``.
 
     Example:
         >>> x = demo_inputs(8, 8)

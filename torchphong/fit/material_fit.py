@@ -83,7 +83,7 @@ class MaterialFit:
             ascending, one per entry of ``materials`` and row of ``tables``; else ``None``. For ids ``0..K-1``
             that all occur, entry ``i`` is id ``i``; sparse ids cost what their number does, not their value.
         uncertainty: quantity -> 1-sigma standard errors in the layout of ``tables[quantity]``, from the
-            Gauss-Newton approximation at the solution (:mod:`.uncertainty`): ``s^2 (J^T J)^-1`` with ``J`` the
+            Gauss-Newton approximation at the solution (``fit.uncertainty``): ``s^2 (J^T J)^-1`` with ``J`` the
             Jacobian of the residuals through :func:`torchphong.shade` with respect to the fitted values in their
             natural units (k and alpha, by autograd over per-pixel material maps; not the softplus / log
             parameters the optimiser moves) and ``s^2`` the residual variance ``RSS / (n - p)``, as

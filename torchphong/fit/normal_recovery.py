@@ -79,8 +79,8 @@ class NormalFit:
         start_normal: ``(B, 3, H, W)`` the normals the refinement started from: the highlight-trimmed Lambertian
             solve after the per-pixel polish and restarts (or those of the checkpoint resumed from).
         solved: ``(B, 1, H, W)`` bool, pixels with at least 3 lit observations (the others are left at 0).
-        loss_history, final_loss, iterations, seconds, init_seconds, optimizer, message, notes,
-        resumed_from: as in :class:`~torchphong.fit.MaterialFit`.
+        loss_history: as in :class:`~torchphong.fit.MaterialFit`, and so are ``final_loss``, ``iterations``,
+            ``seconds``, ``init_seconds``, ``optimizer``, ``message``, ``notes`` and ``resumed_from``.
         status: as in :class:`~torchphong.fit.MaterialFit`, and ``"stuck"``: the refinement converged, but
             pixels were still in a worse basin than the global screen's after two final checks (restarted).
         trusted: ``(B, 1, H, W)`` bool, pixels whose normal can be relied on: the best of the global screen, not
@@ -214,7 +214,7 @@ def recover_normals(
             ``options=FitOptions(...)``, not to be given together with ``options``.
         optimizer: the refinement: ``"lm"`` (default): batched Levenberg-Marquardt in float64, per pixel the
             normal (2 degrees of freedom, its tangent plane) and ``k_d`` (RGB), per view ``k_s`` (RGB) and
-            ``log alpha``, the Jacobian by forward-mode AD through :func:`~torchphong.shading.shade_terms`, the
+            ``log alpha``, the Jacobian by forward-mode AD through :func:`~torchphong.shade_terms`, the
             views' unknowns through the Schur complement of the pixels' 5x5 blocks, each pixel and view damped
             and accepting its step on its own; ``status="converged"`` when the undamped Gauss-Newton step
             predicts a decrease of at most ``tol`` of the cost and turns no normal (nor moves ``k_s``,

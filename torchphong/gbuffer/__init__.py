@@ -1,13 +1,13 @@
 """G-buffers: the per-pixel surface description that :func:`torchphong.shade` consumes, and where they come from.
 
-- :class:`GBuffer`, the dataclass every source returns (:mod:`~torchphong.gbuffer.buffer`);
+- :class:`GBuffer`, the dataclass every source returns (``gbuffer.buffer``);
 - :func:`from_mesh`: ray casting triangle meshes (trimesh: Embree through ``embreex`` when installed, its
   pure-numpy intersector otherwise) seen by kornia ``PinholeCamera`` s, and :func:`load_meshes`
-  (:mod:`~torchphong.gbuffer.mesh`);
+  (``gbuffer.mesh``);
 - :func:`from_depth`: depth maps unprojected with kornia's own depth geometry
   (:func:`kornia.geometry.depth.depth_to_3d_v2`, :func:`kornia.geometry.depth.depth_to_normals`;
-  :mod:`~torchphong.gbuffer.depth`);
-- :func:`visibility`: hard shadows, by shadow rays through the same meshes (:mod:`~torchphong.gbuffer.shadows`).
+  ``gbuffer.depth``);
+- :func:`visibility`: hard shadows, by shadow rays through the same meshes (``gbuffer.shadows``).
 
 Every source returns world-frame positions and unit normals facing the side the camera sees, so that
 ``gbuffer.shade(camera_position, lights)`` or ``tp.shade(**gbuffer, ...)`` needs nothing else.

@@ -3,22 +3,22 @@ r"""ONNX export of the shading layer, and parity checks against onnxruntime.
 An exported file computes exactly :func:`torchphong.shade` for one choice of ``model``, ``squarings``,
 ``lambda_form`` and ``two_sided`` (baked into the graph and recorded in its metadata); everything else is a graph
 input. The interface is fixed, since deployed code binds to it: 18 inputs and one output, specified once in
-:mod:`torchphong.onnx.interface` (:data:`INPUTS`, :data:`OUTPUTS`; :func:`interface_table` prints it, and the
-README's table is that output). ``B``, ``H``, ``W`` and ``M`` are dynamic: one file serves any batch,
+``torchphong.onnx.interface`` (:data:`INPUTS`, :data:`OUTPUTS`; :func:`interface_table` prints it, and the
+table in ``docs/onnx.md`` is that output). ``B``, ``H``, ``W`` and ``M`` are dynamic: one file serves any batch,
 resolution and number of lights. All inputs are float32 (float16 for a float16 export, which computes in
 float32 inside, as :func:`~torchphong.shade` does).
 
 The package, one concept per module:
 
-- :mod:`~torchphong.onnx.interface`: the spec of the inputs and output, and the checks derived from it;
-- :mod:`~torchphong.onnx.exporter`: :class:`ShadingGraph`, :func:`export_module`, :func:`export`, opsets;
-- :mod:`~torchphong.onnx.runtime`: :func:`load`, :func:`session`, :func:`run`;
-- :mod:`~torchphong.onnx.feed`: :func:`inputs` (the graph's inputs from ``Lights``, ``Material`` and G-buffer
+- ``interface``: the spec of the inputs and output, and the checks derived from it;
+- ``exporter``: :class:`ShadingGraph`, :func:`export_module`, :func:`export`, opsets;
+- ``runtime``: :func:`load`, :func:`session`, :func:`run`;
+- ``feed``: :func:`inputs` (the graph's inputs from ``Lights``, ``Material`` and G-buffer
   tensors), :func:`save_inputs` and :func:`load_inputs` (a ``.npz`` of them);
-- :mod:`~torchphong.onnx.parity`: :func:`compare`, :func:`validate`, :func:`validate_many`, :class:`ParityReport`,
+- ``parity``: :func:`compare`, :func:`validate`, :func:`validate_many`, :class:`ParityReport`,
   :data:`TOLERANCES`, and the pluggable runtime (:class:`~torchphong.onnx.parity.ParityRuntime`);
 - :mod:`~torchphong.onnx.js_runtime`: onnxruntime-node and onnxruntime-web (headless Chromium, through
-  :mod:`~torchphong.onnx.cdp` and :mod:`~torchphong.onnx.web_server`) as parity runtimes.
+  ``cdp`` and ``web_server``) as parity runtimes.
 
 :func:`example_inputs` is :func:`torchphong.testing.example_inputs`, re-exported here. The release set with its
 manifest (every model, opset and dtype) is written by ``export/export_models.py``, outside the library.

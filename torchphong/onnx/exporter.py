@@ -256,7 +256,7 @@ def export(
     dtype: torch.dtype = torch.float32,
     visibility: bool = False,
 ) -> Path:
-    r"""Export the shading layer with the fixed graph interface (:mod:`torchphong.onnx.interface`).
+    r"""Export the shading layer with the fixed graph interface (``torchphong.onnx.interface``).
 
     Args:
         path: the ``.onnx`` file to write; parent folders are created.

@@ -5,7 +5,7 @@ Deployed code binds to this interface, so it is written once, as :data:`INPUTS` 
 and :mod:`torchphong.testing`, and re-exported here); everything else is derived from them: :data:`INPUT_NAMES`
 (the graph's and :class:`~torchphong.onnx.ShadingGraph`'s argument order), :data:`DYNAMIC_AXES` (the ONNX axis
 names), :func:`check_interface` (a file's inputs and output), :func:`check_inputs` (tensors fed to
-:func:`~torchphong.onnx.validate`) and :func:`interface_table` (the table in the README, which a test compares
+:func:`~torchphong.onnx.validate`) and :func:`interface_table` (the table in ``docs/onnx.md``, which a test compares
 with this spec).
 
 Shape symbols: ``B``, ``H``, ``W`` and ``M`` (batch, height, width, lights) are shared by every input that uses
@@ -105,7 +105,7 @@ META_PREFIX = "torchphong."
 
 
 def interface_table() -> str:
-    """The interface as a Markdown table, one row per input and output: the README's table, verbatim.
+    """The interface as a Markdown table, one row per input and output: the table of ``docs/onnx.md``, verbatim.
 
     Returns:
         The table's lines, joined by newlines (no trailing newline).
@@ -236,13 +236,13 @@ def proto_dims(value_info: Any) -> tuple[int | str | None, ...] | None:
 
 @dataclass(frozen=True)
 class GraphInfo:
-    """What :func:`check_interface` reads from a file with the interface."""
+    """What :func:`.check_interface` reads from a file with the interface."""
 
     dtype: torch.dtype
     opset: int
     metadata: dict[str, str]
     visibility: bool = False
-    """Whether the graph takes :data:`VISIBILITY` (its input ``light_visibility``)."""
+    """Whether the graph takes :data:`.VISIBILITY` (its input ``light_visibility``)."""
 
 
 def _fmt_dims(dims: Sequence[int | str | None]) -> str:
@@ -257,11 +257,11 @@ def check_interface(proto: Any, where: str = "model") -> GraphInfo:
         where: how to name the model in messages (usually its path).
 
     Returns:
-        The graph's dtype, opset and metadata, and whether it has the optional input :data:`VISIBILITY`.
+        The graph's dtype, opset and metadata, and whether it has the optional input :data:`.VISIBILITY`.
 
     Raises:
         ValueError: missing or unexpected inputs or outputs, a wrong rank or fixed size, an axis that should be
-            dynamic but is fixed, mixed dtypes, custom-domain ops, or an opset outside :data:`OPSETS`.
+            dynamic but is fixed, mixed dtypes, custom-domain ops, or an opset outside :data:`.OPSETS`.
 
     Example:
         >>> import os, tempfile, pytest

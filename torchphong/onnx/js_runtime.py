@@ -7,8 +7,8 @@ and decides exactly as for it. The cases cross as files in a fresh temporary fol
 (float32, or float16 for a float16 export), never as text. ``js/cases.mjs`` runs them in both runtimes:
 
 - node: ``node js/node_runner.mjs NODE_MODULES FOLDER`` (onnxruntime-node, CPU);
-- web: a server on ``127.0.0.1`` (:mod:`~torchphong.onnx.web_server`) serves ``js/runner.html``, onnxruntime-web's
-  WASM build and the folder; :class:`~torchphong.onnx.cdp.Chromium` opens the page headless; the page ``PUT``\\ s
+- web: a server on ``127.0.0.1`` (``torchphong.onnx.web_server``) serves ``js/runner.html``, onnxruntime-web's
+  WASM build and the folder; ``torchphong.onnx.cdp.Chromium`` opens the page headless; the page ``PUT``\\ s
   the raw outputs back. The server and the browser are stopped in ``finally``, with deadlines on everything.
 
 The npm packages are pinned in the repository's ``export/web/package.json`` and installed, with Chromium, by
@@ -50,7 +50,7 @@ __all__ = ["NodeRuntime", "WebRuntime", "node_modules", "find_chromium", "find_n
            "MODULES_ENV", "runtime"]
 
 JS_DIR = Path(__file__).resolve().parent / "js"
-"""The JavaScript this package ships: ``cases.mjs``, ``node_runner.mjs``, ``runner.html``."""
+"""The JavaScript this package ships (``cases.mjs``, ``node_runner.mjs``, ``runner.html``)."""
 
 SETUP = "bash export/web/setup.sh"
 """The one command that installs Chromium (apt) and the pinned npm packages (``npm ci`` in ``export/web``)."""

@@ -178,7 +178,7 @@ def level_label(level: bool | str) -> str:
 class RunJob:
     """One graph file for a runtime to run: each input set at each optimization level.
 
-    ``levels`` are names of :func:`level_label`; ``repeats > 0`` asks the runtime to time that many more runs
+    ``levels`` are names of ``level_label``; ``repeats > 0`` asks the runtime to time that many more runs
     of each set (after the first, which is the warm-up whose outputs are compared).
     """
 
@@ -201,7 +201,7 @@ class RunResult:
     """What a runtime gives back for one :class:`RunJob`.
 
     ``outputs[level][i]`` is the list of output tensors of input set ``i`` (in the graph's output order, on the
-    CPU, in the graph's dtype) or a :class:`RunFailure`; ``times_ms[level][i]`` the timed runs (empty unless
+    CPU, in the graph's dtype) or a :class:`.RunFailure`; ``times_ms[level][i]`` the timed runs (empty unless
     the job asked for ``repeats``).
     """
 
@@ -210,11 +210,11 @@ class RunResult:
 
 
 class ParityRuntime(Protocol):
-    """A runtime for :func:`compare`: ``runtime(jobs)`` returns one :class:`RunResult` per job, in order.
+    """A runtime for :func:`.compare`: ``runtime(jobs)`` returns one :class:`.RunResult` per job, in order.
 
     ``name`` (for the report) says which runtime and version ran the graph. It raises ``OSError`` when the runtime
     is not installed (one line that says what to install) and ``ValueError`` on a file it cannot read; a graph
-    the runtime cannot load or run is a :class:`RunFailure` in the result, which fails those cases.
+    the runtime cannot load or run is a :class:`.RunFailure` in the result, which fails those cases.
     """
 
     name: str
@@ -223,10 +223,10 @@ class ParityRuntime(Protocol):
 
 
 class PythonRuntime:
-    """onnxruntime in this process (CPU execution provider), through :func:`session` and :func:`run`.
+    """onnxruntime in this process (CPU execution provider), through :func:`.session` and :func:`.run`.
 
     A graph onnxruntime cannot load raises ``ValueError`` (the file is the problem: ``torchphong check`` exits
-    2), as it always did; the JavaScript runtimes report a :class:`RunFailure` instead, since the Python one
+    2), as it always did; the JavaScript runtimes report a :class:`.RunFailure` instead, since the Python one
     has loaded the same file.
     """
 
@@ -354,7 +354,7 @@ def compare(
         case_names: a label per input set (default ``"set 0"``, ...).
         model_name: the model column of the report.
         threads: onnxruntime intra-op threads.
-        runtime: the :class:`ParityRuntime` that runs the file (default: :class:`PythonRuntime`).
+        runtime: the :class:`.ParityRuntime` that runs the file (default: :class:`.PythonRuntime`).
 
     Returns:
         :class:`ParityReport`, one case per input set and level.
@@ -435,12 +435,12 @@ def validate(
             B=1 and 3, H != W, M=1 and 8, per-pixel, per-batch and shared (batch-1) materials, shininess up to
             256, masked pixels and the edge cases of :func:`example_inputs`.
         inputs: your own input dicts instead (checked against the interface first).
-        rtol, atol: default from :data:`TOLERANCES` for the graph's dtype; finite and ``>= 0``.
+        rtol, atol: default from :data:`.TOLERANCES` for the graph's dtype; finite and ``>= 0``.
         seed: seed of the random inputs.
         optimize: onnxruntime optimization levels to check.
         model, squarings, lambda_form, two_sided: override the file's metadata.
         threads: onnxruntime intra-op threads.
-        runtime: the :class:`ParityRuntime` that runs the file (default: :class:`PythonRuntime`; see
+        runtime: the :class:`.ParityRuntime` that runs the file (default: :class:`.PythonRuntime`; see
             :mod:`torchphong.onnx.js_runtime` for onnxruntime-node and onnxruntime-web).
 
     Returns:
@@ -448,7 +448,7 @@ def validate(
 
     Raises:
         FileNotFoundError, ValueError: a missing, corrupt or truncated file, a graph that is not the shading
-            interface, an opset outside :data:`OPSETS`, or inputs of the wrong shape; the message names which.
+            interface, an opset outside :data:`.OPSETS`, or inputs of the wrong shape; the message names which.
         OSError: ``runtime`` is not installed (the message says what to install).
     """
     plan = _validation_plan(path, shapes=shapes, inputs=inputs, rtol=rtol, atol=atol, seed=seed, optimize=optimize,
