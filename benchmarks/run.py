@@ -242,7 +242,7 @@ def environment(device):
         "device": device,
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
         # PyTorch's CPU allocator asks for transparent huge pages when this is 1: fewer page faults on large
-        # fresh outputs, which matters at 1920x1080 (see the README's performance section).
+        # fresh outputs, which matters at 1920x1080 (see docs/performance.md, "Large images").
         "THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE", "unset"),
     }
     try:

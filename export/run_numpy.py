@@ -6,8 +6,8 @@ This is what a deployed service does. It never imports torch or torchphong; it n
     python export/run_numpy.py phong.onnx                       # a built-in analytic sphere
     python export/run_numpy.py phong.onnx --gbuffer scene.npz --out scene.png
 
-``--gbuffer`` reads a ``.npz`` with one float32 array per graph input (the 18 names of the interface, see the
-README's ONNX section, and ``light_visibility`` ``(B, M, H, W)`` for a graph exported with visibility):
+``--gbuffer`` reads a ``.npz`` with one float32 array per graph input (the 18 names of the
+interface in docs/onnx.md, and ``light_visibility`` ``(B, M, H, W)`` for a graph exported with visibility):
 ``torchphong render --save-gbuffer scene.npz`` writes one for a mesh scene (``--shadows`` adds the visibility),
 and ``tp.onnx.save_inputs(path, tp.onnx.inputs(...))`` for any. Without it the script builds an analytic sphere
 G-buffer with numpy: normals, positions, a mask, per-pixel material maps, a camera and two lights. The output is

@@ -1,4 +1,4 @@
-"""The model at the edges of the float range (README, "Numerics and memory"): normals between zero and unit
+"""The model at the edges of the float range (docs/tensors.md, "Numerics"): normals between zero and unit
 length, distances past the float range, and one NaN or Inf coordinate among finite ones, in eager, compiled
 and onnxruntime, values against the float64 reference or a closed form, with finite gradients.
 

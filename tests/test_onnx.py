@@ -248,7 +248,7 @@ class TestParity:
 
 class TestNonFinite:
     """One rule in torch and onnxruntime: a NaN or Inf input gives NaN (or Inf) in exactly the pixels it reaches,
-    and nowhere else (README, "Layouts and broadcasting")."""
+    and nowhere else (docs/tensors.md, "Numerics")."""
 
     KEYS = ["material_shininess", "camera_position", "position", "normal", "light_position", "material_specular"]
 

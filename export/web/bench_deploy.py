@@ -1,4 +1,4 @@
-"""The figures of the README's "Deploying" section: parity and speed of each way to run an exported graph.
+"""The figures of the "Deploying" section of docs/onnx.md: parity and speed of each way to run an exported graph.
 
     python export/web/bench_deploy.py [--repeats 20] [--threads 1]
 
