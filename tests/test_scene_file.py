@@ -322,6 +322,20 @@ BAD = [
     ("extrinsics entry", mutate("camera", {"intrinsics": [[10, 0, 2], [0, 10, 2], [0, 0, 1]],
                                            "extrinsics": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, "x"], [0, 0, 0, 1]],
                                            "height": 4, "width": 4}), "camera.extrinsics[2][3]: expected a number"),
+    # A pinhole camera with a typo is checked as a pinhole camera: the typo named, not the generic message.
+    ("pinhole typo", mutate("camera", {"intrinsic": [[10, 0, 2], [0, 10, 2], [0, 0, 1]],
+                                       "extrinsics": [[1, 0, 0, 0]] * 4, "height": 4, "width": 4}),
+     'camera: unknown key "intrinsic" (allowed: intrinsics, extrinsics, height, width)'),
+    ("pinhole typos only", lambda d: {**{k: v for k, v in d.items() if k != "camera"},
+                                      "cameras": [{"intrinsic": [[10, 0, 2], [0, 10, 2], [0, 0, 1]],
+                                                   "extrinsic": [[1, 0, 0, 0]] * 4, "height": 4, "width": 4}]},
+     'cameras[0]: unknown key "intrinsic" (allowed: intrinsics, extrinsics, height, width)'),
+    ("pinhole missing", mutate("camera", {"extrinsics": [[1, 0, 0, 0]] * 4, "height": 4, "width": 4}),
+     'camera: missing required key "intrinsics"'),
+    ("look-at typo", mutate("camera", {"eyes": [0, 0, 5], "height": 4, "width": 4}),
+     'camera: unknown key "eyes" (allowed: eye, height, width, target, up, fov_degrees, focal)'),
+    ("look-at missing eye", mutate("camera", {"target": [0, 0, 0], "height": 4, "width": 4}),
+     'camera: missing required key "eye"'),
     ("camera and cameras", mutate("cameras", []), 'cameras: expected "camera" (one) or "cameras" (a list), not both'),
     ("two sizes", lambda d: {**{k: v for k, v in d.items() if k != "camera"},
                              "cameras": [d["camera"], {**d["camera"], "height": 8}]},
@@ -338,6 +352,17 @@ class TestBadFiles:
             load(path)
         text = str(info.value)
         assert "\n" not in text and text.startswith(f"{path}: ") and message in text, text
+
+    def test_camera_form_message_is_short(self, tmp_path):
+        # Neither form: one short line that says what each form needs, the value cut (not the whole matrix).
+        camera = {"position": [0, 0, 1], "rotation": [[1.0, 0.0, 0.0]] * 3, "k": [[500.0, 0.0, 320.0]] * 3}
+        path = write(tmp_path / "scene.json", json.dumps({**base_file(), "camera": camera}))
+        with pytest.raises(ValueError) as info:
+            load(path)
+        text = str(info.value)
+        assert text == (f'{path}: camera: expected a look-at camera (with "eye") or a pinhole camera (with '
+                        '"intrinsics" and "extrinsics"), got {"position": [0, 0, 1], "rotation": [...')
+        assert len(text) - len(str(path)) < 160
 
     def test_the_base_file_loads(self, tmp_path):
         assert load(write(tmp_path / "scene.json", base_file())).lights.num_lights == 3

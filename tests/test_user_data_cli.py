@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 
 import numpy as np
 import pytest
@@ -196,6 +198,7 @@ class TestFitUserData:
                      "--out", str(out), "--no-progress"]) == 0
         printed = capsys.readouterr().out
         assert "16-bit linear" in printed and "groups ids" in printed
+        assert "note:" not in printed  # the G-buffer file's lights are the scene file's; the model fits
         fitted = tp.scene.load(out / "fitted-scene.json")
         assert len(fitted.materials) == 2 and fitted.lights.num_lights == 3
         for m, truth in zip(fitted.materials, MATERIALS):
@@ -267,6 +270,80 @@ class TestFitUserData:
         red = {(r[1], r[2]): r for r in rows if r[0] == "0"}
         assert red[("shininess", "-")][5] == "yes" and red[("specular", "R")][5] == "yes"
 
+
+    def test_gbuffer_lights_differ(self, sphere_files, capsys):
+        # The scene file's lights are used; the G-buffer file's own (here brighter) are named in a note.
+        f = sphere_files
+        lights = _lights()
+        brighter = tp.Lights(lights.position, lights.diffuse * 1.2, lights.specular, lights.ambient,
+                             lights.attenuation)
+        other = _save_gbuffer(f["tmp"] / "other.npz", f["gbuffer_tensors"], torch.zeros(1, 3), brighter)
+        out = f["tmp"] / "o"
+        assert main(["fit", "--gbuffer", str(other), "--images", str(f["image"]), "--scene", str(f["scene"]),
+                     "--out", str(out), "--no-progress"]) == 0
+        notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
+        assert notes == [f"note: the lights of --gbuffer {str(other)!r} are not those of --scene {str(f['scene'])!r} "
+                         "(light_diffuse differs): fitted under the scene file's lights"]
+        for m, truth in zip(tp.scene.load(out / "fitted-scene.json").materials, MATERIALS):
+            assert _close(m, truth)[0] < 1e-3  # fitted under the scene file's (true) lights
+        # Another number of lights: said so.
+        fewer = _save_gbuffer(f["tmp"] / "fewer.npz", f["gbuffer_tensors"], torch.zeros(1, 3), tp.Lights(
+            *(t[:, :2] for t in (lights.position, lights.diffuse, lights.specular))))
+        assert main(["fit", "--gbuffer", str(fewer), "--images", str(f["image"]), "--scene", str(f["scene"]),
+                     "--out", str(out), "--no-progress"]) == 0
+        assert "(2 light(s), the scene file 3): fitted under the scene file's lights" in capsys.readouterr().out
+
+    def test_reflectance_above_one(self, sphere_files, capsys):
+        # The scene file's lights 0.4 times those of the photograph: k_a and k_d come out 2.5 times too large.
+        f = sphere_files
+        lights = _lights()
+        dim = tp.Lights(lights.position, lights.diffuse * 0.4, lights.specular * 0.4, lights.ambient,
+                        lights.attenuation)
+        scene = _scene_file(f["tmp"] / "dim.json", dim, MATERIALS, ambient=AMBIENT * 0.4)
+        gbuffer = _save_gbuffer(f["tmp"] / "dim.npz", f["gbuffer_tensors"], torch.zeros(1, 3), dim)
+        assert main(["fit", "--gbuffer", str(gbuffer), "--images", str(f["image"]), "--scene", str(scene),
+                     "--out", str(f["tmp"] / "o"), "--no-progress"]) == 0
+        notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
+        # k_a 0.5, k_d 0.6 and 0.5 of the truth above 0.4: the model still explains the image (no misfit note).
+        assert notes == ["note: fitted reflectance above 1 (id 0 ambient R 1.25, id 0 diffuse R 1.5, id 1 diffuse B "
+                         "1.25): usually a wrong image encoding (8-bit files are read as sRGB, 16-bit PNG and EXR as "
+                         "linear) or light intensities too low in the scene file"]
+
+    def test_model_mismatch(self, sphere_files, capsys):
+        # The photograph shows other geometry than the G-buffer file (normals shifted 3 pixels): the fit
+        # converges, but its residual is far above the 16-bit rounding.
+        f = sphere_files
+        g = f["gbuffer_tensors"]
+        image = tp.shade(g.normal.roll(3, 3), g.position, torch.zeros(1, 3), _lights(), _maps(MATERIALS, g.material_id),
+                         ambient_light=AMBIENT, mask=g.mask)
+        shifted = write_png16(image, f["tmp"] / "shifted.png")
+        assert main(["fit", "--gbuffer", str(f["gbuffer"]), "--images", str(shifted), "--scene", str(f["scene"]),
+                     "--out", str(f["tmp"] / "o"), "--no-progress"]) == 0
+        notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
+        assert len(notes) == 1, notes
+        assert re.fullmatch(r'note: the model does not explain the images: RMS residual \d+ quantisation steps of '
+                            r'the image files on the fitted pixels \(rounding alone leaves 0\.3\): check the image '
+                            r'encoding, lights and geometry; "determined" is a statistical verdict and cannot detect '
+                            r'a model mismatch', notes[0]), notes[0]
+        assert int(notes[0].split("RMS residual ")[1].split()[0]) > 100
+
+    def test_views_labelled_from_0(self, monkeypatch):
+        # images.png labels its rows "view 0", "view 1", as the ids and the command line count.
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from torchphong.cli.fit import _save_pictures
+
+        figures, close = [], plt.close
+        monkeypatch.setattr(plt, "close", figures.append)
+        observed = torch.rand(2, 3, 4, 5, generator=torch.Generator().manual_seed(0))
+        _save_pictures(os.devnull, observed, observed * 0.9, torch.ones(2, 1, 4, 5, dtype=torch.bool), plt)
+        titles = [ax.get_title() for ax in figures[0].axes if ax.get_title()]
+        assert titles[:6] == ["observed (view 0)", "fitted (view 0)", "|fitted - observed|, mean RGB",
+                              "observed (view 1)", "fitted (view 1)", "|fitted - observed|, mean RGB"]
+        close(figures[0])
 
     @pytest.mark.parametrize("geometry", ["gbuffer", "meshes"])
     def test_shadows(self, rendered_with_shadows, geometry, tmp_path, capsys):
@@ -344,6 +421,43 @@ class TestNormals:
         assert np.abs(centre - [0.5, 0.5, 1.0]).max() < 0.06
         assert (out / "trust.png").stat().st_size > 0
 
+    def test_progress_bar_ends_at_what_was_done(self, stereo_files, capsys):
+        # The fit converges in a few of its 100 iterations: the bar's last state drawn says so (on a stream that
+        # is no terminal the closing clear of the bar erases nothing), not the first draw's "0/100".
+        f = stereo_files
+        assert main(["normals", "--images", *f["images"], "--scene", str(f["scene"]), "--out",
+                     str(f["tmp"] / "n")]) == 0
+        captured = capsys.readouterr()
+        done = int(re.search(r": lm (\d+) iterations", captured.out).group(1))
+        assert 0 < done < 100
+        drawn = [part.strip() for part in captured.err.split("\r") if part.strip()]
+        assert re.match(rf"recover_normals: 100%\|.*\| {done}/{done} \[", drawn[-1]), drawn[-1]
+
+    def test_trust_picture_layout(self):
+        # The legend lies below the class panel (it covers no pixel), and the two titles do not meet.
+        from torchphong.fit.trust_picture import trust_figure
+
+        g = sphere_gbuffer(24, 24)
+        dirs = torch.tensor([[[0.5, 0.0, 1.0], [-0.5, 0.3, 1.0], [0.0, -0.6, 1.0], [0.2, 0.5, 1.0]]])
+        images = torch.stack([tp.shade(g.normal, g.position, None, tp.Lights.directional(
+            dirs[:, k:k + 1], torch.ones(1, 1, 3), torch.zeros(1, 1, 3)), tp.Material(0.0, 0.6, 0.0, 1.0),
+            view_direction=torch.tensor([[0.0, 0.0, 1.0]]), mask=g.mask) for k in range(4)], 1)
+        fit = tp.fit.recover_normals(images, tp.Lights.directional(dirs, torch.ones(1, 4, 3), torch.zeros(1, 4, 3)),
+                                     torch.tensor([[0.0, 0.0, 1.0]]), mask=g.mask, steps=0, progress=False)
+        fig = trust_figure(fit, g.mask)
+        import matplotlib.pyplot as plt
+
+        try:
+            fig.canvas.draw()
+            classes, sigma = fig.axes[:2]
+            legend = classes.get_legend().get_window_extent()
+            assert legend.y1 <= classes.get_window_extent().y0 + 1, (legend, classes.get_window_extent())
+            assert classes.title.get_window_extent().x1 < sigma.title.get_window_extent().x0
+            right = max(t.get_window_extent().x1 for t in (classes.title, sigma.title))
+            assert right <= fig.bbox.x1
+        finally:
+            plt.close(fig)
+
 
 # --------------------------------------------------------------------------------------------------- refusals
 
@@ -392,6 +506,11 @@ FIT_REFUSALS = [
     (["--gbuffer", "g.npz", "--scene", "s.json"], "--images", "expected the photographs"),
     (["--images", "a.png", "--gbuffer", "g.npz", "--scene", "s.json", "--size", "8", "8"], "--size", "default-scene"),
     (["--images", "a.png", "--gbuffer", "g.npz", "--scene", "s.json", "--shadows"], "--shadows", "light_visibility"),
+    # --images takes every name after it: a mesh there is named as one, before any file is read.
+    (["--images", "a.png", "b.png", "capsule.obj", "--scene", "s.json"], "--images",
+     "--images: 'capsule.obj' looks like a mesh file: give MESH files before --images"),
+    (["--images", "a.png", "Capsule.PLY", "--gbuffer", "g.npz", "--scene", "s.json"], "--images",
+     "--images: 'Capsule.PLY' looks like a mesh file: give MESH files before --images"),
 ]
 
 
@@ -400,6 +519,14 @@ def test_fit_refuses(small_files, monkeypatch, capsys, args, option, detail):
     monkeypatch.chdir(small_files)
     line = _refused(["fit", *args, "--out", "out"], capsys, option, monkeypatch, small_files / "out")
     assert detail in line
+
+
+def test_fit_refuses_mesh_after_images(small_files, monkeypatch, capsys):
+    monkeypatch.chdir(small_files)
+    line = _refused(["fit", "--images", "a.png", "b.png", "capsule.obj", "--scene", "s.json", "--out", "out"], capsys,
+                    "--images", monkeypatch, small_files / "out")
+    assert line == "torchphong fit: error: --images: 'capsule.obj' looks like a mesh file: give MESH files before " \
+                   "--images"
 
 
 NORMALS_REFUSALS = [

@@ -266,7 +266,7 @@ def _save_pictures(path: Path, observed: torch.Tensor, fitted: torch.Tensor, mas
         for ax, picture, label in ((axes[v, 0], obs, "observed"), (axes[v, 1], fit, "fitted")):
             picture = np.where(np.isnan(picture), checker, picture)
             ax.imshow(picture, interpolation="nearest")
-            ax.set_title(f"{label}" + (f" (view {v + 1})" if views > 1 else ""), fontsize=9)
+            ax.set_title(f"{label}" + (f" (view {v})" if views > 1 else ""), fontsize=9)
         shown = axes[v, 2].imshow(np.ma.masked_invalid(err), cmap=cmap, vmin=0.0, vmax=top, interpolation="nearest")
         axes[v, 2].set_title("|fitted - observed|, mean RGB", fontsize=9)
         bar = fig.colorbar(shown, ax=axes[v, 2], fraction=0.046, pad=0.03)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -123,6 +124,7 @@ class Geometry(NamedTuple):
     gbuffer: Any  # the tp.GBuffer of a ray cast (for shadow rays), else None
     meshes: Any  # what was ray cast (paths or trimesh objects), else None
     visibility: Tensor | None  # the G-buffer file's light_visibility, if it has one
+    lights: dict[str, Tensor] | None = None  # the G-buffer file's light_* graph inputs (not light_visibility)
 
 
 def load_gbuffer_file(path: str) -> Geometry:
@@ -144,8 +146,49 @@ def load_gbuffer_file(path: str) -> Geometry:
             material_id = torch.from_numpy(ids.astype(np.int64))
     normal, position = x["normal"].float(), x["position"].float()
     mask = x["mask"].bool().expand(normal.shape[0], 1, *normal.shape[2:])
+    lights = {f"light_{name}": x[f"light_{name}"] for name in _LIGHT_FIELDS}
     return Geometry(normal, position, mask, material_id, x["camera_position"].float().reshape(-1, 3), None, None,
-                    x.get("light_visibility"))
+                    x.get("light_visibility"), lights)
+
+
+# The graph's light inputs (light_<field>, torchphong.onnx.INPUT_NAMES), in the order of Lights.resolved().
+_LIGHT_FIELDS = ("position", "diffuse", "specular", "ambient", "attenuation", "spot_direction", "spot_cos_cutoff",
+                 "spot_exponent")
+
+
+def _light_difference(stored: dict[str, Tensor], lights) -> str | None:
+    """How the G-buffer file's ``light_*`` arrays differ from ``lights`` (the scene file's), or ``None`` where
+    they agree within float32 rounding (and a spot cutoff's degrees-to-cosine round trip).
+
+    Example:
+        >>> import torch
+        >>> import torchphong as tp
+        >>> lights = tp.Lights.directional(torch.ones(1, 2, 3), torch.ones(1, 2, 3), torch.ones(1, 2, 3))
+        >>> x = tp.onnx.inputs(torch.ones(1, 3, 2, 2), torch.zeros(1, 3, 2, 2), torch.ones(3), lights,
+        ...                    tp.Material(0.1, 0.5, 0.3, 10.0))
+        >>> _light_difference(x, lights) is None
+        True
+        >>> _light_difference(x, tp.Lights.directional(torch.ones(1, 2, 3), torch.ones(1, 2, 3) * 2,
+        ...                                            torch.ones(1, 2, 3)))
+        'light_diffuse differs'
+        >>> _light_difference(x, tp.Lights.directional(torch.ones(1, 1, 3), torch.ones(1, 1, 3), torch.ones(1, 1, 3)))
+        '2 light(s), the scene file 1'
+    """
+    full = lights.resolved()
+    count = int(stored["light_position"].shape[1])
+    if count != full.num_lights:
+        return f"{count} light(s), the scene file {full.num_lights}"
+    differ = []
+    for name in _LIGHT_FIELDS:
+        a, b = stored[f"light_{name}"].double(), getattr(full, name).detach().double().cpu()
+        try:
+            b = b.expand_as(a)
+        except RuntimeError:  # (the file's own arrays were checked against the interface: a batch of lights)
+            differ.append(f"light_{name}")
+            continue
+        if not torch.allclose(a, b, rtol=1e-5, atol=1e-6):
+            differ.append(f"light_{name}")
+    return f"{', '.join(differ)} differ{'s' if len(differ) == 1 else ''}" if differ else None
 
 
 def _facing_camera(normal: Tensor, position: Tensor, eye: Tensor) -> Tensor:
@@ -203,9 +246,16 @@ def _refuse_synthetic_options(args: argparse.Namespace) -> None:
                              "geometry set it")
 
 
+# What a MESH file is named (tp.gbuffer.from_mesh reads them through trimesh).
+_MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
+
+
 def _check_inputs_given(args: argparse.Namespace) -> None:
     if not args.images:
         raise ValueError("--images: expected the photographs to fit (one per view) with --gbuffer, MESH or --scene")
+    for path in args.images:  # --images takes every name after it: a mesh given after the images lands here
+        if Path(path).suffix.lower() in _MESH_SUFFIXES:
+            raise ValueError(f"--images: {path!r} looks like a mesh file: give MESH files before --images")
     if not args.scene:
         raise ValueError("--images: needs --scene FILE, the lights, ambient light and model the images were taken "
                          "under")
@@ -345,6 +395,9 @@ def run_user_data(args: argparse.Namespace) -> int:
         views, height, width = _camera_size(desc.camera)
         _check_counts(images, views, height, width, f"the camera of --scene {args.scene!r}")
     lights, model = desc.lights.to(torch.float32), args.model or desc.model
+    # The scene file's lights are those the images were taken under: a G-buffer file's own (those it was
+    # rendered with) are not used, and said so when they are other lights.
+    other_lights = _light_difference(geometry.lights, lights) if args.gbuffer else None
     if args.shadows == "fit" and args.gbuffer:
         vis = geometry.visibility
         if vis is None:
@@ -389,6 +442,9 @@ def run_user_data(args: argparse.Namespace) -> int:
     print(f"fit {len(args.images)} image(s) of {size_text(height, width)} [{kinds}], {model}, groups "
           f"{groups_kind}: start {result.init}, {result.optimizer} {result.iterations} iterations, "
           f"{result.seconds:.2f} s, final loss {result.final_loss:.3e} ({result.status})")
+    if other_lights:
+        print(f"note: the lights of --gbuffer {args.gbuffer!r} are not those of --scene {args.scene!r} "
+              f"({other_lights}): fitted under the scene file's lights")
     left_out = int((geometry.mask & clipped).sum())
     if left_out:
         print(f"note: {left_out} surface pixel(s) left out: clipped at the file's largest value (or not finite)")
@@ -411,6 +467,18 @@ def run_user_data(args: argparse.Namespace) -> int:
           " (the others are not pinned down by these images: more views, other lights or less noise)"))
     for note in result.notes:
         print(f"note: {note}")
+    above = _above_one(rows, result.material.diffuse, mask)  # (no rows with --groups pixel: its k_d map)
+    if above:
+        print(f"note: fitted reflectance above 1 ({above}): usually a wrong image encoding (8-bit files are read "
+              "as sRGB, 16-bit PNG and EXR as linear) or light intensities too low in the scene file")
+    with torch.no_grad():
+        rendered = shade(geometry.normal, geometry.position, geometry.eye, lights, result.material,
+                         ambient_light=ambient, mask=mask, model=model, visibility=vis)
+    steps = _residual_steps(images, rendered, mask, encodings)
+    if steps > _MISFIT_STEPS:
+        print(f"note: the model does not explain the images: RMS residual {steps:.0f} quantisation steps of the "
+              "image files on the fitted pixels (rounding alone leaves 0.3): check the image encoding, lights and "
+              "geometry; \"determined\" is a statistical verdict and cannot detect a model mismatch")
 
     import matplotlib
 
@@ -440,13 +508,66 @@ def run_user_data(args: argparse.Namespace) -> int:
         written.append(Path(scene_package.save(out / SCENE_NAME, fitted_scene)))
     _save_loss(out / "loss.png", result.loss_history, result.final_loss,
                f"torchphong fit ({result.init} start, {result.optimizer})", f"{args.loss} loss", plt)
-    with torch.no_grad():
-        rendered = shade(geometry.normal, geometry.position, geometry.eye, lights, result.material,
-                         ambient_light=ambient, mask=mask, model=model, visibility=vis)
     _save_pictures(out / "images.png", images, rendered, mask, plt)
     written += [out / "images.png", out / "loss.png"]
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
+
+
+# A fit whose RMS residual is above this many quantisation steps of the image files is not explained by the model
+# (rounding alone leaves 1 / sqrt(12) = 0.29 steps RMS).
+_MISFIT_STEPS = 10.0
+# At most this many values are named in the note on reflectances above 1.
+_NAMED_VALUES = 6
+
+
+def _above_one(rows, diffuse: Tensor, mask: Tensor) -> str:
+    """The fitted k_a and k_d values above 1 as the note names them (``""`` when none): ``id 0 diffuse R 1.25``
+    per value of the table ``rows``; without rows (``--groups pixel``), how many pixels of the k_d map."""
+    if not rows:
+        if diffuse.dim() < 4:
+            return ""
+        over = (diffuse.expand(mask.shape[0], 3, *mask.shape[2:]) > 1).any(1, keepdim=True) & mask
+        count = int(over.sum())
+        return f"diffuse of {count} pixel(s), up to {float(diffuse.amax(1, keepdim=True)[over].max()):.3g}" \
+            if count else ""
+    over = [(i, q, c, v) for i, q, c, v, _, _ in rows if q in ("ambient", "diffuse") and v > 1]
+    named = [f"{'' if i == 'all' else f'id {i} '}{q} {c} {v:.3g}" for i, q, c, v in over[:_NAMED_VALUES]]
+    more = f" and {len(over) - _NAMED_VALUES} more" if len(over) > _NAMED_VALUES else ""
+    return ", ".join(named) + more
+
+
+def _residual_steps(observed: Tensor, rendered: Tensor, mask: Tensor, encodings: list[str]) -> float:
+    """The RMS of ``rendered - observed`` on the pixels of ``mask``, in quantisation steps of each image's file:
+    1/255 of the sRGB code for 8-bit images (compared encoded), 1/65535 for 16-bit PNG, a half float's step
+    (2^-10 of the value) for EXR.
+
+    Example:
+        >>> import torch
+        >>> x = torch.full((1, 3, 2, 2), 0.5, dtype=torch.float64)
+        >>> mask = torch.ones(1, 1, 2, 2, dtype=torch.bool)
+        >>> round(_residual_steps(x, x + 2 / 65535, mask, ["16-bit linear"]), 6)
+        2.0
+        >>> round(_residual_steps(x, x + 0.01, mask, ["8-bit sRGB"]), 1)  # 0.01 at 0.5 linear: 1.7 sRGB codes
+        1.7
+    """
+    from ..color import to_srgb
+
+    total, count = 0.0, 0
+    for v, encoding in enumerate(encodings):
+        inside = mask[v:v + 1].expand(1, 3, *mask.shape[2:])
+        if not bool(inside.any()):
+            continue
+        obs, fit = observed[v:v + 1].double(), rendered[v:v + 1].double()
+        if encoding == "8-bit sRGB":
+            error = (to_srgb(fit) - to_srgb(obs)) * 255
+        elif encoding == "16-bit linear":
+            error = (fit - obs) * 65535
+        else:
+            error = (fit - obs) / (obs.abs().clamp_min(2.0 ** -14) * 2.0 ** -10)
+        total += float((error[inside] ** 2).sum())
+        count += int(inside.sum())
+    return math.sqrt(total / count) if count else 0.0
 
 
 def _pixel_map(table: Tensor, mask: Tensor) -> Tensor:

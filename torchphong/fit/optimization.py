@@ -271,6 +271,12 @@ def run_optimizer(objective: Objective, options: FitOptions, job: Job) -> Outcom
         if outcome.status == "max_steps":
             outcome.message = f"ran the {steps} iterations asked for" + outcome.message
     finally:
+        # A fit that stopped early (converged in 1 of 100 steps) ends its bar at what was done, drawn once more:
+        # tqdm redraws at most every 0.1 s, and on a stream that is no terminal (a log, a pipe) the clearing
+        # at close (leave=False) erases nothing, so the first draw ("0/100") would be what stays.
+        if 0 < outcome.iterations < bar.total:
+            bar.total = outcome.iterations
+        bar.refresh()
         bar.close()
     outcome.seconds = time.perf_counter() - start
     if outcome.status == "nan":

@@ -1,9 +1,10 @@
 """The per-pixel trust picture of a :class:`~torchphong.fit.NormalFit`: which recovered normals to rely on.
 
 Two panels: each pixel's class (trusted, not trusted, ambiguous, misfit, unsolved: see
-:class:`~torchphong.fit.NormalFit`) with a legend naming every class, and the angular standard deviation
-``angle_sigma`` in degrees with its colour bar. The background is white and the title says so. Drawn with
-matplotlib (the ``[fit]`` extra); ``torchphong normals`` and ``examples/photometric_stereo.py`` write it.
+:class:`~torchphong.fit.NormalFit`) with a legend naming every class (below the panel, where it covers no pixel),
+and the angular standard deviation ``angle_sigma`` in degrees with its colour bar. The background is white and the
+title says so. Drawn with matplotlib (the ``[fit]`` extra); ``torchphong normals`` and
+``examples/photometric_stereo.py`` write it.
 
 Example:
     >>> import os, tempfile
@@ -109,13 +110,17 @@ def trust_figure(fit: NormalFit, mask: Tensor, *, view: int = 0, plt: Any = None
     classes = trust_classes(fit, mask, view)
     solved = fit.solved[view, 0].cpu().numpy()
     fig, axes = panel_row(plt, 2, max(classes.shape), bar=True)
+    fig.set_figheight(fig.get_figheight() + 0.5)  # room for the legend below the first panel
     cmap = ListedColormap([c for _, c in CLASSES]).with_extremes(bad=(1.0, 1.0, 1.0))
     axes[0].imshow(np.ma.masked_where(classes < 0, classes), cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
                    interpolation="nearest")
     trusted = int(fit.trusted[view].sum())
-    axes[0].set_title(f"per-pixel report: {trusted} trusted of {int(solved.sum())} solved", fontsize=9)
-    axes[0].legend(handles=[Patch(color=c, label=n) for n, c in CLASSES], loc="lower left", fontsize=7,
-                   framealpha=0.85)
+    # Titles on two lines, so that neither runs into the other panel's; the legend below the panel, outside the
+    # picture, so that it covers no pixel.
+    axes[0].set_title(f"per-pixel report:\n{trusted} trusted of {int(solved.sum())} solved", fontsize=9)
+    axes[0].legend(handles=[Patch(color=c, label=n) for n, c in CLASSES], loc="upper center",
+                   bbox_to_anchor=(0.5, -0.02), ncol=3, fontsize=7, frameon=False, handlelength=1.2,
+                   columnspacing=1.0)
     sigma = fit.angle_sigma[view, 0].cpu().double().numpy()
     # The top of the scale: the 95th percentile, so that a few hopeless pixels do not wash out the rest.
     top = max(2.0, float(np.nanpercentile(sigma[solved], 95))) if solved.any() else 2.0
@@ -123,7 +128,7 @@ def trust_figure(fit: NormalFit, mask: Tensor, *, view: int = 0, plt: Any = None
         top = 2.0
     shown = axes[1].imshow(np.ma.masked_where(~solved, sigma), cmap=plt.get_cmap("viridis").with_extremes(
         bad=(1.0, 1.0, 1.0)), vmin=0.0, vmax=top, interpolation="nearest")
-    axes[1].set_title("angular standard deviation (angle_sigma)", fontsize=9)
+    axes[1].set_title("angular standard deviation\n(angle_sigma)", fontsize=9)
     bar = fig.colorbar(shown, ax=list(axes), fraction=0.04, pad=0.02, extend="max")
     bar.set_label("degrees", fontsize=9)
     bar.ax.tick_params(labelsize=7)

@@ -18,6 +18,7 @@ A bad file raises one ``ValueError`` line that names the file and the field, suc
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -238,9 +239,42 @@ def _material(r: _Reader, value: Any, where: str) -> tuple[Material, str]:
     return Material(colour("ambient"), colour("diffuse"), colour("specular"), shininess, emission), name
 
 
+_PINHOLE_KEYS = ("intrinsics", "extrinsics", "height", "width")
+_LOOK_AT_KEYS = (("eye", "height", "width"), ("target", "up", "fov_degrees", "focal"))
+
+
+def _camera_form(value: Any) -> str | None:
+    """Which camera a file's object means, so that its own keys are checked: ``"look-at"`` (it has ``"eye"``),
+    ``"pinhole"`` (``"intrinsics"`` or ``"extrinsics"``, or a key like them: a typo), ``"look-at"`` again for
+    a key only a look-at camera has or one like ``"eye"``; ``None`` when nothing tells.
+
+    Example:
+        >>> _camera_form({"intrinsic": [], "extrinsics": []}), _camera_form({"intrinsic": []})
+        ('pinhole', 'pinhole')
+        >>> _camera_form({"eyes": [0, 0, 1]}), _camera_form({"position": [0, 0, 1]})
+        ('look-at', None)
+    """
+    if not isinstance(value, dict):
+        return None
+    if "eye" in value:
+        return "look-at"
+    if "intrinsics" in value or "extrinsics" in value:
+        return "pinhole"
+
+    def like(names: tuple[str, ...]) -> bool:
+        return any(difflib.get_close_matches(str(key).lower(), names, n=1, cutoff=0.75) for key in value)
+
+    if like(_PINHOLE_KEYS[:2]) or any(str(key).lower().startswith(("intrin", "extrin")) for key in value):
+        return "pinhole"
+    if any(key in _LOOK_AT_KEYS[1] for key in value) or like(("eye",)):
+        return "look-at"
+    return None
+
+
 def _one_camera(r: _Reader, value: Any, where: str) -> PinholeCamera:
-    if isinstance(value, dict) and "intrinsics" in value:
-        r.object(value, where, ("intrinsics", "extrinsics", "height", "width"))
+    form = _camera_form(value)
+    if form == "pinhole":
+        r.object(value, where, _PINHOLE_KEYS)
         h, w = r.integer(value["height"], f"{where}.height"), r.integer(value["width"], f"{where}.width")
         k = torch.tensor(r.matrix(value["intrinsics"], f"{where}.intrinsics", (3, 4)), dtype=_CAMERA_DTYPE)
         if k.shape[0] == 3:  # kornia's intrinsics are 4x4: K in the upper left of an identity
@@ -248,8 +282,8 @@ def _one_camera(r: _Reader, value: Any, where: str) -> PinholeCamera:
         e = torch.tensor(r.matrix(value["extrinsics"], f"{where}.extrinsics", (4,)), dtype=_CAMERA_DTYPE)
         size = (torch.tensor([float(h)], dtype=_CAMERA_DTYPE), torch.tensor([float(w)], dtype=_CAMERA_DTYPE))
         camera = PinholeCamera(k[None], e[None], *size)
-    elif isinstance(value, dict) and "eye" in value:
-        r.object(value, where, ("eye", "height", "width"), ("target", "up", "fov_degrees", "focal"))
+    elif form == "look-at":
+        r.object(value, where, *_LOOK_AT_KEYS)
         if "fov_degrees" in value and "focal" in value:
             raise r.fail(where, "expected \"fov_degrees\" or \"focal\", not both")
         kw: dict[str, Any] = {"height": r.integer(value["height"], f"{where}.height"),
@@ -267,9 +301,9 @@ def _one_camera(r: _Reader, value: Any, where: str) -> PinholeCamera:
         except ValueError as exc:  # eye on the target, up along the view: look_at's message, under the field
             raise r.fail(where, str(exc)) from None
     else:
-        raise r.fail(where, "expected a look-at camera {\"eye\", \"target\", \"up\", \"fov_degrees\" or \"focal\", "
-                            "\"height\", \"width\"} or a pinhole camera {\"intrinsics\", \"extrinsics\", \"height\", "
-                            f"\"width\"}}, got {_show(value)}")
+        # Short: the file's label and the field path come before it, and the line is read at a glance.
+        raise r.fail(where, "expected a look-at camera (with \"eye\") or a pinhole camera (with \"intrinsics\" and "
+                            f"\"extrinsics\"), got {_show(value, 40)}")
     try:
         check_camera(camera)
     except ValueError as exc:  # a zero focal length, non-rigid extrinsics: check_camera's words
