@@ -7,7 +7,7 @@ file's own meshes) and the scene file (``--scene``) of the lights, ambient light
 clipped at the file's largest value are left out. ``--out`` gets ``fitted-scene.json`` (the scene with its
 materials replaced by the fit), ``materials.csv`` (value, standard error and whether the images determine it, per
 field, channel and material id; also printed), ``images.png`` and ``loss.png``; ``--groups pixel`` writes
-``material_maps.npz`` and ``diffuse.png`` (a k_d texture) instead of the scene file.
+``material_maps.npz`` and ``diffuse.png`` (the k_d map of each view) instead of the scene file.
 
 The default scene (no data given): render it with known materials, fit them back, and report the errors.
 Prints a table of true and fitted values per material id with their standard errors and whether the images
