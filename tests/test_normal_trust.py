@@ -45,6 +45,18 @@ def test_noise_free_every_pixel_reaches_its_global_optimum(surface, k):
     assert float(err[lit3].mean()) < 0.2 * float(_errors(lambertian_baseline(case), case.normal)[lit3].mean())
 
 
+def test_noise_free_narrow_basin_beside_the_polish():
+    # Textured sphere, K = 4, alpha 10, light seed 60: one pixel (lit by 3) stopped 2 degrees off with a residual
+    # of 5e-7 of its signal, under the floor of the fine and leave-one-out screens but far above the view's
+    # typical share (about 1e-15), and the fit said converged. The report's ring restarts must bring it back.
+    case = stereo_case("textured-sphere", 64, 4, 60, alpha=10.0)
+    r = _fit(case)
+    err = _errors(r.normal, case.normal)
+    lit3 = (lit_count(case) >= 3)[:, 0] & r.solved[:, 0]
+    assert r.status == "converged", r.message
+    assert float(err[lit3 & ~r.ambiguous[:, 0]].max()) < 1.0, float(err[lit3 & ~r.ambiguous[:, 0]].max())
+
+
 @pytest.mark.parametrize("surface", SURFACES)
 def test_noise_trusted_pixels(surface):
     # sigma 0.01, K = 8: over the pixels marked trusted, p99 under 5 degrees and none over 10; they are at

@@ -39,6 +39,7 @@ from .levenberg_marquardt import (
     joint_polish,
     normal_covariance,
     pixel_levenberg_marquardt,
+    tangents,
 )
 from .normal_screen import candidate_terms, hemisphere, neighbours, pixel_data, screen, view_constants
 from .normal_trust import (
@@ -197,6 +198,9 @@ def recover_normals(
             After the refinement the same check runs once more (*final check*): pixels found in a worse basin
             than a polished screen direction (by more than the ambiguity tolerance) are restarted from it and the
             polish of step 4 is run again; pixels still stuck after a second check make the status ``"stuck"``.
+            In these checks, a pixel whose residual is far above its view's typical one is also polished from
+            rings of directions 0.25 to 2 degrees about its normal (a sharp highlight's basin can be narrower
+            than any screen's grid).
             Each pixel's trust is reported (``trusted``, ``ambiguous``, ``misfit``, ``angle_sigma``: see
             :class:`NormalFit`).
         visibility: ``(B, K, H, W)`` (batch 1 or ``B``) in [0, 1], how much of light ``k`` reaches each pixel of
@@ -533,8 +537,8 @@ def _screen_start(views: Views, obs: Observations, lamb: _Lambertian, theta: dic
 
 
 def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tensor], iterations: int,
-                         noise: float | None = None,
-                         adopt_below_variances: float = 0.0) -> tuple[Tensor, Tensor, Tensor, ScreenCheck, float]:
+                         noise: float | None = None, adopt_below_variances: float = 0.0,
+                         rings: bool = False) -> tuple[Tensor, Tensor, Tensor, ScreenCheck, float]:
     """Screen every pixel again under the views' ``k_s`` and alpha of ``theta``, polish the screen's directions
     wherever they could hold a lower basin, and keep whichever is lowest (a polished one only when lower than the
     pixel's own cost by more than ``adopt_below_variances`` noise variances).
@@ -546,7 +550,9 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
     plus twice what the grid's spacing can cost a basin as curved as the pixel's own, or everywhere the pixel's
     own cost is above what the noise explains (``noise``: its standard deviation, default estimated), since a
     narrow basin's bottom can hide between screened directions: those pixels are also screened on a finer grid
-    (``_FINE_SCREEN_DEGREES``) and without each observation in turn.
+    (``_FINE_SCREEN_DEGREES``) and without each observation in turn. With ``rings`` (the report's checks), the
+    pixels above a lower floor of suspicion are also polished from rings of starts about their best normal
+    (:func:`_ring_restarts`).
 
     Returns ``(normal (B, 3, H, W), k_d (B, 3, H, W), cost (B, H, W), check, variance)``, float64.
     """
@@ -563,11 +569,14 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
         # that it is the views' k_s and alpha a little off, not a wrong basin); the worst _SUSPECTS of a view.
         signal = obs.sync((obs.target.double() ** 2 * obs.weight).unflatten(0, (pixels.shape[0], k)).sum((1, 2)))
         expected = variance * chi2_quantile((values_per_pixel(obs) - 5).clamp_min(1), SUSPECT_Z)
-        suspicious = pixels & (cost > expected) & (cost > 1e-6 * signal)
-        excess = torch.where(suspicious, cost / expected.clamp_min(1e-300), 0.0).flatten(1)
-        if excess.shape[1] > _SUSPECTS:
-            cut = excess.topk(_SUSPECTS, dim=1).values[:, -1:]
-            suspicious = suspicious & (excess >= cut).reshape(suspicious.shape)
+        suspicious = _worst(pixels & (cost > expected) & (cost > _SUSPECT_SHARE * signal), cost, expected)
+        if rings:
+            # A basin narrower than the fine grid can hold a pixel whose residual is well under 0.1 % of its
+            # signal, yet far above that of the pixels around it; the ring restarts are cheap enough (a few
+            # dozen polishes a pixel) to try every pixel far above the view's typical share, down to 1e-8.
+            share = torch.where(pixels, cost / signal.clamp_min(1e-300), math.nan).flatten(1).nanmedian(1).values
+            floor = (_RING_TYPICAL_TIMES * share).clamp(_RING_SUSPECT_SHARE, _SUSPECT_SHARE)[:, None, None]
+            ring_suspects = _worst(pixels & (cost > expected) & (cost > floor * signal), cost, expected)
         everything = Strip.of(pixels)
         fine = hemisphere(_SCREEN_DEGREES, view)
         reference = everything.pack(normal)[:, :, 0].permute(0, 2, 1)  # (B, P, 3)
@@ -652,10 +661,59 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
             moved = (normal * start_normal).sum(1) < math.cos(math.radians(_SEPARATION_DEGREES / 2))
             far_cost = torch.where(moved, start_cost, far_cost)
             far_normal = torch.where(moved[:, None], start_normal, far_normal)
+        if rings and bool(obs.sync(ring_suspects.any().to(torch.int64))):
+            normal, kd, cost = _ring_restarts(views, obs, theta, ring_suspects, normal, kd, cost, adopt_below,
+                                              iterations)
         grid_best = everything.unpack(found.best_cost[:, None], torch.full_like(zero, math.inf))[:, 0]
         normal = torch.where(obs.pixels, normal, 0.0)
     polished = torch.isfinite(far_cost)
     return normal, kd, cost, ScreenCheck(grid_best, far_normal, far_cost, polished, start_cost), variance
+
+
+def _worst(chosen: Tensor, cost: Tensor, expected: Tensor) -> Tensor:
+    """Of the ``chosen`` pixels ``(B, H, W)``, the ``_SUSPECTS`` of each view whose cost is farthest above
+    ``expected``."""
+    excess = torch.where(chosen, cost / expected.clamp_min(1e-300), 0.0).flatten(1)
+    if excess.shape[1] > _SUSPECTS:
+        cut = excess.topk(_SUSPECTS, dim=1).values[:, -1:]
+        chosen = chosen & (excess >= cut).reshape(chosen.shape)
+    return chosen
+
+
+def _ring_restarts(views: Views, obs: Observations, theta: dict[str, Tensor], chosen: Tensor, normal: Tensor,
+                   kd: Tensor, cost: Tensor, adopt_below: float | Tensor,
+                   iterations: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The ``chosen`` pixels ``(B, H, W)`` polished again from directions on rings about their best ``normal``
+    (``_RING_STARTS`` on each ring of ``_RING_DEGREES``, ``k_s`` and alpha held), the lowest kept where it is
+    lower than ``cost`` by more than ``adopt_below``; returns ``normal``, ``kd`` and ``cost`` updated.
+
+    Near a highlight the basin of the truth can be narrower than the fine screen's spacing and lie within a
+    few degrees of where the polish stopped, where neither the screens nor the polish reach it: starts close
+    around the stopping point do, and cost a few dozen polishes of the few pixels far above the others.
+    """
+    few = Strip.of(chosen)
+    p_views, p_obs = few.problem(views, obs)
+    centre = few.pack(normal)  # (B, 3, 1, P)
+    t1, t2 = tangents(centre)
+    starts = []
+    for ring, degrees in enumerate(_RING_DEGREES):
+        r = math.radians(degrees)
+        for i in range(_RING_STARTS):
+            # Each ring turned half a step from the last: the starts of neighbouring rings do not line up.
+            phi = 2 * math.pi * (i + 0.5 * ring) / _RING_STARTS
+            starts.append(math.cos(r) * centre + math.sin(r) * (math.cos(phi) * t1 + math.sin(phi) * t2))
+    c, q = len(starts), few.size
+    model = PixelModel(p_views, p_obs, theta, c, few.real[:, None].repeat(1, 1, c))
+    tried, tried_cost, tried_kd = pixel_levenberg_marquardt(model, torch.cat(starts, -1), iterations)
+    tried_cost = torch.where(few.real.repeat(1, c), tried_cost[:, 0], math.inf)
+    best_cost, best = tried_cost.unflatten(-1, (c, q)).min(1)  # (B, P)
+    pick = (best * q + torch.arange(q, device=best.device))[:, None, None].expand(-1, 3, 1, -1)
+    n_best = few.unpack(tried.gather(-1, pick), normal)
+    kd_best = few.unpack(tried_kd.gather(-1, pick), kd)
+    c_best = few.unpack(best_cost[:, None], torch.full_like(cost[:, None], math.inf))[:, 0]
+    lower = chosen & (c_best < cost - adopt_below)
+    return (torch.where(lower[:, None], n_best, normal), torch.where(lower[:, None], kd_best, kd),
+            torch.where(lower, c_best, cost))
 
 
 def _without_observation(data, j: int, sync):
@@ -717,6 +775,14 @@ _FAR_BASINS = 3
 _FINE_SCREEN_DEGREES = 0.5
 _FINE_SEPARATION_DEGREES = 1.0
 _SUSPECTS = 1024
+# Suspicious: a residual above _SUSPECT_SHARE of the pixel's signal. The ring restarts (_RING_STARTS directions
+# on each ring of _RING_DEGREES about the pixel's normal) take pixels down to _RING_TYPICAL_TIMES the view's
+# typical share, but not below _RING_SUSPECT_SHARE.
+_SUSPECT_SHARE = 1e-6
+_RING_SUSPECT_SHARE = 1e-8
+_RING_TYPICAL_TIMES = 1000.0
+_RING_DEGREES = (0.25, 0.5, 1.0, 2.0)
+_RING_STARTS = 8
 
 
 def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: Outcome, notes: list[str],
@@ -734,7 +800,8 @@ def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: 
     with torch.no_grad():
         for check_round in range(2):
             normal, kd, new_cost, check, variance = _restart_from_screen(
-                views, obs, final, iterations, noise, adopt_below_variances=AMBIGUITY_CHI2 if restart else math.inf)
+                views, obs, final, iterations, noise, adopt_below_variances=AMBIGUITY_CHI2 if restart else math.inf,
+                rings=restart)
             cost = check.start_cost
             stuck = obs.pixels[:, 0] & (new_cost < cost - AMBIGUITY_CHI2 * variance)
             count = int(obs.sync(stuck.sum()))
