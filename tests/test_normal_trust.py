@@ -45,16 +45,39 @@ def test_noise_free_every_pixel_reaches_its_global_optimum(surface, k):
     assert float(err[lit3].mean()) < 0.2 * float(_errors(lambertian_baseline(case), case.normal)[lit3].mean())
 
 
-def test_noise_free_narrow_basin_beside_the_polish():
-    # Textured sphere, K = 4, alpha 10, light seed 60: one pixel (lit by 3) stopped 2 degrees off with a residual
-    # of 5e-7 of its signal, under the floor of the fine and leave-one-out screens but far above the view's
-    # typical share (about 1e-15), and the fit said converged. The report's ring restarts must bring it back.
-    case = stereo_case("textured-sphere", 64, 4, 60, alpha=10.0)
+@pytest.mark.parametrize("seed", [60, 52, 59])
+def test_noise_free_narrow_basin_beside_the_polish(seed):
+    # Textured sphere, K = 4, alpha (10, 50, 200)[seed % 3]. Seed 60: one pixel (lit by 3) stopped 2 degrees off
+    # with a residual of 5e-7 of its signal, under the floor of the fine and leave-one-out screens but far above
+    # the view's typical share (about 1e-15): the ring restarts bring it back. Seeds 52 and 59: pixels lit by 3
+    # stopped 2-18 degrees off, singly among correct neighbours, some with a cost under the rounding floor of
+    # the noise estimate or a share of 1e-9 of their signal; the fit said converged. Their neighbours' normals,
+    # as starts, bring them back.
+    case = stereo_case("textured-sphere", 64, 4, seed, alpha=ALPHAS[seed % 3])
     r = _fit(case)
     err = _errors(r.normal, case.normal)
     lit3 = (lit_count(case) >= 3)[:, 0] & r.solved[:, 0]
     assert r.status == "converged", r.message
     assert float(err[lit3 & ~r.ambiguous[:, 0]].max()) < 1.0, float(err[lit3 & ~r.ambiguous[:, 0]].max())
+
+
+def test_neighbour_normals():
+    # Each offset's normal where that neighbour is a solved pixel, the pixel's own elsewhere (off the image too).
+    from torchphong.fit.normal_recovery import _neighbour_normals
+
+    normal = torch.randn(2, 3, 4, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    pixels = torch.rand(2, 4, 5, generator=torch.Generator().manual_seed(1)) > 0.3
+    shifted = _neighbour_normals(normal, pixels)
+    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+    assert len(shifted) == len(offsets)
+    for (dy, dx), got in zip(offsets, shifted):
+        for b in range(2):
+            for i in range(4):
+                for j in range(5):
+                    y, x = i + dy, j + dx
+                    inside = 0 <= y < 4 and 0 <= x < 5 and bool(pixels[b, y, x])
+                    expected = normal[b, :, y, x] if inside else normal[b, :, i, j]
+                    assert torch.equal(got[b, :, i, j], expected), ((dy, dx), b, i, j)
 
 
 @pytest.mark.parametrize("surface", SURFACES)

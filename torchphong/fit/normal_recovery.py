@@ -200,7 +200,8 @@ def recover_normals(
             polish of step 4 is run again; pixels still stuck after a second check make the status ``"stuck"``.
             In these checks, a pixel whose residual is far above its view's typical one is also polished from
             rings of directions 0.25 to 2 degrees about its normal (a sharp highlight's basin can be narrower
-            than any screen's grid).
+            than any screen's grid) and from its 8 neighbours' normals, round after round while that lowers
+            some pixel (a patch of such pixels fills in from its edge).
             Each pixel's trust is reported (``trusted``, ``ambiguous``, ``misfit``, ``angle_sigma``: see
             :class:`NormalFit`).
         visibility: ``(B, K, H, W)`` (batch 1 or ``B``) in [0, 1], how much of light ``k`` reaches each pixel of
@@ -573,7 +574,8 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
         if rings:
             # A basin narrower than the fine grid can hold a pixel whose residual is well under 0.1 % of its
             # signal, yet far above that of the pixels around it; the ring restarts are cheap enough (a few
-            # dozen polishes a pixel) to try every pixel far above the view's typical share, down to 1e-8.
+            # dozen polishes a pixel) to try every pixel far above the view's typical share, down to 1e-11
+            # (noise-free float32 data: a wrong basin's share can be 1e-9, the typical one 1e-15).
             share = torch.where(pixels, cost / signal.clamp_min(1e-300), math.nan).flatten(1).nanmedian(1).values
             floor = (_RING_TYPICAL_TIMES * share).clamp(_RING_SUSPECT_SHARE, _SUSPECT_SHARE)[:, None, None]
             ring_suspects = _worst(pixels & (cost > expected) & (cost > floor * signal), cost, expected)
@@ -684,12 +686,17 @@ def _ring_restarts(views: Views, obs: Observations, theta: dict[str, Tensor], ch
                    kd: Tensor, cost: Tensor, adopt_below: float | Tensor,
                    iterations: int) -> tuple[Tensor, Tensor, Tensor]:
     """The ``chosen`` pixels ``(B, H, W)`` polished again from directions on rings about their best ``normal``
-    (``_RING_STARTS`` on each ring of ``_RING_DEGREES``, ``k_s`` and alpha held), the lowest kept where it is
-    lower than ``cost`` by more than ``adopt_below``; returns ``normal``, ``kd`` and ``cost`` updated.
+    (``_RING_STARTS`` on each ring of ``_RING_DEGREES``, ``k_s`` and alpha held) and from their neighbours'
+    normals, the lowest kept where it is lower than ``cost`` by more than ``adopt_below``; then, for up to
+    ``_NEIGHBOUR_ROUNDS`` more rounds while some pixel moved, from the neighbours' normals again. Returns
+    ``normal``, ``kd`` and ``cost`` updated.
 
     Near a highlight the basin of the truth can be narrower than the fine screen's spacing and lie within a
     few degrees of where the polish stopped, where neither the screens nor the polish reach it: starts close
-    around the stopping point do, and cost a few dozen polishes of the few pixels far above the others.
+    around the stopping point do, and cost a few dozen polishes of the few pixels far above the others. Where
+    such pixels form a patch, their basins can lie farther than the rings; the answers of the pixels around the
+    patch lie near them on a smooth surface, and round after round the patch fills in from its edge. (The cost
+    alone decides: a neighbour's normal is a start, not a prior, so an edge of the surface is no harm.)
     """
     few = Strip.of(chosen)
     p_views, p_obs = few.problem(views, obs)
@@ -702,18 +709,41 @@ def _ring_restarts(views: Views, obs: Observations, theta: dict[str, Tensor], ch
             # Each ring turned half a step from the last: the starts of neighbouring rings do not line up.
             phi = 2 * math.pi * (i + 0.5 * ring) / _RING_STARTS
             starts.append(math.cos(r) * centre + math.sin(r) * (math.cos(phi) * t1 + math.sin(phi) * t2))
-    c, q = len(starts), few.size
-    model = PixelModel(p_views, p_obs, theta, c, few.real[:, None].repeat(1, 1, c))
-    tried, tried_cost, tried_kd = pixel_levenberg_marquardt(model, torch.cat(starts, -1), iterations)
-    tried_cost = torch.where(few.real.repeat(1, c), tried_cost[:, 0], math.inf)
-    best_cost, best = tried_cost.unflatten(-1, (c, q)).min(1)  # (B, P)
-    pick = (best * q + torch.arange(q, device=best.device))[:, None, None].expand(-1, 3, 1, -1)
-    n_best = few.unpack(tried.gather(-1, pick), normal)
-    kd_best = few.unpack(tried_kd.gather(-1, pick), kd)
-    c_best = few.unpack(best_cost[:, None], torch.full_like(cost[:, None], math.inf))[:, 0]
-    lower = chosen & (c_best < cost - adopt_below)
-    return (torch.where(lower[:, None], n_best, normal), torch.where(lower[:, None], kd_best, kd),
-            torch.where(lower, c_best, cost))
+    for _ in range(1 + _NEIGHBOUR_ROUNDS):
+        starts += [few.pack(n) for n in _neighbour_normals(normal, obs.pixels[:, 0])]
+        c, q = len(starts), few.size
+        model = PixelModel(p_views, p_obs, theta, c, few.real[:, None].repeat(1, 1, c))
+        tried, tried_cost, tried_kd = pixel_levenberg_marquardt(model, torch.cat(starts, -1), iterations)
+        tried_cost = torch.where(few.real.repeat(1, c), tried_cost[:, 0], math.inf)
+        best_cost, best = tried_cost.unflatten(-1, (c, q)).min(1)  # (B, P)
+        pick = (best * q + torch.arange(q, device=best.device))[:, None, None].expand(-1, 3, 1, -1)
+        n_best = few.unpack(tried.gather(-1, pick), normal)
+        kd_best = few.unpack(tried_kd.gather(-1, pick), kd)
+        c_best = few.unpack(best_cost[:, None], torch.full_like(cost[:, None], math.inf))[:, 0]
+        lower = chosen & (c_best < cost - adopt_below)
+        normal = torch.where(lower[:, None], n_best, normal)
+        kd = torch.where(lower[:, None], kd_best, kd)
+        cost = torch.where(lower, c_best, cost)
+        if not bool(obs.sync(lower.any().to(torch.int64))):
+            break
+        starts = []
+    return normal, kd, cost
+
+
+def _neighbour_normals(normal: Tensor, pixels: Tensor) -> list[Tensor]:
+    """The normals ``(B, 3, H, W)`` of each pixel's 8 neighbours, one tensor per offset; a pixel's own where the
+    neighbour is off the image or not solved."""
+    height, width = normal.shape[-2:]
+    padded = torch.nn.functional.pad(normal, (1, 1, 1, 1))
+    inside = torch.nn.functional.pad(pixels[:, None].to(normal.dtype), (1, 1, 1, 1)) > 0
+    out = []
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy == dx == 1:
+                continue
+            shifted = padded[..., dy:dy + height, dx:dx + width]
+            out.append(torch.where(inside[..., dy:dy + height, dx:dx + width], shifted, normal))
+    return out
 
 
 def _without_observation(data, j: int, sync):
@@ -779,10 +809,11 @@ _SUSPECTS = 1024
 # on each ring of _RING_DEGREES about the pixel's normal) take pixels down to _RING_TYPICAL_TIMES the view's
 # typical share, but not below _RING_SUSPECT_SHARE.
 _SUSPECT_SHARE = 1e-6
-_RING_SUSPECT_SHARE = 1e-8
+_RING_SUSPECT_SHARE = 1e-11
 _RING_TYPICAL_TIMES = 1000.0
 _RING_DEGREES = (0.25, 0.5, 1.0, 2.0)
 _RING_STARTS = 8
+_NEIGHBOUR_ROUNDS = 4
 
 
 def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: Outcome, notes: list[str],

@@ -78,7 +78,9 @@ def noise_variance(cost: Tensor, obs: Observations, noise: float | None) -> floa
     ``(B, H, W)``, at least the rounding level of the data."""
     eps = torch.finfo(obs.target.dtype).eps
     mean_sq = float(obs.sync(((obs.target.double() * obs.weight.double()) ** 2).sum())) / max(obs.count, 1.0)
-    floor = (100 * eps) ** 2 * mean_sq
+    # Ten roundings of a typical value: float32 renders sit about there, while a wrong basin of noise-free data
+    # can lie only a hundred times above it.
+    floor = (10 * eps) ** 2 * mean_sq
     if noise is not None:
         return max(noise ** 2, floor)
     dof = values_per_pixel(obs) - 5
