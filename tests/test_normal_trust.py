@@ -177,6 +177,123 @@ def test_report_fields_and_a_given_noise():
     assert inside > 0.75, inside
 
 
+def test_profile_sigma_equals_a_plain_search():
+    # angle_sigma and profile_sigma against a plain float64 reference, per pixel: residuals rendered by the
+    # independent renderer (tests/reference.py) with k_d solved per channel in closed form, k_s and alpha the
+    # fit's; the Gauss-Newton covariance from central differences of those residuals; the ellipses of
+    # Mahalanobis radius 3 and 6 it draws about the fitted normal, 720 points each, and the lowest rise over the
+    # answer's cost on each, in noise variances; sigma = the largest standard deviation x m* / 3, m* the radius
+    # where the rise reaches 9.
+    # Pixels with every observation in the loss, so that the reference sees what the fit saw.
+    import math
+
+    import numpy as np
+    from reference import reference_shade
+
+    case = stereo_case("torus", 20, 8, 42, noise=0.01, alpha=50.0)
+    r = _fit(case)
+    k = case.images.shape[1]
+    keep = r.solved[0, 0] & (r.observations[0, 0] == k) & torch.isfinite(r.profile_sigma[0, 0])
+    pixels = keep.nonzero()[:: max(1, int(keep.sum()) // 6)][:6]
+    assert len(pixels) >= 4
+    ks = r.material.specular.reshape(-1)[:1].item()
+    alpha = r.material.shininess.reshape(-1)[0].item()
+    variance = r.noise ** 2
+    ones = torch.ones(1, 1, 3, dtype=torch.float64)
+
+    def residuals(normals: np.ndarray, y: int, x: int) -> np.ndarray:
+        # normals (N, 3) -> (N, 3 K) residuals with k_d solved, over the K observations of pixel (y, x).
+        n = torch.from_numpy(normals.T.copy())[None, :, None, :]  # (1, 3, 1, N)
+        d, sp = [], []
+        for j in range(k):
+            light = tp.Lights.directional(case.directions[None, j:j + 1].double(), ones, ones)
+            for out, material in ((d, tp.Material(0.0, 1.0, 0.0, alpha)), (sp, tp.Material(0.0, 0.0, 1.0, alpha))):
+                out.append(reference_shade(n, torch.zeros_like(n), None, light, material,
+                                           view_direction=case.view.double())[0, 0, 0])
+        d, sp = np.stack(d), np.stack(sp)  # (K, N)
+        rows = []
+        for c in range(3):
+            rest = case.images[0, :, c, y, x].double().numpy()[:, None] - ks * sp
+            kd = np.clip((rest * d).sum(0) / np.maximum((d * d).sum(0), 1e-300), 0, None)
+            rows.append(rest - kd * d)
+        return np.concatenate(rows, 0).T
+
+    def turned(n0, t1, t2, u, v):
+        delta = u * t1 + v * t2
+        angle = np.linalg.norm(delta, axis=-1, keepdims=True)
+        return np.cos(angle) * n0 + np.sin(angle) * delta / np.maximum(angle, 1e-300)
+
+    for y, x in pixels.tolist():
+        n0 = r.normal[0, :, y, x].double().numpy()
+        n0 = n0 / np.linalg.norm(n0)
+        t1 = np.cross(n0, [1.0, 0.0, 0.0] if abs(n0[0]) < 0.9 else [0.0, 1.0, 0.0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n0, t1)
+        h = 1e-6
+        steps = np.array([[h, 0], [-h, 0], [0, h], [0, -h]])
+        res = residuals(turned(n0, t1, t2, steps[:, :1], steps[:, 1:]), y, x)
+        jacobian = np.stack([(res[0] - res[1]) / (2 * h), (res[2] - res[3]) / (2 * h)], 1)  # (3K, 2)
+        covariance = variance * np.linalg.inv(jacobian.T @ jacobian)
+        values, vectors = np.linalg.eigh(covariance)
+        sigma_max = math.sqrt(values[1])
+        assert math.degrees(sigma_max) == pytest.approx(float(r.angle_sigma[0, 0, y, x]), rel=0.02)
+        own = (residuals(n0[None], y, x) ** 2).sum()
+        roots = []
+        phi = np.linspace(0, 2 * np.pi, 720, endpoint=False)[:, None]
+        for m in (3.0, 6.0):
+            uv = m * (np.cos(phi) * math.sqrt(values[1]) * vectors[:, 1] + np.sin(phi) * math.sqrt(values[0])
+                      * vectors[:, 0])
+            rise = ((residuals(turned(n0, t1, t2, uv[:, :1], uv[:, 1:]), y, x) ** 2).sum(1).min() - own) / variance
+            roots.append(math.sqrt(max(rise, 0.0)))
+        # The radius where sqrt(rise) reaches 3, the linear model's on the first ellipse.
+        if roots[0] >= 3:
+            crossing = 3 * 3 / roots[0]
+        elif roots[1] >= 3:
+            crossing = 3 + 3 * (3 - roots[0]) / (roots[1] - roots[0])
+        else:
+            crossing = 6.0 if roots[1] > 0 else math.inf
+        expected = sigma_max * crossing / 3
+        got = math.radians(float(r.profile_sigma[0, 0, y, x]))
+        assert got == pytest.approx(expected, rel=0.03), (y, x, got, expected)
+
+
+def test_profile_sigma_in_chunks(monkeypatch):
+    # The profile in chunks of pixels (one pixel, 37, all at once) gives the same sigmas, to rounding.
+    import torchphong.fit.normal_trust as trust
+
+    calls = []
+    plain = trust.profile_sigma
+
+    def spy(*args, **kwargs):
+        calls.append(args)
+        return plain(*args, **kwargs)
+
+    monkeypatch.setattr(trust, "profile_sigma", spy)
+    case = stereo_case("torus", 16, 6, 43, noise=0.01, alpha=50.0)
+    _fit(case)
+    args = calls[-1]
+    whole = plain(*args)
+    assert bool(torch.isfinite(whole).any())
+    per_pixel = args[0].k_images * trust._PROFILE_AZIMUTHS
+    for values in (per_pixel, 37 * per_pixel):
+        torch.testing.assert_close(plain(*args, chunk_values=values), whole, rtol=1e-12, atol=0)
+
+
+def test_profile_sigma_bounds_a_long_valley():
+    # Torus, K = 8, alpha 10, noise 0.01, light seed 3 at 48x48: with lights close together, pixels lie in long,
+    # curved valleys of the cost, where the Gauss-Newton angle_sigma (about 1.4 degrees) missed an error of 26
+    # degrees (18 of its sigmas), and the pixel was trusted. Now no trusted pixel is off by more than 5 of its
+    # larger sigma, and 2 of them cover the trusted pixels as they would a 2-D Gaussian's errors, or better.
+    case = stereo_case("torus", 48, 8, 3, noise=0.01, alpha=10.0)
+    r = _fit(case)
+    err = _errors(r.normal, case.normal)[:, None]
+    trusted = r.trusted
+    sigma = torch.maximum(r.angle_sigma, r.profile_sigma)[trusted]
+    assert float((err[trusted] / sigma).max()) < 5.0
+    assert float((err[trusted] <= 2 * sigma).double().mean()) > 0.86
+    assert bool((r.profile_sigma[r.solved] >= 0).all())
+
+
 def test_steps_zero_reports_without_restarting():
     # With steps=0 the start comes back as it is; the report still screens it, and a pixel left far from its
     # truth is not trusted.

@@ -10,8 +10,8 @@ the optical axis of the scene file's camera, or ``--view X Y Z``. The pixels sol
 
 ``--out`` gets ``normals.png`` (the normal map, RGB = (n + 1) / 2, world frame, black background), ``normals.npz``
 (``normal`` (1, 3, H, W), ``diffuse`` k_d, ``mask``, ``solved``, ``trusted``, ``ambiguous``, ``misfit``,
-``angle_sigma`` in degrees, ``lambertian_normal``, ``specular``, ``shininess``) and ``trust.png``, the per-pixel
-report of which normals to rely on (:mod:`torchphong.fit.trust_picture`).
+``angle_sigma`` and ``profile_sigma`` in degrees, ``lambertian_normal``, ``specular``, ``shininess``) and
+``trust.png``, the per-pixel report of which normals to rely on (:mod:`torchphong.fit.trust_picture`).
 """
 
 from __future__ import annotations
@@ -152,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     with open(out / NAMES[1], "wb") as f:
         arrays = {"normal": fit.normal, "diffuse": fit.material.diffuse, "mask": mask, "solved": fit.solved,
                   "trusted": fit.trusted, "ambiguous": fit.ambiguous, "misfit": fit.misfit,
-                  "angle_sigma": fit.angle_sigma, "lambertian_normal": fit.lambertian_normal,
+                  "angle_sigma": fit.angle_sigma, "profile_sigma": fit.profile_sigma,
+                  "lambertian_normal": fit.lambertian_normal,
                   "specular": fit.material.specular.reshape(3), "shininess": fit.material.shininess.reshape(()),
                   "view_direction": view.reshape(3)}
         np.savez(f, **{k: v.detach().cpu().numpy() for k, v in arrays.items()})

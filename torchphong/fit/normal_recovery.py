@@ -85,9 +85,10 @@ class NormalFit:
         status: as in :class:`~torchphong.fit.MaterialFit`, and ``"stuck"``: the refinement converged, but
             pixels were still in a worse basin than the global screen's after two final checks (restarted).
         trusted: ``(B, 1, H, W)`` bool, pixels whose normal can be relied on: the best of the global screen, not
-            ambiguous, not misfit, ``angle_sigma`` at most ``trust_degrees``, and at least 4 observations in the
-            loss that the normal lights clearly (``N . L > 0.05``): with 3, or a 4th at grazing light, noise can
-            slide the normal along an attached shadow's edge, where the linearised ``angle_sigma`` does not hold.
+            ambiguous, not misfit, ``angle_sigma`` and ``profile_sigma`` at most ``trust_degrees``, and at least
+            4 observations in the loss that the normal lights clearly (``N . L > 0.05``): with 3, or a 4th at
+            grazing light, noise can slide the normal along an attached shadow's edge, where the linearised
+            ``angle_sigma`` does not hold.
         ambiguous: ``(B, 1, H, W)`` bool, another direction (more than 3 degrees away after its polish, from a
             screened one more than 6 away) fits within 6 noise variances of the answer (the 95 % region of two
             degrees of freedom): the data cannot tell them apart, as under 3 coplanar lights.
@@ -100,6 +101,14 @@ class NormalFit:
         angle_sigma: ``(B, 1, H, W)`` degrees, the largest standard deviation of the normal's direction, from the
             pixel's Gauss-Newton block (``k_d`` eliminated, ``k_s`` and alpha held) times the noise variance;
             ``inf`` outside ``solved``.
+        profile_sigma: ``(B, 1, H, W)`` degrees, the same sigma read off the cost: on the ellipses of 3 and 6
+            Mahalanobis radii that the Gauss-Newton covariance draws about the normal, the lowest cost (``k_d``
+            solved at each point) rises by 9 and 36 noise variances where the model is linear, and by less along
+            a long, curved valley (lights close together), whose far end ``angle_sigma`` cannot see. The radius
+            where the rise reaches 9 variances, over 3, times ``angle_sigma`` (so equal to it where the model is
+            linear, at most twice it where the rise stays below 9 out to the second ellipse, ``inf`` where a
+            point there fits as well as the answer, and outside ``solved``;
+            ``torchphong.fit.normal_trust.profile_sigma``).
         observations: ``(B, 1, H, W)`` int64, the observations in the loss at each pixel.
         noise: the standard deviation per value used (``noise`` given, or estimated; at least the rounding
             level of the images' dtype).
@@ -127,6 +136,7 @@ class NormalFit:
     screen_best: Tensor | None = None
     residual: Tensor | None = None
     angle_sigma: Tensor | None = None
+    profile_sigma: Tensor | None = None
     observations: Tensor | None = None
     noise: float = math.nan
 
@@ -211,7 +221,7 @@ def recover_normals(
         noise: the standard deviation of the images' noise per value, when known; default ``None``: estimated
             from the fit (robustly: the median of the pixels' costs, each over its chi-square median). It sets
             the tolerances of ``ambiguous`` and ``misfit`` and scales ``angle_sigma``.
-        trust_degrees: the largest ``angle_sigma`` (degrees) of a pixel marked ``trusted``.
+        trust_degrees: the largest ``angle_sigma`` and ``profile_sigma`` (degrees) of a pixel marked ``trusted``.
         options: how the fit runs, as one :class:`~torchphong.fit.FitOptions`. Default ``None``: the option
             keywords given, the others at their defaults (below).
         **overrides: the option keywords, ``optimizer`` to ``nan_policy`` below, as in
@@ -892,7 +902,7 @@ def _result(final: dict[str, Tensor], views: Views, obs: Observations, lamb: _La
         optimizer=outcome.optimizer, status=outcome.status, message=outcome.message, notes=notes,
         resumed_from=outcome.resumed_from, trusted=trust.trusted, ambiguous=trust.ambiguous, misfit=trust.misfit,
         screen_best=trust.screen_best, residual=trust.residual, angle_sigma=trust.angle_sigma,
-        observations=trust.observations, noise=trust.noise)
+        profile_sigma=trust.profile_sigma, observations=trust.observations, noise=trust.noise)
 
 
 def _lambertian(observed: Tensor, valid: Tensor, direction: Tensor, intensity: Tensor, threshold: float,

@@ -2,7 +2,8 @@
 
 Two panels: each pixel's class (trusted, not trusted, ambiguous, misfit, unsolved: see
 :class:`~torchphong.fit.NormalFit`) with a legend naming every class (below the panel, where it covers no pixel),
-and the angular standard deviation ``angle_sigma`` in degrees with its colour bar. The background is white and the
+and the angular standard deviation in degrees (the larger of ``angle_sigma`` and ``profile_sigma``) with its colour
+bar. The background is white and the
 title says so. Drawn with matplotlib (the ``[fit]`` extra); ``torchphong normals`` and
 ``examples/photometric_stereo.py`` write it.
 
@@ -122,13 +123,15 @@ def trust_figure(fit: NormalFit, mask: Tensor, *, view: int = 0, plt: Any = None
                    bbox_to_anchor=(0.5, -0.02), ncol=3, fontsize=7, frameon=False, handlelength=1.2,
                    columnspacing=1.0)
     sigma = fit.angle_sigma[view, 0].cpu().double().numpy()
+    if fit.profile_sigma is not None:
+        sigma = np.maximum(sigma, fit.profile_sigma[view, 0].cpu().double().numpy())
     # The top of the scale: the 95th percentile, so that a few hopeless pixels do not wash out the rest.
     top = max(2.0, float(np.nanpercentile(sigma[solved], 95))) if solved.any() else 2.0
     if not np.isfinite(top):
         top = 2.0
     shown = axes[1].imshow(np.ma.masked_where(~solved, sigma), cmap=plt.get_cmap("viridis").with_extremes(
         bad=(1.0, 1.0, 1.0)), vmin=0.0, vmax=top, interpolation="nearest")
-    axes[1].set_title("angular standard deviation\n(angle_sigma)", fontsize=9)
+    axes[1].set_title("angular standard deviation\n(angle_sigma, profile_sigma)", fontsize=9)
     bar = fig.colorbar(shown, ax=list(axes), fraction=0.04, pad=0.02, extend="max")
     bar.set_label("degrees", fontsize=9)
     bar.ax.tick_params(labelsize=7)
