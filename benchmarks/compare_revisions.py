@@ -75,17 +75,23 @@ for line in sys.stdin:
 
 
 class Worker:
-    def __init__(self, checkout: Path, threads: int):
+    """A long-lived process running ``script`` (default: this file's worker) with the checkout on ``PYTHONPATH``;
+    ``ask`` sends one JSON request and reads one JSON answer."""
+
+    def __init__(self, checkout: Path, threads: int, *extra: str, script: str = _WORKER):
         env = {**os.environ, "PYTHONPATH": str(checkout)}
-        self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(threads)], cwd=checkout, env=env,
+        self.proc = subprocess.Popen([sys.executable, "-c", script, str(threads), *extra], cwd=checkout, env=env,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.info = json.loads(self.proc.stdout.readline())
 
-    def time(self, case: tuple) -> float:
-        """Seconds of one call."""
-        self.proc.stdin.write(json.dumps(list(case[1:])) + "\n")
+    def ask(self, request: object) -> object:
+        self.proc.stdin.write(json.dumps(request) + "\n")
         self.proc.stdin.flush()
         return json.loads(self.proc.stdout.readline())
+
+    def time(self, case: tuple) -> float:
+        """Seconds of one call."""
+        return self.ask(list(case[1:]))
 
     def close(self) -> None:
         self.proc.stdin.close()

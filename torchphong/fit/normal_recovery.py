@@ -574,7 +574,7 @@ def _restart_from_screen(views: Views, obs: Observations, theta: dict[str, Tenso
         ks, alpha = view_constants(theta)
         normal = safe_normalize(theta["normal"].double(), dim=1)
         normal, cost, kd = pixel_levenberg_marquardt(PixelModel(views, obs, theta, 1), normal, 0)
-        variance = noise_variance(cost, obs, noise)
+        variance = noise_variance(cost, obs, noise, roundings=_SEARCH_ROUNDINGS)
         start_cost, adopt_below = cost, adopt_below_variances * variance
         # Suspicious: a cost the noise does not explain, and a residual above 0.1 % of the pixel's signal (below
         # that it is the views' k_s and alpha a little off, not a wrong basin); the worst _SUSPECTS of a view.
@@ -823,6 +823,8 @@ _RING_SUSPECT_SHARE = 1e-11
 _RING_TYPICAL_TIMES = 1000.0
 _RING_DEGREES = (0.25, 0.5, 1.0, 2.0)
 _RING_STARTS = 8
+# The rounding floor of the noise estimate in the restarts' decisions (the report's is 100: noise_variance).
+_SEARCH_ROUNDINGS = 10.0
 _NEIGHBOUR_ROUNDS = 4
 
 
@@ -862,8 +864,8 @@ def _report(views: Views, obs: Observations, final: dict[str, Tensor], outcome: 
                 outcome.status = "stuck"
                 outcome.message = (f"{count} pixel(s) stayed in a worse basin than the global screen's after the "
                                    f"refinement: {outcome.message}")
-        trust = pixel_trust(obs, views, final, cost, check.grid_best, check.far_cost, check.polished, variance,
-                            trust_degrees)
+        trust = pixel_trust(obs, views, final, cost, check.grid_best, check.far_cost, check.polished,
+                            noise_variance(cost, obs, noise), trust_degrees)
     return final, trust
 
 

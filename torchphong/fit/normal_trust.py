@@ -89,14 +89,18 @@ def values_per_pixel(obs: Observations) -> Tensor:
     return obs.sync(obs.weight.double().unflatten(0, (b, k)).sum((1, 2)) * 3)
 
 
-def noise_variance(cost: Tensor, obs: Observations, noise: float | None) -> float:
+def noise_variance(cost: Tensor, obs: Observations, noise: float | None, roundings: float = 100.0) -> float:
     """:math:`\\sigma^2` of one value: ``noise ** 2`` when given, else the robust estimate from ``cost``
-    ``(B, H, W)``, at least the rounding level of the data."""
+    ``(B, H, W)``; at least the square of ``roundings`` roundings of a typical value.
+
+    The report's floor, 100 roundings, is where float32 renders of the model sit when fitted in float64 (sharp
+    highlights raise the rounding many times): below it, noise-free pixels would be called misfit. The search
+    asks with 10 (:func:`~.normal_recovery.recover_normals`' restarts), so that a wrong basin of noise-free data
+    whose cost lies only a hundred times above the rounding is still restarted.
+    """
     eps = torch.finfo(obs.target.dtype).eps
     mean_sq = float(obs.sync(((obs.target.double() * obs.weight.double()) ** 2).sum())) / max(obs.count, 1.0)
-    # Ten roundings of a typical value: float32 renders sit about there, while a wrong basin of noise-free data
-    # can lie only a hundred times above it.
-    floor = (10 * eps) ** 2 * mean_sq
+    floor = (roundings * eps) ** 2 * mean_sq
     if noise is not None:
         return max(noise ** 2, floor)
     dof = values_per_pixel(obs) - 5
