@@ -160,9 +160,9 @@ def profile_sigma(obs: Observations, views, theta: dict[str, Tensor], cost: Tens
     between the ellipses, the last radius where it is not reached (a lower bound: the profile sees no farther);
     the sigma is :math:`\sigma_{\max} m^* / 3`, the Gauss-Newton one where the model is linear, larger along a
     long valley (up to twice it), infinite where a point on the last ellipse fits as well as the answer. A rise
-    that levels off beyond 9 variances (a highlight fading) does not count. Ellipses rather than circles: across a
-    narrow valley the points lie as close as its width. Pixels are taken in chunks of at most ``chunk_values`` rendered
-    values per term and channel.
+    that levels off beyond 9 variances (a highlight fading) does not count. Ellipses rather than circles: across
+    a narrow valley the points lie as close as its width. Pixels are taken in chunks of at most ``chunk_values``
+    rendered values per term and channel.
     """
     solved = obs.pixels[:, 0]
     out = torch.zeros_like(cost)
@@ -189,14 +189,14 @@ def _profile_part(obs: Observations, views, theta: dict[str, Tensor], cost: Tens
     own = strip.pack(cost[:, None])[:, :1]  # (B, 1, 1, P)
     values, vectors = torch.linalg.eigh(covariance)  # ascending: the weak turn last
     # Each axis as a (B, 3, 1, P) turn: its unit direction in the tangent frame times its standard deviation.
-    axes = []
+    lengths, axes = [], []
     for j in (1, 0):
         u = strip.pack(vectors[..., 0, j][:, None])
         v = strip.pack(vectors[..., 1, j][:, None])
-        length = strip.pack(values[..., j].clamp_min(0).sqrt()[:, None])
-        axes.append(length * (u * t1 + v * t2))
+        lengths.append(strip.pack(values[..., j].clamp_min(0).sqrt()[:, None]))  # (B, 1, 1, P)
+        axes.append(lengths[-1] * (u * t1 + v * t2))
     weak, strong = axes
-    sigma_max = strip.pack(values[..., 1].clamp_min(0).sqrt()[:, None])[:, :1]
+    sigma_max = lengths[0]
     models = {c: PixelModel(p_views, p_obs, theta, c, strip.real[:, None].repeat(1, 1, c))
               for c in (_PROFILE_AZIMUTHS, 2)}
 
